@@ -1,0 +1,1 @@
+//! MicroHand launcher library (under construction in this commit).

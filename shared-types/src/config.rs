@@ -1,0 +1,945 @@
+//! The one configuration file: the robot description and one section per service.
+//!
+//! Two phases, as ripgrep does with its arguments: [`Config::parse`] only deserialises (unknown
+//! keys, missing keys and wrong types are refused by serde with the key and line), then
+//! [`Config::validate`] checks every value and every cross-field rule and names the key that is
+//! wrong. Nothing starts before both passed. There are no serde defaults: a key missing from the
+//! file is an error, so a typo can never silently fall back to a default.
+//!
+//! Units are SI and named in the key (`l4_m`, `cycle_period_us`); angles are radians.
+
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// The default robot description, `config/microhand-a.toml`, compiled in.
+pub const DEFAULT_TOML: &str = include_str!("../../config/microhand-a.toml");
+
+/// A configuration error: always names the file and the key.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("cannot read config {path}: {message}")]
+    Io {
+        /// File path.
+        path: PathBuf,
+        /// OS error text.
+        message: String,
+    },
+    /// Unknown key, missing key, wrong type or TOML syntax (serde names the key and the line).
+    #[error("config {path}: {message}")]
+    Parse {
+        /// File path (or `<built-in>`).
+        path: PathBuf,
+        /// The parser's message, with line and key.
+        message: String,
+    },
+    /// A value that parses but is impossible or unsafe.
+    #[error("config key `{key}`: {reason}")]
+    Invalid {
+        /// Dotted key path, e.g. `slave.l4_m`.
+        key: String,
+        /// Why it is refused.
+        reason: String,
+    },
+}
+
+fn invalid(key: impl Into<String>, reason: impl Into<String>) -> ConfigError {
+    ConfigError::Invalid {
+        key: key.into(),
+        reason: reason.into(),
+    }
+}
+
+/// Master manipulator geometry (eqs. 1-5, Figure 8).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MasterGeometry {
+    /// l1, shoulder link length, m (0.05..1).
+    pub l1_m: f64,
+    /// l2, parallelogram link length, m (0.05..1).
+    pub l2_m: f64,
+    /// l3, handle offset, m (0..1).
+    pub l3_m: f64,
+    /// Lower joint limits theta1..theta6, rad.
+    pub q_min_rad: [f64; 6],
+    /// Upper joint limits theta1..theta6, rad.
+    pub q_max_rad: [f64; 6],
+    /// Grip (7th DOF) range of the master, rad: [closed, open].
+    pub grip_range_rad: [f64; 2],
+}
+
+/// Slave instrument manipulator geometry (eqs. 6-16, Figures 9-10).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SlaveGeometry {
+    /// b, x offset of the remote centre of motion r_s = (b, 0, 0) from the S origin, m.
+    pub b_m: f64,
+    /// l4, RCM to wrist (pitch axis) at theta3 = 0, m (> 0).
+    pub l4_m: f64,
+    /// l5, pitch axis to the jaw (yaw) axis, m (> 0).
+    pub l5_m: f64,
+    /// a, offset of the RCM mechanism's prismatic actuators (eqs. 15-16), m (> 0).
+    pub a_m: f64,
+}
+
+/// Joint and actuator limits of the slave.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SlaveLimits {
+    /// Lower limits theta1..theta6 (theta3 in m, the others in rad).
+    pub q_min: [f64; 6],
+    /// Upper limits theta1..theta6 (theta3 in m, the others in rad).
+    pub q_max: [f64; 6],
+    /// Open/close angle range, rad (paper: 0..80 deg).
+    pub grip_min_rad: f64,
+    /// Open/close angle upper limit, rad.
+    pub grip_max_rad: f64,
+    /// Minimum distance from the RCM to the wrist point along the shaft, m: poses closer are
+    /// refused by the IK (the instrument must stay inserted beyond the trocar).
+    pub rcm_min_distance_m: f64,
+}
+
+/// Tendon-driven wrist (eqs. 22-24, 27).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TendonGeometry {
+    /// Instrument pulley radii r1..r9, m (> 0).
+    pub pulley_radius_m: [f64; 9],
+    /// Motor-side pulley radii r_m1..r_m4, m (> 0).
+    pub motor_pulley_radius_m: [f64; 4],
+    /// Gear reduction ratios n1..n4 (> 0).
+    pub gear_ratio: [f64; 4],
+    /// Largest per-pair least-squares residual accepted, m: above it the allocation is a fault.
+    pub residual_bound_m: f64,
+}
+
+/// Transmissions of the RCM mechanism drives and the encoders.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DriveTrain {
+    /// Encoder counts per motor revolution (after quadrature), all drives.
+    pub encoder_counts_per_rev: u32,
+    /// Gear ratio of the theta1 drive (motor rad per joint rad).
+    pub theta1_gear_ratio: f64,
+    /// Gear ratio of the d drive (motor revolutions per lead-screw revolution).
+    pub d_gear_ratio: f64,
+    /// Lead of the d screw, m per screw revolution.
+    pub d_screw_lead_m: f64,
+    /// Gear ratio of the l drive.
+    pub l_gear_ratio: f64,
+    /// Lead of the l screw, m per screw revolution.
+    pub l_screw_lead_m: f64,
+}
+
+/// Pipeline-wide settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Pipeline {
+    /// Control cycle, µs (125..=10000; 1000 = 1 kHz as the paper).
+    pub cycle_period_us: u32,
+    /// Prefix of every iceoryx2 service and node name (letters, digits, `_`, `-`).
+    pub service_prefix: String,
+}
+
+/// Master source selection.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum MasterSource {
+    /// Built-in scripted hand motions.
+    Synthetic,
+    /// A recorded file.
+    Replay,
+    /// Datagrams from a real master device's driver.
+    Udp,
+}
+
+/// Master acquisition service.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MasterAcquisition {
+    /// Which source to read.
+    pub source: MasterSource,
+    /// Synthetic script name (`washer`, `circle`, `clutch`, `hold`).
+    pub synthetic_script: String,
+    /// Replay file (CSV or JSON Lines), used when `source = "replay"`.
+    pub replay_file: String,
+    /// UDP bind address, used when `source = "udp"`.
+    pub udp_bind: String,
+    /// A datagram source silent for longer than this is stale: the arm is invalid and held, µs.
+    pub stale_timeout_us: u32,
+}
+
+/// Orientation engage mode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum OrientationMode {
+    /// Follow only once the master orientation is within tolerance of the slave's (eq. 26).
+    Absolute,
+    /// Capture the master-slave orientation offset at engagement.
+    Relative,
+}
+
+/// Teleoperation mapping (eqs. 25-26, open-and-close algorithm).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Teleop {
+    /// Motion scale Kp at start (eq. 26).
+    pub motion_scale: f64,
+    /// Smallest and largest motion scale accepted at run time.
+    pub motion_scale_range: [f64; 2],
+    /// Orientation engage mode.
+    pub orientation_mode: OrientationMode,
+    /// Absolute mode: largest master-slave orientation error that engages, rad.
+    pub engage_orientation_tolerance_rad: f64,
+    /// Amplitude factor of the open-and-close algorithm (slave grip = factor x master grip).
+    pub grip_amplitude: f64,
+    /// Tremor low-pass cutoff on the master motion, Hz (0 = off).
+    pub tremor_filter_cutoff_hz: f64,
+    /// R_ES per arm: rotation of the slave base frame S seen from the endoscope frame E,
+    /// as roll-pitch-yaw (x, y, z fixed axes), rad.
+    pub endoscope_from_slave_rpy_rad: [[f64; 3]; 2],
+    /// R_DM per arm: rotation of the master base frame M seen from the monitor frame D, rpy, rad.
+    pub monitor_from_master_rpy_rad: [[f64; 3]; 2],
+}
+
+/// Slave IK service.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SlaveIk {
+    /// Velocity limits of theta1, theta2, theta4, theta5, theta6, rad/s.
+    pub rotary_velocity_limit_rad_s: [f64; 5],
+    /// Velocity limit of the insertion theta3, m/s.
+    pub insertion_velocity_limit_m_s: f64,
+    /// Velocity limit of the open/close angle, rad/s.
+    pub grip_velocity_limit_rad_s: f64,
+}
+
+/// CAN backend selection; never a silent fallback from one to the other.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CanBackend {
+    /// Linux SocketCAN (real hardware or vcan).
+    Socketcan,
+    /// Virtual bus over iceoryx2 to the drive simulator.
+    Sim,
+}
+
+/// One CAN bus and the drives on it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CanBus {
+    /// Interface name (SocketCAN) or label (sim), e.g. `can0`.
+    pub interface: String,
+    /// Drives on this bus, in node-id order (node id = position + 1): `left.theta1`, `right.m4`.
+    pub drives: Vec<String>,
+}
+
+/// CAN egress (CANopen master, CiA 402 CSP).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Can {
+    /// Backend.
+    pub backend: CanBackend,
+    /// Bit rate of every bus, bit/s (classic CAN: 10 000..=1 000 000).
+    pub bitrate_bit_s: u32,
+    /// Largest worst-case bus load accepted (0..1), default 0.7.
+    pub bus_load_budget: f64,
+    /// Largest age of the watchdog's motion permit, in cycles, that still lets drives move.
+    pub permit_max_age_cycles: u32,
+    /// Time allowed for every drive to reach Operation enabled at start, ms.
+    pub enable_timeout_ms: u32,
+    /// The buses.
+    pub bus: Vec<CanBus>,
+}
+
+/// Drive simulator (a DC servo motor with gear head per drive, CiA 402 device).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DriveSim {
+    /// Rotor plus reflected load inertia, kg m^2.
+    pub inertia_kg_m2: f64,
+    /// Viscous friction, N m s/rad.
+    pub viscous_friction_n_m_s: f64,
+    /// Coulomb friction, N m.
+    pub coulomb_friction_n_m: f64,
+    /// Motor torque limit, N m.
+    pub torque_limit_n_m: f64,
+    /// Position loop proportional gain, N m/rad.
+    pub kp_n_m_rad: f64,
+    /// Position loop derivative gain, N m s/rad.
+    pub kd_n_m_s_rad: f64,
+    /// Integration substeps per cycle.
+    pub substeps: u32,
+    /// SYNC missing for this many cycles -> fault (latched) and EMCY 0x8130.
+    pub sync_timeout_cycles: u32,
+    /// Heartbeat producer period, ms.
+    pub heartbeat_period_ms: u32,
+}
+
+/// Watchdog.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Watchdog {
+    /// A stage whose output is older than this is dead (hung or stalled), µs.
+    pub stage_timeout_us: u32,
+    /// Watchdog period, µs (at most the pipeline cycle).
+    pub period_us: u32,
+}
+
+/// One-DOF two-port model of the master-slave loop (eqs. 28-37), for the stability analysis
+/// and the run-time check of the motion scale Kp (= `teleop.motion_scale`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Stability {
+    /// Mm, master mass, kg (> 0).
+    pub master_mass_kg: f64,
+    /// Bm, master damping, N s/m (>= 0).
+    pub master_damping_n_s_m: f64,
+    /// Ms, slave mass, kg (> 0).
+    pub slave_mass_kg: f64,
+    /// Bs, slave damping, N s/m (>= 0).
+    pub slave_damping_n_s_m: f64,
+    /// Kc, slave position controller stiffness, N/m (> 0).
+    pub controller_stiffness_n_m: f64,
+    /// Kf, force feedback scale (>= 0; 0 = no force feedback, as MicroHand A today).
+    pub force_scale: f64,
+    /// T1, delay master -> slave, s (>= 0).
+    pub delay_master_to_slave_s: f64,
+    /// T2, delay slave -> master, s (>= 0).
+    pub delay_slave_to_master_s: f64,
+}
+
+/// The whole configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    /// Master manipulator.
+    pub master: MasterGeometry,
+    /// Slave instrument manipulator.
+    pub slave: SlaveGeometry,
+    /// Slave limits.
+    pub limits: SlaveLimits,
+    /// Tendon wrist.
+    pub tendon: TendonGeometry,
+    /// Drive transmissions and encoders.
+    pub drivetrain: DriveTrain,
+    /// Pipeline-wide settings.
+    pub pipeline: Pipeline,
+    /// Master acquisition.
+    pub master_acquisition: MasterAcquisition,
+    /// Teleop mapping.
+    pub teleop: Teleop,
+    /// Slave IK.
+    pub slave_ik: SlaveIk,
+    /// CAN egress.
+    pub can: Can,
+    /// Drive simulator.
+    pub drive_sim: DriveSim,
+    /// Watchdog.
+    pub watchdog: Watchdog,
+    /// Two-port stability model.
+    pub stability: Stability,
+}
+
+/// The axes of one arm's drives, in [`crate::sample::DRIVES_PER_ARM`] order.
+pub const DRIVE_AXES: [&str; 7] = ["theta1", "d", "l", "m1", "m2", "m3", "m4"];
+/// Arm names, index order.
+pub const ARM_NAMES: [&str; 2] = ["left", "right"];
+
+/// Where one drive sits: bus index and node id.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DriveSlot {
+    /// Index into `can.bus`.
+    pub bus: usize,
+    /// CANopen node id (1..=127).
+    pub node_id: u8,
+}
+
+/// Parses a drive name `left.theta1` into its global drive index (arm-major).
+pub fn drive_index(name: &str) -> Option<usize> {
+    let (arm, axis) = name.split_once('.')?;
+    let a = ARM_NAMES.iter().position(|n| *n == arm)?;
+    let x = DRIVE_AXES.iter().position(|n| *n == axis)?;
+    Some(a * DRIVE_AXES.len() + x)
+}
+
+impl Config {
+    /// Parses TOML text (phase 1): structure, key names and types only.
+    pub fn parse(text: &str, origin: &Path) -> Result<Self, ConfigError> {
+        toml::from_str(text).map_err(|e| ConfigError::Parse {
+            path: origin.to_path_buf(),
+            message: e.to_string(),
+        })
+    }
+
+    /// Reads, parses and validates a file, or the built-in default when `path` is `None`.
+    pub fn load(path: Option<&Path>) -> Result<Self, ConfigError> {
+        let cfg = match path {
+            None => Self::parse(DEFAULT_TOML, Path::new("<built-in microhand-a.toml>"))?,
+            Some(p) => {
+                let text = std::fs::read_to_string(p).map_err(|e| ConfigError::Io {
+                    path: p.to_path_buf(),
+                    message: e.to_string(),
+                })?;
+                Self::parse(&text, p)?
+            }
+        };
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// The built-in default description, validated.
+    pub fn default_description() -> Result<Self, ConfigError> {
+        Self::load(None)
+    }
+
+    /// Where each drive (global index, arm-major) sits on the buses.
+    pub fn drive_slots(&self) -> Result<[DriveSlot; crate::sample::DRIVES], ConfigError> {
+        let mut slots = [None; crate::sample::DRIVES];
+        for (b, bus) in self.can.bus.iter().enumerate() {
+            for (i, name) in bus.drives.iter().enumerate() {
+                let key = format!("can.bus[{b}].drives[{i}]");
+                let idx = drive_index(name).ok_or_else(|| {
+                    invalid(
+                        &key,
+                        format!("unknown drive {name:?}: expected <left|right>.<theta1|d|l|m1|m2|m3|m4>"),
+                    )
+                })?;
+                if slots[idx].is_some() {
+                    return Err(invalid(key, format!("drive {name:?} is assigned twice")));
+                }
+                let node_id = u8::try_from(i + 1)
+                    .ok()
+                    .filter(|n| *n <= 127)
+                    .ok_or_else(|| invalid(&key, "more than 127 drives on one bus"))?;
+                slots[idx] = Some(DriveSlot { bus: b, node_id });
+            }
+        }
+        let mut out = [DriveSlot { bus: 0, node_id: 0 }; crate::sample::DRIVES];
+        for (i, s) in slots.iter().enumerate() {
+            out[i] = s.ok_or_else(|| {
+                invalid(
+                    "can.bus",
+                    format!(
+                        "drive {}.{} is on no bus",
+                        ARM_NAMES[i / DRIVE_AXES.len()],
+                        DRIVE_AXES[i % DRIVE_AXES.len()]
+                    ),
+                )
+            })?;
+        }
+        Ok(out)
+    }
+
+    /// Phase 2: every value and cross-field rule. Returns the first problem, naming its key.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let m = &self.master;
+        positive("master.l1_m", m.l1_m)?;
+        positive("master.l2_m", m.l2_m)?;
+        non_negative("master.l3_m", m.l3_m)?;
+        ranges("master.q_min_rad", "master.q_max_rad", &m.q_min_rad, &m.q_max_rad)?;
+        range_pair("master.grip_range_rad", m.grip_range_rad)?;
+
+        let s = &self.slave;
+        finite("slave.b_m", s.b_m)?;
+        positive("slave.l4_m", s.l4_m)?;
+        positive("slave.l5_m", s.l5_m)?;
+        positive("slave.a_m", s.a_m)?;
+
+        let l = &self.limits;
+        ranges("limits.q_min", "limits.q_max", &l.q_min, &l.q_max)?;
+        for (i, (lo, hi)) in l.q_min.iter().zip(l.q_max.iter()).enumerate() {
+            if i != 2 && (*lo < -core::f64::consts::PI || *hi > core::f64::consts::PI) {
+                return Err(invalid(
+                    format!("limits.q_min/q_max[{i}]"),
+                    "rotary joint limits must lie within -pi..pi",
+                ));
+            }
+        }
+        if l.q_min[1] <= -core::f64::consts::FRAC_PI_2 || l.q_max[1] >= core::f64::consts::FRAC_PI_2
+        {
+            return Err(invalid(
+                "limits.q_min/q_max[1]",
+                "theta2 must stay inside -pi/2..pi/2 (eqs. 15-16 divide by cos theta2)",
+            ));
+        }
+        if l.q_min[4] <= -core::f64::consts::FRAC_PI_2 || l.q_max[4] >= core::f64::consts::FRAC_PI_2
+        {
+            return Err(invalid(
+                "limits.q_min/q_max[4]",
+                "pitch theta5 must stay strictly inside -pi/2..pi/2 (the IK of eq. 13 needs it)",
+            ));
+        }
+        positive("limits.rcm_min_distance_m", l.rcm_min_distance_m)?;
+        if s.l4_m + l.q_min[2] < l.rcm_min_distance_m {
+            return Err(invalid(
+                "limits.q_min[2]",
+                format!(
+                    "the shallowest insertion l4 + theta3_min = {:.4} m is closer to the RCM than \
+                     limits.rcm_min_distance_m = {:.4} m",
+                    s.l4_m + l.q_min[2],
+                    l.rcm_min_distance_m
+                ),
+            ));
+        }
+        non_negative("limits.grip_min_rad", l.grip_min_rad)?;
+        if !(l.grip_max_rad.is_finite() && l.grip_max_rad > l.grip_min_rad) {
+            return Err(invalid(
+                "limits.grip_max_rad",
+                "must be finite and greater than limits.grip_min_rad",
+            ));
+        }
+
+        let t = &self.tendon;
+        for (i, r) in t.pulley_radius_m.iter().enumerate() {
+            positive(&format!("tendon.pulley_radius_m[{i}]"), *r)?;
+        }
+        for i in 0..4 {
+            positive(
+                &format!("tendon.motor_pulley_radius_m[{i}]"),
+                t.motor_pulley_radius_m[i],
+            )?;
+            positive(&format!("tendon.gear_ratio[{i}]"), t.gear_ratio[i])?;
+        }
+        positive("tendon.residual_bound_m", t.residual_bound_m)?;
+
+        let d = &self.drivetrain;
+        if d.encoder_counts_per_rev == 0 {
+            return Err(invalid("drivetrain.encoder_counts_per_rev", "must be > 0"));
+        }
+        positive("drivetrain.theta1_gear_ratio", d.theta1_gear_ratio)?;
+        positive("drivetrain.d_gear_ratio", d.d_gear_ratio)?;
+        positive("drivetrain.d_screw_lead_m", d.d_screw_lead_m)?;
+        positive("drivetrain.l_gear_ratio", d.l_gear_ratio)?;
+        positive("drivetrain.l_screw_lead_m", d.l_screw_lead_m)?;
+
+        let p = &self.pipeline;
+        if !(125..=10_000).contains(&p.cycle_period_us) {
+            return Err(invalid("pipeline.cycle_period_us", "must be 125..=10000 µs"));
+        }
+        if p.service_prefix.is_empty()
+            || p.service_prefix.len() > 48
+            || !p
+                .service_prefix
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
+        {
+            return Err(invalid(
+                "pipeline.service_prefix",
+                "must be 1..=48 characters of letters, digits, '_' or '-'",
+            ));
+        }
+
+        let ma = &self.master_acquisition;
+        if ma.source == MasterSource::Replay && ma.replay_file.is_empty() {
+            return Err(invalid(
+                "master_acquisition.replay_file",
+                "source = \"replay\" needs a file",
+            ));
+        }
+        if ma.source == MasterSource::Udp
+            && ma.udp_bind.parse::<std::net::SocketAddr>().is_err()
+        {
+            return Err(invalid(
+                "master_acquisition.udp_bind",
+                format!("{:?} is not an address:port", ma.udp_bind),
+            ));
+        }
+        if ma.stale_timeout_us < p.cycle_period_us {
+            return Err(invalid(
+                "master_acquisition.stale_timeout_us",
+                "must be at least one cycle",
+            ));
+        }
+
+        let te = &self.teleop;
+        range_pair("teleop.motion_scale_range", te.motion_scale_range)?;
+        if te.motion_scale_range[0] <= 0.0 {
+            return Err(invalid("teleop.motion_scale_range", "scales must be > 0"));
+        }
+        if !(te.motion_scale >= te.motion_scale_range[0]
+            && te.motion_scale <= te.motion_scale_range[1])
+        {
+            return Err(invalid(
+                "teleop.motion_scale",
+                format!(
+                    "{} is outside teleop.motion_scale_range {:?}",
+                    te.motion_scale, te.motion_scale_range
+                ),
+            ));
+        }
+        positive(
+            "teleop.engage_orientation_tolerance_rad",
+            te.engage_orientation_tolerance_rad,
+        )?;
+        positive("teleop.grip_amplitude", te.grip_amplitude)?;
+        non_negative("teleop.tremor_filter_cutoff_hz", te.tremor_filter_cutoff_hz)?;
+        let nyquist = 0.5e6 / f64::from(p.cycle_period_us);
+        if te.tremor_filter_cutoff_hz >= nyquist {
+            return Err(invalid(
+                "teleop.tremor_filter_cutoff_hz",
+                format!("must be below the Nyquist frequency {nyquist} Hz"),
+            ));
+        }
+        for arm in 0..2 {
+            for k in 0..3 {
+                finite(
+                    &format!("teleop.endoscope_from_slave_rpy_rad[{arm}][{k}]"),
+                    te.endoscope_from_slave_rpy_rad[arm][k],
+                )?;
+                finite(
+                    &format!("teleop.monitor_from_master_rpy_rad[{arm}][{k}]"),
+                    te.monitor_from_master_rpy_rad[arm][k],
+                )?;
+            }
+        }
+
+        let ik = &self.slave_ik;
+        for (i, v) in ik.rotary_velocity_limit_rad_s.iter().enumerate() {
+            positive(&format!("slave_ik.rotary_velocity_limit_rad_s[{i}]"), *v)?;
+        }
+        positive(
+            "slave_ik.insertion_velocity_limit_m_s",
+            ik.insertion_velocity_limit_m_s,
+        )?;
+        positive(
+            "slave_ik.grip_velocity_limit_rad_s",
+            ik.grip_velocity_limit_rad_s,
+        )?;
+
+        let c = &self.can;
+        if !(10_000..=1_000_000).contains(&c.bitrate_bit_s) {
+            return Err(invalid(
+                "can.bitrate_bit_s",
+                "classic CAN runs at 10 000..=1 000 000 bit/s",
+            ));
+        }
+        if !(c.bus_load_budget > 0.0 && c.bus_load_budget <= 1.0) {
+            return Err(invalid("can.bus_load_budget", "must be in (0, 1]"));
+        }
+        if c.permit_max_age_cycles == 0 {
+            return Err(invalid("can.permit_max_age_cycles", "must be >= 1"));
+        }
+        if c.enable_timeout_ms == 0 {
+            return Err(invalid("can.enable_timeout_ms", "must be > 0"));
+        }
+        if c.bus.is_empty() {
+            return Err(invalid("can.bus", "at least one bus is needed"));
+        }
+        for (b, bus) in c.bus.iter().enumerate() {
+            if bus.interface.is_empty() || bus.interface.len() > 15 {
+                return Err(invalid(
+                    format!("can.bus[{b}].interface"),
+                    "must be 1..=15 characters (a Linux interface name)",
+                ));
+            }
+            if c.bus[..b].iter().any(|o| o.interface == bus.interface) {
+                return Err(invalid(
+                    format!("can.bus[{b}].interface"),
+                    format!("{:?} is used twice", bus.interface),
+                ));
+            }
+        }
+        self.drive_slots()?;
+
+        let ds = &self.drive_sim;
+        positive("drive_sim.inertia_kg_m2", ds.inertia_kg_m2)?;
+        non_negative("drive_sim.viscous_friction_n_m_s", ds.viscous_friction_n_m_s)?;
+        non_negative("drive_sim.coulomb_friction_n_m", ds.coulomb_friction_n_m)?;
+        positive("drive_sim.torque_limit_n_m", ds.torque_limit_n_m)?;
+        positive("drive_sim.kp_n_m_rad", ds.kp_n_m_rad)?;
+        non_negative("drive_sim.kd_n_m_s_rad", ds.kd_n_m_s_rad)?;
+        if !(1..=1000).contains(&ds.substeps) {
+            return Err(invalid("drive_sim.substeps", "must be 1..=1000"));
+        }
+        if ds.sync_timeout_cycles < 2 {
+            return Err(invalid("drive_sim.sync_timeout_cycles", "must be >= 2"));
+        }
+        if ds.heartbeat_period_ms == 0 {
+            return Err(invalid("drive_sim.heartbeat_period_ms", "must be > 0"));
+        }
+
+        let st = &self.stability;
+        positive("stability.master_mass_kg", st.master_mass_kg)?;
+        non_negative("stability.master_damping_n_s_m", st.master_damping_n_s_m)?;
+        positive("stability.slave_mass_kg", st.slave_mass_kg)?;
+        non_negative("stability.slave_damping_n_s_m", st.slave_damping_n_s_m)?;
+        positive("stability.controller_stiffness_n_m", st.controller_stiffness_n_m)?;
+        non_negative("stability.force_scale", st.force_scale)?;
+        non_negative("stability.delay_master_to_slave_s", st.delay_master_to_slave_s)?;
+        non_negative("stability.delay_slave_to_master_s", st.delay_slave_to_master_s)?;
+
+        let w = &self.watchdog;
+        if w.period_us == 0 || w.period_us > p.cycle_period_us {
+            return Err(invalid(
+                "watchdog.period_us",
+                "must be > 0 and at most pipeline.cycle_period_us",
+            ));
+        }
+        if w.stage_timeout_us < 2 * p.cycle_period_us {
+            return Err(invalid(
+                "watchdog.stage_timeout_us",
+                "must be at least two cycles (one late sample is not a dead stage)",
+            ));
+        }
+        Ok(())
+    }
+
+    /// Cycle period in nanoseconds.
+    pub fn cycle_ns(&self) -> u64 {
+        u64::from(self.pipeline.cycle_period_us) * 1000
+    }
+
+    /// The description as JSON with the paper's symbols as keys (`microhand config show`).
+    pub fn to_paper_json(&self) -> serde_json::Value {
+        serde_json::json!({
+            "master": {
+                "l1": self.master.l1_m, "l2": self.master.l2_m, "l3": self.master.l3_m,
+                "q_min": self.master.q_min_rad, "q_max": self.master.q_max_rad,
+                "grip_range": self.master.grip_range_rad,
+            },
+            "slave": {"b": self.slave.b_m, "l4": self.slave.l4_m, "l5": self.slave.l5_m, "a": self.slave.a_m},
+            "tendon": {
+                "r": self.tendon.pulley_radius_m,
+                "rm": self.tendon.motor_pulley_radius_m,
+                "n": self.tendon.gear_ratio,
+                "residual_bound": self.tendon.residual_bound_m,
+            },
+            "limits": {
+                "q_min": self.limits.q_min, "q_max": self.limits.q_max,
+                "grip_min": self.limits.grip_min_rad, "grip_max": self.limits.grip_max_rad,
+                "rcm_min_distance": self.limits.rcm_min_distance_m,
+            },
+            "drivetrain": self.drivetrain,
+            "pipeline": self.pipeline,
+            "master_acquisition": self.master_acquisition,
+            "teleop": self.teleop,
+            "slave_ik": self.slave_ik,
+            "can": self.can,
+            "drive_sim": self.drive_sim,
+            "watchdog": self.watchdog,
+            "stability": self.stability,
+        })
+    }
+}
+
+fn finite(key: &str, v: f64) -> Result<(), ConfigError> {
+    if v.is_finite() {
+        Ok(())
+    } else {
+        Err(invalid(key, format!("{v} is not a finite number")))
+    }
+}
+
+fn positive(key: &str, v: f64) -> Result<(), ConfigError> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        Err(invalid(key, format!("{v} must be a finite number > 0")))
+    }
+}
+
+fn non_negative(key: &str, v: f64) -> Result<(), ConfigError> {
+    if v.is_finite() && v >= 0.0 {
+        Ok(())
+    } else {
+        Err(invalid(key, format!("{v} must be a finite number >= 0")))
+    }
+}
+
+fn range_pair(key: &str, r: [f64; 2]) -> Result<(), ConfigError> {
+    if r[0].is_finite() && r[1].is_finite() && r[0] < r[1] {
+        Ok(())
+    } else {
+        Err(invalid(
+            key,
+            format!("[{}, {}] must be finite with min < max", r[0], r[1]),
+        ))
+    }
+}
+
+fn ranges(kmin: &str, kmax: &str, lo: &[f64; 6], hi: &[f64; 6]) -> Result<(), ConfigError> {
+    for i in 0..6 {
+        finite(&format!("{kmin}[{i}]"), lo[i])?;
+        finite(&format!("{kmax}[{i}]"), hi[i])?;
+        if lo[i] >= hi[i] {
+            return Err(invalid(
+                format!("{kmin}[{i}]"),
+                format!("min {} is not below {kmax}[{i}] = {}", lo[i], hi[i]),
+            ));
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn with(edit: impl Fn(&mut toml::Table)) -> Result<Config, ConfigError> {
+        let mut t: toml::Table = toml::from_str(DEFAULT_TOML).unwrap();
+        edit(&mut t);
+        let text = toml::to_string(&t).unwrap();
+        let cfg = Config::parse(&text, Path::new("test.toml"))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    fn section<'a>(t: &'a mut toml::Table, name: &str) -> &'a mut toml::Table {
+        t.get_mut(name).unwrap().as_table_mut().unwrap()
+    }
+
+    #[test]
+    fn default_is_valid() {
+        let cfg = Config::default_description().unwrap();
+        assert_eq!(cfg.pipeline.cycle_period_us, 1000);
+        assert_eq!(cfg.drive_slots().unwrap().len(), 14);
+    }
+
+    #[test]
+    fn the_repo_file_is_the_built_in_default() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/microhand-a.toml");
+        let from_file = Config::load(Some(&path)).unwrap();
+        assert_eq!(from_file, Config::default_description().unwrap());
+    }
+
+    #[test]
+    fn unknown_key_is_refused_with_its_name() {
+        let e = with(|t| {
+            section(t, "slave").insert("l6_m".into(), 0.1.into());
+        })
+        .unwrap_err();
+        assert!(matches!(&e, ConfigError::Parse { message, .. } if message.contains("l6_m")), "{e}");
+    }
+
+    #[test]
+    fn missing_key_is_refused_with_its_name() {
+        let e = with(|t| {
+            section(t, "slave").remove("l4_m");
+        })
+        .unwrap_err();
+        assert!(matches!(&e, ConfigError::Parse { message, .. } if message.contains("l4_m")), "{e}");
+    }
+
+    #[test]
+    fn wrong_type_is_refused() {
+        let e = with(|t| {
+            section(t, "slave").insert("l4_m".into(), "long".into());
+        })
+        .unwrap_err();
+        assert!(matches!(&e, ConfigError::Parse { message, .. } if message.contains("l4_m")), "{e}");
+    }
+
+    fn invalid_key(e: ConfigError) -> String {
+        match e {
+            ConfigError::Invalid { key, .. } => key,
+            other => panic!("expected Invalid, got {other}"),
+        }
+    }
+
+    #[test]
+    fn negative_length_is_refused() {
+        let e = with(|t| {
+            section(t, "slave").insert("l5_m".into(), (-0.01).into());
+        })
+        .unwrap_err();
+        assert_eq!(invalid_key(e), "slave.l5_m");
+        let e = with(|t| {
+            section(t, "master").insert("l1_m".into(), 0.0.into());
+        })
+        .unwrap_err();
+        assert_eq!(invalid_key(e), "master.l1_m");
+    }
+
+    #[test]
+    fn min_above_max_is_refused() {
+        let e = with(|t| {
+            let l = section(t, "limits");
+            let mut q = l["q_min"].as_array().unwrap().clone();
+            q[3] = 3.0.into();
+            l.insert("q_min".into(), toml::Value::Array(q));
+        })
+        .unwrap_err();
+        assert_eq!(invalid_key(e), "limits.q_min[3]");
+        let e = with(|t| {
+            section(t, "limits").insert("grip_max_rad".into(), (-0.1).into());
+        })
+        .unwrap_err();
+        assert_eq!(invalid_key(e), "limits.grip_max_rad");
+    }
+
+    #[test]
+    fn insertion_too_close_to_rcm_is_refused() {
+        let e = with(|t| {
+            section(t, "limits").insert("rcm_min_distance_m".into(), 0.5.into());
+        })
+        .unwrap_err();
+        assert_eq!(invalid_key(e), "limits.q_min[2]");
+    }
+
+    #[test]
+    fn pipeline_and_service_values_are_checked() {
+        let cases: [(&str, &str, toml::Value, &str); 9] = [
+            ("pipeline", "cycle_period_us", 50.into(), "pipeline.cycle_period_us"),
+            ("pipeline", "service_prefix", "a/b".into(), "pipeline.service_prefix"),
+            ("teleop", "motion_scale", 7.0.into(), "teleop.motion_scale"),
+            ("teleop", "tremor_filter_cutoff_hz", 600.0.into(), "teleop.tremor_filter_cutoff_hz"),
+            ("can", "bus_load_budget", 1.5.into(), "can.bus_load_budget"),
+            ("can", "bitrate_bit_s", 2_000_000.into(), "can.bitrate_bit_s"),
+            ("drive_sim", "sync_timeout_cycles", 1.into(), "drive_sim.sync_timeout_cycles"),
+            ("watchdog", "stage_timeout_us", 500.into(), "watchdog.stage_timeout_us"),
+            ("slave_ik", "insertion_velocity_limit_m_s", (-1.0).into(), "slave_ik.insertion_velocity_limit_m_s"),
+        ];
+        for (sec, key, val, want) in cases {
+            let e = with(|t| {
+                section(t, sec).insert(key.into(), val.clone());
+            })
+            .unwrap_err();
+            assert_eq!(invalid_key(e), want);
+        }
+    }
+
+    #[test]
+    fn wrong_enum_value_is_refused() {
+        let e = with(|t| {
+            section(t, "can").insert("backend".into(), "vcan-or-whatever".into());
+        })
+        .unwrap_err();
+        assert!(matches!(e, ConfigError::Parse { .. }));
+    }
+
+    #[test]
+    fn drive_layout_is_checked() {
+        let e = with(|t| {
+            let c = section(t, "can");
+            let buses = c.get_mut("bus").unwrap().as_array_mut().unwrap();
+            let b0 = buses[0].as_table_mut().unwrap();
+            b0.insert("drives".into(), toml::Value::Array(vec!["left.theta7".into()]));
+        })
+        .unwrap_err();
+        assert_eq!(invalid_key(e), "can.bus[0].drives[0]");
+        let e = with(|t| {
+            let c = section(t, "can");
+            let buses = c.get_mut("bus").unwrap().as_array_mut().unwrap();
+            buses.pop();
+        })
+        .unwrap_err();
+        assert_eq!(invalid_key(e), "can.bus");
+    }
+
+    #[test]
+    fn drive_index_parses_names() {
+        assert_eq!(drive_index("left.theta1"), Some(0));
+        assert_eq!(drive_index("right.m4"), Some(13));
+        assert_eq!(drive_index("middle.d"), None);
+        assert_eq!(drive_index("left"), None);
+    }
+
+    #[test]
+    fn paper_json_has_the_symbols() {
+        let v = Config::default_description().unwrap().to_paper_json();
+        assert!(v["slave"]["l4"].is_f64());
+        assert_eq!(v["tendon"]["r"].as_array().unwrap().len(), 9);
+        assert_eq!(v["limits"]["q_min"].as_array().unwrap().len(), 6);
+    }
+}

@@ -1,0 +1,356 @@
+//! The one place where iceoryx2 services are created, so that every process opens each topic with
+//! the same settings (an `open` with different settings fails, see `shared/design/iceoryx2-notes.md`).
+//!
+//! Every real-time topic: safe overflow on (a dead or stalled subscriber can never block a
+//! publisher), one publisher (a zombie second writer fails loudly with
+//! `ExceedsMaxSupportedPublishers`), no history unless stated, a small buffer. Each topic is paired
+//! with an event service of the same name used to wake the consumer.
+
+use core::fmt::Debug;
+use iceoryx2::node::NodeView;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::{event, publish_subscribe};
+
+/// The service flavour used by every MicroHand process: inter-process shared memory.
+pub type Svc = ipc::Service;
+/// A publish-subscribe service of payload `T`.
+pub type Topic<T> = publish_subscribe::PortFactory<Svc, T, ()>;
+/// An event service (wake-ups).
+pub type Event = event::PortFactory<Svc>;
+
+/// The event id sent after a sample was published.
+pub const EVENT_SAMPLE: EventId = EventId::new(1);
+/// The event id emitted when a notifier's node was found dead and cleaned.
+pub const EVENT_NOTIFIER_DEAD: EventId = EventId::new(3);
+
+/// Settings of one topic; the values below are the only ones used anywhere.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TopicSpec {
+    /// Name below the service prefix.
+    pub name: &'static str,
+    /// Maximum publishers (1 for every pipeline edge).
+    pub max_publishers: usize,
+    /// Maximum subscribers.
+    pub max_subscribers: usize,
+    /// Samples kept for late joiners.
+    pub history: usize,
+    /// Subscriber queue length.
+    pub buffer: usize,
+}
+
+const fn edge(name: &'static str, history: usize) -> TopicSpec {
+    TopicSpec {
+        name,
+        max_publishers: 1,
+        max_subscribers: 6,
+        history,
+        buffer: 8,
+    }
+}
+
+/// Master acquisition -> teleop ([`crate::sample::MasterSample`]).
+pub const MASTER: TopicSpec = edge("master", 0);
+/// Teleop -> slave IK ([`crate::sample::TargetSample`]).
+pub const TARGET: TopicSpec = edge("target", 0);
+/// Slave IK -> tendon allocation ([`crate::sample::JointSample`]).
+pub const JOINTS: TopicSpec = edge("joints", 0);
+/// Tendon allocation -> CAN egress ([`crate::sample::MotorSample`]).
+pub const MOTORS: TopicSpec = edge("motors", 0);
+/// CAN egress -> teleop, watchdog, tools ([`crate::sample::FeedbackSample`]).
+pub const FEEDBACK: TopicSpec = edge("feedback", 1);
+/// Watchdog -> everyone ([`crate::sample::SafetySample`]).
+pub const SAFETY: TopicSpec = edge("safety", 1);
+/// Operator consoles -> watchdog ([`crate::sample::UserCommand`]); many writers, deep queue so
+/// that no command is overwritten before the watchdog reads it.
+pub const COMMAND: TopicSpec = TopicSpec {
+    name: "command",
+    max_publishers: 8,
+    max_subscribers: 4,
+    history: 0,
+    buffer: 64,
+};
+
+/// Sim CAN bus `bus`, master -> drives ([`crate::sample::CanBatch`]).
+pub fn bus_tx_name(bus: usize) -> String {
+    format!("bus/{bus}/tx")
+}
+/// Sim CAN bus `bus`, drives -> master ([`crate::sample::CanBatch`]).
+pub fn bus_rx_name(bus: usize) -> String {
+    format!("bus/{bus}/rx")
+}
+/// Spec of a sim bus topic.
+pub const fn bus_spec(name: &'static str) -> TopicSpec {
+    TopicSpec {
+        name,
+        max_publishers: 1,
+        max_subscribers: 3,
+        history: 0,
+        buffer: 8,
+    }
+}
+/// Status of process `role` ([`crate::sample::ProcessStatus`]).
+pub fn status_name(role: &str) -> String {
+    format!("status/{role}")
+}
+
+/// Errors of service setup; all are fatal at start (the process exits and the launcher reports it).
+#[derive(Debug, thiserror::Error)]
+pub enum IpcError {
+    /// The service or node name is not valid for iceoryx2.
+    #[error("invalid iceoryx2 name {name:?}")]
+    InvalidName {
+        /// The name.
+        name: String,
+    },
+    /// iceoryx2 refused to create or open something.
+    #[error("iceoryx2 {what} {name:?}: {detail}")]
+    Iceoryx {
+        /// What was being created.
+        what: &'static str,
+        /// Service or node name.
+        name: String,
+        /// iceoryx2's error.
+        detail: String,
+    },
+}
+
+fn iox<E: Debug>(what: &'static str, name: &str) -> impl FnOnce(E) -> IpcError + '_ {
+    move |e| IpcError::Iceoryx {
+        what,
+        name: name.to_string(),
+        detail: format!("{e:?}"),
+    }
+}
+
+/// Full service name: `<prefix>/<name>`.
+pub fn service_name(prefix: &str, name: &str) -> String {
+    format!("{prefix}/{name}")
+}
+
+/// Creates this process's node, named `<prefix>.<role>`, with iceoryx2's termination-signal
+/// handling (SIGINT/SIGTERM end the wait loops).
+pub fn node(prefix: &str, role: &str) -> Result<Node<Svc>, IpcError> {
+    let name = format!("{prefix}.{role}");
+    let node_name: NodeName = name
+        .as_str()
+        .try_into()
+        .map_err(|_| IpcError::InvalidName { name: name.clone() })?;
+    NodeBuilder::new()
+        .name(&node_name)
+        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+        .create::<Svc>()
+        .map_err(iox("node", &name))
+}
+
+/// Opens (or creates) the publish-subscribe service `spec` under `prefix`, with `name` overriding
+/// `spec.name` when given (per-bus and per-role topics).
+pub fn topic<T: ZeroCopySend + Debug + 'static>(
+    node: &Node<Svc>,
+    prefix: &str,
+    spec: &TopicSpec,
+    name: Option<&str>,
+) -> Result<Topic<T>, IpcError> {
+    let full = service_name(prefix, name.unwrap_or(spec.name));
+    let sname: ServiceName = full
+        .as_str()
+        .try_into()
+        .map_err(|_| IpcError::InvalidName { name: full.clone() })?;
+    node.service_builder(&sname)
+        .publish_subscribe::<T>()
+        .max_publishers(spec.max_publishers)
+        .max_subscribers(spec.max_subscribers)
+        .history_size(spec.history)
+        .subscriber_max_buffer_size(spec.buffer)
+        .enable_safe_overflow(true)
+        .max_nodes(24)
+        .open_or_create()
+        .map_err(iox("publish-subscribe service", &full))
+}
+
+/// Opens (or creates) the event service paired with a topic.
+pub fn event(node: &Node<Svc>, prefix: &str, name: &str) -> Result<Event, IpcError> {
+    let full = service_name(prefix, name);
+    let sname: ServiceName = full
+        .as_str()
+        .try_into()
+        .map_err(|_| IpcError::InvalidName { name: full.clone() })?;
+    node.service_builder(&sname)
+        .event()
+        .max_notifiers(8)
+        .max_listeners(8)
+        .max_nodes(24)
+        .notifier_dead_event(EVENT_NOTIFIER_DEAD)
+        .open_or_create()
+        .map_err(iox("event service", &full))
+}
+
+/// A publisher with its wake-up notifier.
+pub struct Outlet<T: ZeroCopySend + Debug + 'static> {
+    publisher: iceoryx2::port::publisher::Publisher<Svc, T, ()>,
+    notifier: iceoryx2::port::notifier::Notifier<Svc>,
+    _topic: Topic<T>,
+    _event: Event,
+}
+
+impl<T: ZeroCopySend + Debug + Copy + 'static> Outlet<T> {
+    /// Opens the topic and its event and creates the ports.
+    pub fn open(
+        node: &Node<Svc>,
+        prefix: &str,
+        spec: &TopicSpec,
+        name: Option<&str>,
+    ) -> Result<Self, IpcError> {
+        let n = name.unwrap_or(spec.name);
+        let topic = topic::<T>(node, prefix, spec, name)?;
+        let ev = event(node, prefix, n)?;
+        let publisher = topic
+            .publisher_builder()
+            .max_loaned_samples(2)
+            .create()
+            .map_err(iox("publisher", n))?;
+        let notifier = ev
+            .notifier_builder()
+            .default_event_id(EVENT_SAMPLE)
+            .create()
+            .map_err(iox("notifier", n))?;
+        Ok(Self {
+            publisher,
+            notifier,
+            _topic: topic,
+            _event: ev,
+        })
+    }
+
+    /// Publishes `value` (copied once into shared memory) and wakes the listeners.
+    pub fn send(&self, value: T) -> Result<(), IpcError> {
+        self.publisher
+            .send_copy(value)
+            .map_err(iox("send", "sample"))?;
+        self.notifier.notify().map_err(iox("notify", "sample"))?;
+        Ok(())
+    }
+}
+
+/// A subscriber with its wake-up listener.
+pub struct Inlet<T: ZeroCopySend + Debug + 'static> {
+    subscriber: iceoryx2::port::subscriber::Subscriber<Svc, T, ()>,
+    listener: iceoryx2::port::listener::Listener<Svc>,
+    _topic: Topic<T>,
+    _event: Event,
+}
+
+impl<T: ZeroCopySend + Debug + Copy + 'static> Inlet<T> {
+    /// Opens the topic and its event and creates the ports.
+    pub fn open(
+        node: &Node<Svc>,
+        prefix: &str,
+        spec: &TopicSpec,
+        name: Option<&str>,
+    ) -> Result<Self, IpcError> {
+        let n = name.unwrap_or(spec.name);
+        let topic = topic::<T>(node, prefix, spec, name)?;
+        let ev = event(node, prefix, n)?;
+        let subscriber = topic
+            .subscriber_builder()
+            .buffer_size(spec.buffer)
+            .create()
+            .map_err(iox("subscriber", n))?;
+        let listener = ev.listener_builder().create().map_err(iox("listener", n))?;
+        Ok(Self {
+            subscriber,
+            listener,
+            _topic: topic,
+            _event: ev,
+        })
+    }
+
+    /// The next queued sample, oldest first.
+    pub fn receive(&self) -> Result<Option<T>, IpcError> {
+        match self.subscriber.receive() {
+            Ok(Some(s)) => Ok(Some(*s)),
+            Ok(None) => Ok(None),
+            Err(e) => Err(iox("receive", "sample")(e)),
+        }
+    }
+
+    /// Drains the queue and returns the newest sample and how many were dropped before it.
+    pub fn latest(&self) -> Result<(Option<T>, u32), IpcError> {
+        let mut last = None;
+        let mut skipped = 0u32;
+        while let Some(v) = self.receive()? {
+            if last.is_some() {
+                skipped = skipped.saturating_add(1);
+            }
+            last = Some(v);
+        }
+        Ok((last, skipped))
+    }
+
+    /// Consumes pending wake-ups without blocking; returns true when a notifier died.
+    pub fn clear_events(&self) -> bool {
+        let mut dead = false;
+        let _ = self.listener.try_wait(|e| {
+            if e.id == EVENT_NOTIFIER_DEAD {
+                dead = true;
+            }
+        });
+        dead
+    }
+
+    /// Blocks up to `timeout` for a wake-up (then consumes all pending ones). Returns true when
+    /// woken, false on timeout or on a termination signal.
+    pub fn wait(&self, timeout: core::time::Duration) -> bool {
+        let mut woke = false;
+        match self.listener.timed_wait(|_| woke = true, timeout) {
+            Ok(()) => woke,
+            Err(_) => false,
+        }
+    }
+
+    /// The wake-up listener (for attaching to a WaitSet).
+    pub fn listener(&self) -> &iceoryx2::port::listener::Listener<Svc> {
+        &self.listener
+    }
+}
+
+/// Removes the resources of dead nodes whose name starts with `<prefix>.` (left by a killed run).
+/// Returns how many dead nodes were cleaned.
+pub fn remove_stale(prefix: &str) -> usize {
+    let mut cleaned = 0usize;
+    let want = format!("{prefix}.");
+    let _ = Node::<Svc>::list(Config::global_config(), |state| {
+        if let NodeState::Dead(view) = state {
+            let ours = view
+                .details()
+                .as_ref()
+                .map(|d| d.name().as_str().starts_with(&want))
+                .unwrap_or(true);
+            if ours && view.try_remove_stale_resources().is_ok() {
+                cleaned += 1;
+            }
+        }
+        CallbackProgression::Continue
+    });
+    cleaned
+}
+
+/// Every node of this prefix: (name, alive).
+pub fn list_nodes(prefix: &str) -> Vec<(String, bool)> {
+    let mut out = Vec::new();
+    let want = format!("{prefix}.");
+    let _ = Node::<Svc>::list(Config::global_config(), |state| {
+        let (details, alive) = match &state {
+            NodeState::Alive(v) => (v.details().clone(), true),
+            NodeState::Dead(v) => (v.details().clone(), false),
+            _ => (None, false),
+        };
+        if let Some(d) = details {
+            let name = d.name().as_str().to_string();
+            if name.starts_with(&want) {
+                out.push((name, alive));
+            }
+        }
+        CallbackProgression::Continue
+    });
+    out
+}

@@ -1,0 +1,493 @@
+//! Fixed-layout samples exchanged between the pipeline processes.
+//!
+//! Every type is `#[repr(C)]`, [`ZeroCopySend`] and carries a versioned type name, so two binaries
+//! built from different commits refuse to connect instead of misreading each other's memory.
+//! Sizes are asserted at compile time. Every pipeline sample starts with a [`Header`]; every sample
+//! carries both instrument arms ([`ARMS`]: left, right), as MicroHand A has two masters and two
+//! instrument manipulators.
+//!
+//! Units: metres, radians, seconds; times are `CLOCK_MONOTONIC` nanoseconds.
+
+use iceoryx2::prelude::ZeroCopySend;
+
+/// Number of master/slave arm pairs (left = 0, right = 1).
+pub const ARMS: usize = 2;
+/// Drives per instrument arm: theta1, d, l (RCM mechanism) then the four tendon motors
+/// m1 (pitch pair), m2 and m3 (the two jaw halves), m4 (roll) of eq. 27.
+pub const DRIVES_PER_ARM: usize = 7;
+/// Total number of drives of the two instrument arms.
+pub const DRIVES: usize = ARMS * DRIVES_PER_ARM;
+/// Number of per-stage publish timestamps in the [`Header`].
+pub const STAGES: usize = 6;
+
+/// Index of each stage's publish timestamp in [`Header::t_stage_ns`].
+pub mod stage {
+    /// Master acquisition publish time.
+    pub const MASTER: usize = 0;
+    /// Teleoperation mapping publish time.
+    pub const TELEOP: usize = 1;
+    /// Slave inverse kinematics publish time.
+    pub const SLAVE_IK: usize = 2;
+    /// Tendon allocation publish time.
+    pub const TENDON: usize = 3;
+    /// CAN egress: the time the last CAN frame of the cycle was written.
+    pub const EGRESS: usize = 4;
+    /// Drive simulator / feedback time.
+    pub const FEEDBACK: usize = 5;
+    /// Human-readable names, same order.
+    pub const NAMES: [&str; super::STAGES] =
+        ["master", "teleop", "slave_ik", "tendon", "egress", "feedback"];
+}
+
+/// Common header of every pipeline sample.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("microhand::Header::v1")]
+#[repr(C)]
+pub struct Header {
+    /// Master cycle number; strictly increasing along the chain, carried unchanged.
+    pub seq: u64,
+    /// Master acquisition time, `CLOCK_MONOTONIC` ns, carried unchanged through the chain.
+    pub t_acquire_ns: u64,
+    /// Publish time of each stage, indexed by [`stage`]; 0 = not yet published.
+    pub t_stage_ns: [u64; STAGES],
+}
+
+impl Header {
+    /// A header for a new master cycle.
+    pub const fn new(seq: u64, t_acquire_ns: u64) -> Self {
+        Self {
+            seq,
+            t_acquire_ns,
+            t_stage_ns: [0; STAGES],
+        }
+    }
+
+    /// The same cycle, stamped by `stage` at `t_ns`.
+    pub const fn stamped(mut self, stage: usize, t_ns: u64) -> Self {
+        if stage < STAGES {
+            self.t_stage_ns[stage] = t_ns;
+        }
+        self
+    }
+}
+
+/// A rigid pose: rotation (row-major 3x3) and position in metres.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("microhand::Pose::v1")]
+#[repr(C)]
+pub struct Pose {
+    /// Rotation matrix, row-major.
+    pub r: [f64; 9],
+    /// Position, metres.
+    pub p_m: [f64; 3],
+}
+
+impl Default for Pose {
+    fn default() -> Self {
+        Self::IDENTITY
+    }
+}
+
+impl Pose {
+    /// The identity pose.
+    pub const IDENTITY: Self = Self {
+        r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+        p_m: [0.0; 3],
+    };
+
+    /// From a nalgebra isometry-like pair.
+    pub fn from_parts(r: &nalgebra::Matrix3<f64>, p: &nalgebra::Vector3<f64>) -> Self {
+        let mut out = Self::IDENTITY;
+        for i in 0..3 {
+            for j in 0..3 {
+                out.r[3 * i + j] = r[(i, j)];
+            }
+            out.p_m[i] = p[i];
+        }
+        out
+    }
+
+    /// Rotation as a nalgebra matrix.
+    pub fn rotation(&self) -> nalgebra::Matrix3<f64> {
+        nalgebra::Matrix3::from_row_slice(&self.r)
+    }
+
+    /// Position as a nalgebra vector.
+    pub fn position(&self) -> nalgebra::Vector3<f64> {
+        nalgebra::Vector3::from_column_slice(&self.p_m)
+    }
+
+    /// Row-major 4x4 homogeneous transform.
+    pub fn to_homogeneous(&self) -> [[f64; 4]; 4] {
+        let r = &self.r;
+        let p = &self.p_m;
+        [
+            [r[0], r[1], r[2], p[0]],
+            [r[3], r[4], r[5], p[1]],
+            [r[6], r[7], r[8], p[2]],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
+    }
+
+    /// True when every entry is finite.
+    pub fn is_finite(&self) -> bool {
+        self.r.iter().chain(self.p_m.iter()).all(|v| v.is_finite())
+    }
+}
+
+/// Per-arm status flags (bit set), accumulated along the chain.
+pub mod flags {
+    /// The arm's data in this sample is valid (the source produced it).
+    pub const VALID: u32 = 1 << 0;
+    /// Master clutch pedal pressed (disconnected, l = 0 in eq. 26).
+    pub const CLUTCH: u32 = 1 << 1;
+    /// Teleoperation engaged for this arm (slave follows the master).
+    pub const ENGAGED: u32 = 1 << 2;
+    /// Waiting for the master orientation to align with the slave's (absolute mode).
+    pub const ALIGNING: u32 = 1 << 3;
+    /// The stage holds the last good command because of an error (see the arm's `error`).
+    pub const HOLD: u32 = 1 << 4;
+    /// A joint velocity limit reduced this step.
+    pub const VELOCITY_LIMITED: u32 = 1 << 5;
+    /// The input was rejected (NaN, out of range, stale, out of order).
+    pub const INPUT_REJECTED: u32 = 1 << 6;
+    /// Tendon residual above the configured bound.
+    pub const TENDON_RESIDUAL: u32 = 1 << 7;
+    /// Motion not permitted by the watchdog: egress is holding / quick-stopping.
+    pub const NOT_PERMITTED: u32 = 1 << 8;
+    /// Tremor filter active on this arm.
+    pub const FILTERED: u32 = 1 << 9;
+}
+
+/// One master manipulator's reading.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("microhand::MasterArm::v1")]
+#[repr(C)]
+pub struct MasterArm {
+    /// Master joints theta1..theta6, rad.
+    pub q_rad: [f64; 6],
+    /// Grip (open/close, the 7th master DOF), rad, 0 = closed.
+    pub grip_rad: f64,
+    /// Master handle pose in the master base frame M (eqs. 1-5).
+    pub pose: Pose,
+    /// [`flags`] bits.
+    pub flags: u32,
+    /// Error code of the last rejected input (0 = none), see the service's error enum.
+    pub error: u32,
+}
+
+/// Master acquisition output: both masters at one acquisition instant.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("microhand::MasterSample::v1")]
+#[repr(C)]
+pub struct MasterSample {
+    /// Common header.
+    pub header: Header,
+    /// Left and right master.
+    pub arms: [MasterArm; ARMS],
+}
+
+/// One arm's desired slave tool pose.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("microhand::TargetArm::v1")]
+#[repr(C)]
+pub struct TargetArm {
+    /// Desired tool pose in the slave base frame S (eq. 26).
+    pub pose: Pose,
+    /// Desired open/close angle, rad.
+    pub grip_rad: f64,
+    /// [`flags`] bits.
+    pub flags: u32,
+    /// Error code (0 = none).
+    pub error: u32,
+}
+
+/// Teleop mapping output.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("microhand::TargetSample::v1")]
+#[repr(C)]
+pub struct TargetSample {
+    /// Common header.
+    pub header: Header,
+    /// Left and right arm targets.
+    pub arms: [TargetArm; ARMS],
+    /// Motion scale Kp in force this cycle.
+    pub motion_scale: f64,
+}
+
+/// One arm's joint command.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("microhand::JointArm::v1")]
+#[repr(C)]
+pub struct JointArm {
+    /// Slave joints theta1..theta6 (theta3 in metres).
+    pub q: [f64; 6],
+    /// Actuator space (theta1 rad, d m, l m, theta4, theta5, theta6 rad), eqs. 15-16.
+    pub actuators: [f64; 6],
+    /// Open/close angle, rad.
+    pub grip_rad: f64,
+    /// [`flags`] bits.
+    pub flags: u32,
+    /// Error code (0 = none).
+    pub error: u32,
+}
+
+/// Slave IK output.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("microhand::JointSample::v1")]
+#[repr(C)]
+pub struct JointSample {
+    /// Common header.
+    pub header: Header,
+    /// Left and right arm.
+    pub arms: [JointArm; ARMS],
+}
+
+/// One arm's drive targets.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("microhand::MotorArm::v1")]
+#[repr(C)]
+pub struct MotorArm {
+    /// Target positions of the arm's drives in encoder counts, [`DRIVES_PER_ARM`] order.
+    pub target_counts: [i32; DRIVES_PER_ARM],
+    /// Padding (keeps the f64 fields aligned).
+    pub _pad: u32,
+    /// Motor shaft angles, rad, same order.
+    pub motor_rad: [f64; DRIVES_PER_ARM],
+    /// Per-pair tendon residual, m (eq. 27 least squares).
+    pub residual_m: [f64; 4],
+    /// [`flags`] bits.
+    pub flags: u32,
+    /// Error code (0 = none).
+    pub error: u32,
+}
+
+/// Tendon allocation output.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("microhand::MotorSample::v1")]
+#[repr(C)]
+pub struct MotorSample {
+    /// Common header.
+    pub header: Header,
+    /// Left and right arm.
+    pub arms: [MotorArm; ARMS],
+}
+
+/// One drive's feedback, from its TPDO.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("microhand::DriveFeedback::v1")]
+#[repr(C)]
+pub struct DriveFeedback {
+    /// Position actual value (0x6064), counts.
+    pub actual_counts: i32,
+    /// Statusword (0x6041).
+    pub statusword: u16,
+    /// Decoded CiA 402 state (see the egress crate's `State402`).
+    pub state: u8,
+    /// 1 when a TPDO arrived this cycle.
+    pub fresh: u8,
+}
+
+/// CAN egress output: what the drives report.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("microhand::FeedbackSample::v1")]
+#[repr(C)]
+pub struct FeedbackSample {
+    /// Header of the motor command this cycle answered.
+    pub header: Header,
+    /// Per drive, arm-major ([`DRIVES_PER_ARM`] per arm).
+    pub drives: [DriveFeedback; DRIVES],
+    /// The drive targets sent this cycle, counts, same order.
+    pub sent_counts: [i32; DRIVES],
+    /// 1 when the egress moved the drives this cycle (fresh permit and command).
+    pub moving: u8,
+    /// 1 when all drives are in Operation enabled.
+    pub all_enabled: u8,
+    /// 1 when a quick stop was commanded this cycle.
+    pub quick_stop: u8,
+    /// Padding.
+    pub _pad: [u8; 5],
+}
+
+/// Operating mode published by the watchdog.
+pub mod mode {
+    /// Teleoperation: the slaves follow the masters when engaged.
+    pub const TELEOP: u8 = 0;
+    /// Hold: no motion from the masters; drives hold position.
+    pub const HOLD: u8 = 1;
+}
+
+/// Why motion is not permitted (bits, [`SafetySample::reason`]).
+pub mod reason {
+    /// Operator e-stop command.
+    pub const ESTOP_COMMAND: u32 = 1 << 0;
+    /// A pipeline process died.
+    pub const PROCESS_DEAD: u32 = 1 << 1;
+    /// A pipeline stage missed its output deadline (hung or stalled).
+    pub const STAGE_DEADLINE: u32 = 1 << 2;
+    /// A drive reported a fault.
+    pub const DRIVE_FAULT: u32 = 1 << 3;
+    /// The system has not been started/engaged since start or reset.
+    pub const NOT_READY: u32 = 1 << 4;
+    /// Names, bit order.
+    pub const NAMES: [&str; 5] = [
+        "estop_command",
+        "process_dead",
+        "stage_deadline",
+        "drive_fault",
+        "not_ready",
+    ];
+}
+
+/// The watchdog's safety state, the only source of "motion permitted".
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("microhand::SafetySample::v1")]
+#[repr(C)]
+pub struct SafetySample {
+    /// Watchdog cycle number.
+    pub seq: u64,
+    /// Publish time, ns.
+    pub t_ns: u64,
+    /// Motion scale Kp commanded by the operator console (0 = keep the configured one).
+    pub motion_scale: f64,
+    /// [`reason`] bits of the latched e-stop (0 = not latched).
+    pub reason: u32,
+    /// 1 = motion permitted.
+    pub motion_permitted: u8,
+    /// 1 = e-stop latched (until `reset`).
+    pub estop_latched: u8,
+    /// [`mode`] value.
+    pub mode: u8,
+    /// Console clutch override: 1 = clutch held by the console (overrides the pedal).
+    pub console_clutch: u8,
+    /// Generation counter: incremented on every reset, so consumers know engagement is required.
+    pub generation: u32,
+    /// Padding.
+    pub _pad: u32,
+}
+
+/// Kinds of operator command ([`UserCommand::kind`]).
+pub mod command {
+    /// Emergency stop (latched).
+    pub const ESTOP: u32 = 1;
+    /// Reset a latched e-stop.
+    pub const RESET: u32 = 2;
+    /// Console clutch: value 1 = on, 0 = off.
+    pub const CLUTCH: u32 = 3;
+    /// Motion scale Kp: value.
+    pub const SCALE: u32 = 4;
+    /// Mode: value = [`super::mode`].
+    pub const MODE: u32 = 5;
+}
+
+/// A redundant operator command (HMI button, pedal, console).
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("microhand::UserCommand::v1")]
+#[repr(C)]
+pub struct UserCommand {
+    /// Sender's sequence number.
+    pub seq: u64,
+    /// Send time, ns.
+    pub t_ns: u64,
+    /// Command value (see [`command`]).
+    pub value: f64,
+    /// [`command`] kind.
+    pub kind: u32,
+    /// Sender id (process id of the console).
+    pub source: u32,
+}
+
+/// A classic CAN frame in shared memory (sim bus).
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("microhand::RawCanFrame::v1")]
+#[repr(C)]
+pub struct RawCanFrame {
+    /// 11-bit identifier.
+    pub id: u32,
+    /// Data length 0..=8.
+    pub len: u8,
+    /// Padding.
+    pub _pad: [u8; 3],
+    /// Payload.
+    pub data: [u8; 8],
+}
+
+/// Maximum frames in one [`CanBatch`].
+pub const CAN_BATCH_FRAMES: usize = 32;
+
+/// The frames one side put on one bus in one cycle (sim backend).
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("microhand::CanBatch::v1")]
+#[repr(C)]
+pub struct CanBatch {
+    /// Header of the cycle that produced the frames.
+    pub header: Header,
+    /// Bus index.
+    pub bus: u32,
+    /// Number of valid frames.
+    pub count: u32,
+    /// Frames, in bus order.
+    pub frames: [RawCanFrame; CAN_BATCH_FRAMES],
+}
+
+/// Liveness/progress report of one process, for `microhand status` and the watchdog.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("microhand::ProcessStatus::v1")]
+#[repr(C)]
+pub struct ProcessStatus {
+    /// Cycles completed.
+    pub cycles: u64,
+    /// Time of the last output, ns.
+    pub t_last_output_ns: u64,
+    /// Time of this report, ns.
+    pub t_ns: u64,
+    /// Errors (rejected inputs, holds) since start.
+    pub errors: u64,
+    /// Process id.
+    pub pid: u32,
+    /// Padding.
+    pub _pad: u32,
+}
+
+const _: () = assert!(core::mem::size_of::<Header>() == 64);
+const _: () = assert!(core::mem::size_of::<Pose>() == 96);
+const _: () = assert!(core::mem::size_of::<MasterArm>() == 160);
+const _: () = assert!(core::mem::size_of::<MasterSample>() == 64 + 2 * 160);
+const _: () = assert!(core::mem::size_of::<TargetArm>() == 112);
+const _: () = assert!(core::mem::size_of::<TargetSample>() == 64 + 2 * 112 + 8);
+const _: () = assert!(core::mem::size_of::<JointArm>() == 112);
+const _: () = assert!(core::mem::size_of::<JointSample>() == 64 + 2 * 112);
+const _: () = assert!(core::mem::size_of::<MotorArm>() == 32 + 56 + 32 + 8);
+const _: () = assert!(core::mem::size_of::<MotorSample>() == 64 + 2 * 128);
+const _: () = assert!(core::mem::size_of::<DriveFeedback>() == 8);
+const _: () = assert!(core::mem::size_of::<FeedbackSample>() == 64 + 14 * 8 + 14 * 4 + 8);
+const _: () = assert!(core::mem::size_of::<SafetySample>() == 40);
+const _: () = assert!(core::mem::size_of::<UserCommand>() == 32);
+const _: () = assert!(core::mem::size_of::<RawCanFrame>() == 16);
+const _: () = assert!(core::mem::size_of::<CanBatch>() == 64 + 8 + 32 * 16);
+const _: () = assert!(core::mem::size_of::<ProcessStatus>() == 40);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn header_stamp_keeps_acquisition_time() {
+        let h = Header::new(7, 1000).stamped(stage::TELEOP, 1500);
+        assert_eq!(h.seq, 7);
+        assert_eq!(h.t_acquire_ns, 1000);
+        assert_eq!(h.t_stage_ns[stage::TELEOP], 1500);
+        assert_eq!(h.stamped(99, 1).t_stage_ns, h.t_stage_ns);
+    }
+
+    #[test]
+    fn pose_round_trip() {
+        let r = nalgebra::Rotation3::from_euler_angles(0.1, -0.2, 0.3).into_inner();
+        let p = nalgebra::Vector3::new(0.01, 0.02, -0.03);
+        let pose = Pose::from_parts(&r, &p);
+        assert_eq!(pose.rotation(), r);
+        assert_eq!(pose.position(), p);
+        assert_eq!(pose.to_homogeneous()[3], [0.0, 0.0, 0.0, 1.0]);
+        assert!(pose.is_finite());
+    }
+}

@@ -1,0 +1,1 @@
+//! Integration tests (cli_config), filled in by the work on it.

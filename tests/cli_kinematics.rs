@@ -1,0 +1,1 @@
+//! Integration tests (cli_kinematics), filled in by the work on it.

@@ -1,0 +1,1 @@
+//! Integration tests (cli_stability), filled in by the work on it.

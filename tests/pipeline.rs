@@ -1,0 +1,1 @@
+//! Integration tests (pipeline), filled in by the work on it.

@@ -1,1 +1,12 @@
-//! MicroHand launcher library (under construction in this commit).
+//! The `microhand` command line and the shared shell of the service processes.
+//!
+//! * [`shell`]: what every service binary shares (arguments, logging, signals, readiness, status);
+//! * [`supervisor`]: `microhand up`, starting, watching and stopping the pipeline;
+//! * [`console`]: `microhand status` and `microhand cmd`;
+//! * [`kinematics_cli`], [`stability_cli`]: the offline tools.
+
+pub mod console;
+pub mod kinematics_cli;
+pub mod shell;
+pub mod stability_cli;
+pub mod supervisor;

@@ -1,1 +1,154 @@
-fn main() {}
+//! `microhand`: the MicroHand command line. See `microhand --help`.
+
+use clap::{Parser, Subcommand};
+use microhand::{console, kinematics_cli, stability_cli, supervisor};
+use microhand_types::config::Config;
+use std::path::PathBuf;
+
+#[derive(Parser, Debug)]
+#[command(name = "microhand", version, about = "MicroHand A master-slave surgical robot control stack")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand, Debug)]
+enum Cmd {
+    /// Start the whole pipeline (default: built-in config, synthetic master, simulated drives).
+    Up(supervisor::UpArgs),
+    /// List each process of a running pipeline: alive or dead, cycles, age of its last output.
+    Status {
+        /// Configuration file of the running pipeline.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Service prefix of the running pipeline.
+        #[arg(long)]
+        prefix: Option<String>,
+    },
+    /// Send an operator command: estop | reset | clutch on|off | scale K | mode teleop|hold.
+    Cmd {
+        /// Configuration file of the running pipeline.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Service prefix of the running pipeline.
+        #[arg(long)]
+        prefix: Option<String>,
+        /// Identity of this console (sources are merged, the most conservative wins).
+        #[arg(long, default_value_t = 1)]
+        source: u32,
+        /// The command words.
+        #[arg(required = true, num_args = 1..=2)]
+        words: Vec<String>,
+    },
+    /// Offline kinematics: JSON Lines on stdin, one JSON line per input line on stdout.
+    Kinematics {
+        /// Which map.
+        tool: kinematics_cli::Tool,
+        /// Configuration file.
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
+    /// Configuration: show the effective description, or check a file.
+    Config {
+        #[command(subcommand)]
+        what: ConfigCmd,
+    },
+    /// Two-port stability (Llewellyn) and transparency analysis, eqs. 28-37.
+    Stability {
+        /// Configuration file.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[command(flatten)]
+        args: stability_cli::StabilityArgs,
+    },
+}
+
+#[derive(Subcommand, Debug)]
+enum ConfigCmd {
+    /// Print the effective description as JSON (SI units, the paper's symbols as keys).
+    Show {
+        /// Configuration file.
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
+    /// Validate a file and say what is wrong.
+    Check {
+        /// The file.
+        file: PathBuf,
+    },
+}
+
+fn load(config: &Option<PathBuf>, prefix: &Option<String>) -> anyhow::Result<Config> {
+    let mut cfg = Config::load(config.as_deref())?;
+    if let Some(p) = prefix {
+        cfg.pipeline.service_prefix = p.clone();
+        cfg.validate()?;
+    }
+    Ok(cfg)
+}
+
+fn main() -> std::process::ExitCode {
+    microhand::shell::init_logging("microhand");
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(code) => std::process::ExitCode::from(code),
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::from(2)
+        }
+    }
+}
+
+fn run(cli: Cli) -> anyhow::Result<u8> {
+    let stdout = std::io::stdout();
+    match cli.cmd {
+        Cmd::Up(args) => Ok(u8::try_from(supervisor::up(&args)?).unwrap_or(1)),
+        Cmd::Status { config, prefix } => {
+            let cfg = load(&config, &prefix)?;
+            Ok(if console::status(&cfg, &mut stdout.lock())? { 0 } else { 1 })
+        }
+        Cmd::Cmd {
+            config,
+            prefix,
+            source,
+            words,
+        } => {
+            let cfg = load(&config, &prefix)?;
+            Ok(if console::cmd(&cfg, &words, source, &mut stdout.lock())? { 0 } else { 1 })
+        }
+        Cmd::Kinematics { tool, config } => {
+            let cfg = Config::load(config.as_deref())?;
+            let stdin = std::io::stdin();
+            kinematics_cli::run(tool, &cfg, &mut stdin.lock(), &mut stdout.lock())?;
+            Ok(0)
+        }
+        Cmd::Config { what } => match what {
+            ConfigCmd::Show { config } => {
+                let cfg = Config::load(config.as_deref())?;
+                println!("{}", serde_json::to_string_pretty(&cfg.to_paper_json())?);
+                Ok(0)
+            }
+            ConfigCmd::Check { file } => match Config::load(Some(&file)) {
+                Ok(cfg) => match microhand_can::busload::check(&cfg) {
+                    Ok(_) => {
+                        println!("{}: ok", file.display());
+                        Ok(0)
+                    }
+                    Err(e) => {
+                        println!("{}: {e}", file.display());
+                        Ok(1)
+                    }
+                },
+                Err(e) => {
+                    println!("{e}");
+                    Ok(1)
+                }
+            },
+        },
+        Cmd::Stability { config, args } => {
+            let cfg = Config::load(config.as_deref())?;
+            let ok = stability_cli::run(&args, &cfg, &mut stdout.lock())?;
+            Ok(if ok { 0 } else { 1 })
+        }
+    }
+}

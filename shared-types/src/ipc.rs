@@ -114,7 +114,7 @@ pub enum IpcError {
     },
 }
 
-fn iox<E: Debug>(what: &'static str, name: &str) -> impl FnOnce(E) -> IpcError + '_ {
+fn iox<'a, E: Debug>(what: &'static str, name: &'a str) -> impl FnOnce(E) -> IpcError + 'a {
     move |e| IpcError::Iceoryx {
         what,
         name: name.to_string(),
@@ -127,8 +127,8 @@ pub fn service_name(prefix: &str, name: &str) -> String {
     format!("{prefix}/{name}")
 }
 
-/// Creates this process's node, named `<prefix>.<role>`, with iceoryx2's termination-signal
-/// handling (SIGINT/SIGTERM end the wait loops).
+/// Creates this process's node, named `<prefix>.<role>`. iceoryx2's own signal handling is off:
+/// the process shells install theirs (SIGINT/SIGTERM set a flag their loops check every cycle).
 pub fn node(prefix: &str, role: &str) -> Result<Node<Svc>, IpcError> {
     let name = format!("{prefix}.{role}");
     let node_name: NodeName = name
@@ -137,7 +137,7 @@ pub fn node(prefix: &str, role: &str) -> Result<Node<Svc>, IpcError> {
         .map_err(|_| IpcError::InvalidName { name: name.clone() })?;
     NodeBuilder::new()
         .name(&node_name)
-        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Svc>()
         .map_err(iox("node", &name))
 }
@@ -302,7 +302,7 @@ impl<T: ZeroCopySend + Debug + Copy + 'static> Inlet<T> {
     pub fn wait(&self, timeout: core::time::Duration) -> bool {
         let mut woke = false;
         match self.listener.timed_wait(|_| woke = true, timeout) {
-            Ok(()) => woke,
+            Ok(_) => woke,
             Err(_) => false,
         }
     }
@@ -349,6 +349,21 @@ pub fn list_nodes(prefix: &str) -> Vec<(String, bool)> {
             if name.starts_with(&want) {
                 out.push((name, alive));
             }
+        }
+        CallbackProgression::Continue
+    });
+    out
+}
+
+/// Names of every service under this prefix that still exists (for leak checks in tests).
+pub fn list_services(prefix: &str) -> Vec<String> {
+    use iceoryx2::service::Service as _;
+    let mut out = Vec::new();
+    let want = format!("{prefix}/");
+    let _ = Svc::list(Config::global_config(), |s| {
+        let n = s.static_details.name().as_str();
+        if n.starts_with(&want) {
+            out.push(n.to_string());
         }
         CallbackProgression::Continue
     });

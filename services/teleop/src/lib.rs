@@ -1,1 +1,416 @@
-//! (crate under construction in this commit)
+//! Teleoperation mapping: the intuitive control of eqs. 25-26 with motion scaling, the clutch,
+//! engagement without jumps, the open-and-close algorithm for the grip, and an optional tremor
+//! low-pass filter on the master motion. [`stability`] holds the two-port analysis (eqs. 28-37)
+//! used to refuse a motion scale that would make the loop potentially unstable.
+//!
+//! Eq. 26, per arm i (E endoscope, S slave base, D monitor, M master base, H handle, T tool):
+//! `R_ST = R_ES^-1 R_DM R_MH` and `P_ST,i = P_ST,i-1 + Kp l R_ES^-1 R_DM dP_MH,i`.
+//!
+//! Engagement rules (what a surgeon expects):
+//! * the slave follows only when the arm is *engaged*: valid master data, clutch released, no
+//!   console clutch, motion permitted by the watchdog, and the slave's pose known from feedback;
+//! * engaging needs an operator action: a clutch release seen while everything else is ready.
+//!   After start, an e-stop, a reset or a lost permit, nothing re-engages by itself;
+//! * at engagement the master position reference is captured (the first increment is zero);
+//!   in `relative` mode the orientation offset is captured too; in `absolute` mode the arm engages
+//!   only when the master orientation is within tolerance of the slave's, and the remaining
+//!   offset is blended out over [`ABSOLUTE_BLEND_S`] so the slave never jumps;
+//! * a change of motion scale changes only future increments (no jump).
+//!
+//! ```
+//! use microhand_teleop::Teleop;
+//! let cfg = microhand_types::config::Config::default_description().unwrap();
+//! let t = Teleop::new(&cfg).unwrap();
+//! assert_eq!(t.motion_scale(), cfg.teleop.motion_scale);
+//! ```
+
+pub mod stability;
+
+use microhand_types::config::{Config, OrientationMode, Stability};
+use microhand_types::sample::{
+    ARMS, MasterSample, Pose, SafetySample, TargetArm, TargetSample, flags, stage,
+};
+use microhand_types::screw::{rotation_angle, rpy};
+use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
+
+/// Time over which an absolute-mode residual orientation offset is blended out, s.
+pub const ABSOLUTE_BLEND_S: f64 = 0.5;
+
+/// Errors of the teleop mapping. Reaction: the arm holds its last target (no motion).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum TeleopError {
+    /// A run-time motion scale outside the configured range (refused, the old scale stays).
+    #[error("motion scale {kp} is outside the accepted range {min}..{max}")]
+    ScaleOutOfRange {
+        /// Requested.
+        kp: f64,
+        /// Minimum.
+        min: f64,
+        /// Maximum.
+        max: f64,
+    },
+    /// A motion scale that breaks Llewellyn's criterion with the configured dynamics and delay.
+    #[error(transparent)]
+    Unstable(#[from] stability::StabilityError),
+    /// The master pose in the sample is not finite (rejected, the arm holds).
+    #[error("master pose is not finite")]
+    NonFinite,
+}
+
+impl TeleopError {
+    /// Error code for the sample's `error` field.
+    pub fn code(&self) -> u32 {
+        match self {
+            Self::ScaleOutOfRange { .. } => 301,
+            Self::Unstable(_) => 302,
+            Self::NonFinite => 303,
+        }
+    }
+}
+
+/// Second-order Butterworth low-pass (bilinear transform), one per coordinate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LowPass {
+    b: [f64; 3],
+    a: [f64; 2],
+    x: [f64; 2],
+    y: [f64; 2],
+}
+
+impl LowPass {
+    /// A filter with `cutoff_hz` at sample rate `fs_hz` (cutoff below Nyquist; checked by config).
+    pub fn new(cutoff_hz: f64, fs_hz: f64) -> Self {
+        let k = (core::f64::consts::PI * cutoff_hz / fs_hz).tan();
+        let q = core::f64::consts::FRAC_1_SQRT_2;
+        let norm = 1.0 / (1.0 + k / q + k * k);
+        let b0 = k * k * norm;
+        Self {
+            b: [b0, 2.0 * b0, b0],
+            a: [2.0 * (k * k - 1.0) * norm, (1.0 - k / q + k * k) * norm],
+            x: [0.0; 2],
+            y: [0.0; 2],
+        }
+    }
+
+    /// Sets the filter to steady state at `v` (no transient on engagement).
+    pub fn reset(&mut self, v: f64) {
+        self.x = [v; 2];
+        self.y = [v; 2];
+    }
+
+    /// Filters one sample.
+    pub fn step(&mut self, v: f64) -> f64 {
+        let y = self.b[0] * v + self.b[1] * self.x[0] + self.b[2] * self.x[1]
+            - self.a[0] * self.y[0]
+            - self.a[1] * self.y[1];
+        self.x = [v, self.x[0]];
+        self.y = [y, self.y[0]];
+        y
+    }
+}
+
+/// Engagement state of one arm.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Engage {
+    /// Slave pose unknown (no feedback yet): nothing is published for this arm.
+    Uninitialised,
+    /// Holding; waits for a clutch press (to arm) then a release (to engage).
+    Holding {
+        /// The clutch was seen pressed (or the master invalid) since the hold began, so the next
+        /// release is an operator action.
+        armed: bool,
+    },
+    /// Absolute mode: released, waiting for the master orientation to align.
+    Aligning,
+    /// Following the master.
+    Engaged,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Arm {
+    map: Matrix3<f64>,
+    state: Engage,
+    target: Pose,
+    last_master_p: Vector3<f64>,
+    r_offset: Matrix3<f64>,
+    blend_from: UnitQuaternion<f64>,
+    blend_left_s: f64,
+    filter: [LowPass; 3],
+    grip_rad: f64,
+}
+
+/// The pure teleop mapping stage.
+#[derive(Debug, Clone)]
+pub struct Teleop {
+    arms: [Arm; ARMS],
+    kp: f64,
+    kp_range: [f64; 2],
+    mode: OrientationMode,
+    tolerance_rad: f64,
+    grip_amplitude: f64,
+    grip_range: [f64; 2],
+    filtering: bool,
+    dt_s: f64,
+    stability: Stability,
+    generation: Option<u32>,
+    last_console_scale: f64,
+    resync: bool,
+}
+
+/// What happened in a step that the shell should log (state changes only, no allocation).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Events {
+    /// Arms that engaged this step.
+    pub engaged: [bool; ARMS],
+    /// Arms that disengaged this step.
+    pub disengaged: [bool; ARMS],
+    /// A run-time scale request and its outcome.
+    pub scale_change: Option<(f64, Result<(), TeleopErrorKind>)>,
+}
+
+/// Copyable kind of a refused scale, for [`Events`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TeleopErrorKind {
+    /// Outside the range.
+    OutOfRange,
+    /// Breaks the stability criterion.
+    Unstable,
+}
+
+impl Teleop {
+    /// A mapping for the configured frames, scale and mode. Refuses a start scale that breaks
+    /// the stability criterion.
+    pub fn new(cfg: &Config) -> Result<Self, TeleopError> {
+        let t = &cfg.teleop;
+        stability::check_motion_scale(&cfg.stability, t.motion_scale)?;
+        let fs = 1e6 / f64::from(cfg.pipeline.cycle_period_us);
+        let lp = LowPass::new(t.tremor_filter_cutoff_hz.max(1e-3), fs);
+        let arm = |i: usize| Arm {
+            // R_ES^-1 R_DM (eq. 26)
+            map: rpy(t.endoscope_from_slave_rpy_rad[i]).transpose()
+                * rpy(t.monitor_from_master_rpy_rad[i]),
+            state: Engage::Uninitialised,
+            target: Pose::IDENTITY,
+            last_master_p: Vector3::zeros(),
+            r_offset: Matrix3::identity(),
+            blend_from: UnitQuaternion::identity(),
+            blend_left_s: 0.0,
+            filter: [lp; 3],
+            grip_rad: 0.0,
+        };
+        Ok(Self {
+            arms: [arm(0), arm(1)],
+            kp: t.motion_scale,
+            kp_range: t.motion_scale_range,
+            mode: t.orientation_mode,
+            tolerance_rad: t.engage_orientation_tolerance_rad,
+            grip_amplitude: t.grip_amplitude,
+            grip_range: [cfg.limits.grip_min_rad, cfg.limits.grip_max_rad],
+            filtering: t.tremor_filter_cutoff_hz > 0.0,
+            dt_s: 1.0 / fs,
+            stability: cfg.stability,
+            generation: None,
+            last_console_scale: 0.0,
+            resync: true,
+        })
+    }
+
+    /// The motion scale Kp in force.
+    pub fn motion_scale(&self) -> f64 {
+        self.kp
+    }
+
+    /// Engagement state of `arm`.
+    pub fn state(&self, arm: usize) -> Engage {
+        self.arms[arm.min(ARMS - 1)].state
+    }
+
+    /// Sets the slave's measured pose and grip (from drive feedback) as the held target: always
+    /// before the first engagement, and while motion is not permitted (the drives were stopped
+    /// and are re-enabled at their actual position). Ignored otherwise: while the clutch is held
+    /// the drives keep the last commanded target.
+    pub fn observe_slave(&mut self, arm: usize, pose: &Pose, grip_rad: f64) {
+        let a = &mut self.arms[arm.min(ARMS - 1)];
+        if !pose.is_finite() || !grip_rad.is_finite() {
+            return;
+        }
+        match a.state {
+            Engage::Uninitialised => {
+                a.target = *pose;
+                a.grip_rad = grip_rad;
+                a.state = Engage::Holding { armed: false };
+            }
+            Engage::Holding { .. } | Engage::Aligning if self.resync => {
+                a.target = *pose;
+                a.grip_rad = grip_rad;
+            }
+            _ => {}
+        }
+    }
+
+    /// Requests a new motion scale (console `scale K` or configuration). Refused outside the
+    /// range or when it breaks Llewellyn's criterion; the old scale then stays.
+    pub fn set_motion_scale(&mut self, kp: f64) -> Result<(), TeleopError> {
+        if !(kp.is_finite() && kp >= self.kp_range[0] && kp <= self.kp_range[1]) {
+            return Err(TeleopError::ScaleOutOfRange {
+                kp,
+                min: self.kp_range[0],
+                max: self.kp_range[1],
+            });
+        }
+        stability::check_motion_scale(&self.stability, kp)?;
+        self.kp = kp;
+        Ok(())
+    }
+
+    fn disengage(a: &mut Arm, armed: bool, ev: &mut bool) {
+        if a.state == Engage::Engaged || a.state == Engage::Aligning {
+            *ev = a.state == Engage::Engaged;
+        }
+        if a.state != Engage::Uninitialised {
+            a.state = Engage::Holding { armed };
+        }
+    }
+
+    /// One cycle: master sample and the latest safety state in, slave targets out.
+    pub fn step(
+        &mut self,
+        master: &MasterSample,
+        safety: Option<&SafetySample>,
+        now_ns: u64,
+    ) -> (TargetSample, Events) {
+        let mut ev = Events::default();
+        let permitted = safety.is_some_and(|s| s.motion_permitted == 1);
+        let console_clutch = safety.is_some_and(|s| s.console_clutch == 1);
+        // A new watchdog generation (reset) requires a fresh engagement by the operator.
+        let gen_changed = match (safety, self.generation) {
+            (Some(s), Some(g)) => s.generation != g,
+            _ => false,
+        };
+        if let Some(s) = safety {
+            self.generation = Some(s.generation);
+            if s.motion_scale > 0.0 && s.motion_scale != self.last_console_scale {
+                self.last_console_scale = s.motion_scale;
+                let r = self.set_motion_scale(s.motion_scale).map_err(|e| match e {
+                    TeleopError::Unstable(_) => TeleopErrorKind::Unstable,
+                    _ => TeleopErrorKind::OutOfRange,
+                });
+                ev.scale_change = Some((s.motion_scale, r));
+            }
+        }
+        self.resync = !permitted;
+        let mut out = TargetSample {
+            header: master.header,
+            arms: [TargetArm::default(); ARMS],
+            motion_scale: self.kp,
+        };
+        for i in 0..ARMS {
+            let m = &master.arms[i];
+            let kp = self.kp;
+            let a = &mut self.arms[i];
+            if a.state == Engage::Uninitialised {
+                continue;
+            }
+            let was_engaged = a.state == Engage::Engaged;
+            let valid = m.flags & flags::VALID != 0 && m.pose.is_finite() && m.grip_rad.is_finite();
+            let clutch = m.flags & flags::CLUTCH != 0 || console_clutch;
+            let mut extra = 0u32;
+            if !valid || !permitted || gen_changed {
+                // Not following. Invalid master data or a permit loss arms the next release only
+                // if the clutch is seen pressed afterwards (the operator must act).
+                Self::disengage(a, false, &mut ev.disengaged[i]);
+                if !valid {
+                    extra |= flags::HOLD;
+                }
+            } else if clutch {
+                Self::disengage(a, true, &mut ev.disengaged[i]);
+            } else {
+                // Ready, clutch released.
+                let r_map = a.map * m.pose.rotation();
+                if a.state == (Engage::Holding { armed: true }) {
+                    a.state = match self.mode {
+                        OrientationMode::Relative => Engage::Engaged,
+                        OrientationMode::Absolute => Engage::Aligning,
+                    };
+                }
+                if a.state == Engage::Aligning {
+                    let err = rotation_angle(&(r_map.transpose() * a.target.rotation()));
+                    if err <= self.tolerance_rad {
+                        a.state = Engage::Engaged;
+                    } else {
+                        extra |= flags::ALIGNING;
+                    }
+                }
+                if a.state == Engage::Engaged && !was_engaged {
+                    // Just engaged: capture references (no jump).
+                    ev.engaged[i] = true;
+                    let p = m.pose.position();
+                    for k in 0..3 {
+                        a.filter[k].reset(p[k]);
+                    }
+                    a.last_master_p = p;
+                    let r_slave = a.target.rotation();
+                    match self.mode {
+                        OrientationMode::Relative => {
+                            a.r_offset = r_map.transpose() * r_slave;
+                            a.blend_left_s = 0.0;
+                        }
+                        OrientationMode::Absolute => {
+                            a.r_offset = Matrix3::identity();
+                            a.blend_from = UnitQuaternion::from_rotation_matrix(
+                                &Rotation3::from_matrix_unchecked(r_map.transpose() * r_slave),
+                            );
+                            a.blend_left_s = ABSOLUTE_BLEND_S;
+                        }
+                    }
+                }
+                if a.state == Engage::Engaged {
+                    let raw = m.pose.position();
+                    let p = if self.filtering {
+                        Vector3::new(
+                            a.filter[0].step(raw.x),
+                            a.filter[1].step(raw.y),
+                            a.filter[2].step(raw.z),
+                        )
+                    } else {
+                        raw
+                    };
+                    if self.filtering {
+                        extra |= flags::FILTERED;
+                    }
+                    // eq. 26, position increment, l = 1 while engaged
+                    let dp = p - a.last_master_p;
+                    a.last_master_p = p;
+                    let ps = a.target.position() + kp * (a.map * dp);
+                    // eq. 26, orientation
+                    let mut r = r_map * a.r_offset;
+                    if a.blend_left_s > 0.0 {
+                        a.blend_left_s = (a.blend_left_s - self.dt_s).max(0.0);
+                        let w = a.blend_left_s / ABSOLUTE_BLEND_S;
+                        let off = UnitQuaternion::identity().slerp(&a.blend_from, w);
+                        r = r_map * off.to_rotation_matrix().into_inner();
+                    }
+                    a.target = Pose::from_parts(&r, &ps);
+                    // Open-and-close algorithm: amplitude factor on the master grip.
+                    let g = self.grip_amplitude * m.grip_rad;
+                    a.grip_rad = g.clamp(self.grip_range[0], self.grip_range[1]);
+                    if a.grip_rad != g {
+                        extra |= flags::VELOCITY_LIMITED;
+                    }
+                }
+            }
+            let engaged = a.state == Engage::Engaged;
+            out.arms[i] = TargetArm {
+                pose: a.target,
+                grip_rad: a.grip_rad,
+                flags: flags::VALID
+                    | extra
+                    | if engaged { flags::ENGAGED } else { 0 }
+                    | if clutch && valid { flags::CLUTCH } else { 0 },
+                error: if valid { 0 } else if m.error != 0 { m.error } else { TeleopError::NonFinite.code() },
+            };
+        }
+        out.header = out.header.stamped(stage::TELEOP, now_ns);
+        (out, ev)
+    }
+}

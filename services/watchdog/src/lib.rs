@@ -1,1 +1,422 @@
-//! (crate under construction in this commit)
+//! The watchdog: the only source of "motion permitted".
+//!
+//! It watches every pipeline stage (a deadline on each stage's output, and iceoryx2's dead-node
+//! detection, fed in by the shell as an [`Observation`]), the drives (faults, stale feedback),
+//! and the redundant operator commands (the paper's HMI buttons and pedals, `microhand cmd`).
+//! Every cycle it publishes a [`SafetySample`].
+//!
+//! Priorities, most conservative first:
+//! * an e-stop (command or fault) wins over everything and stays latched until `reset`;
+//! * `reset` is refused while the cause persists, and never re-engages by itself: it bumps the
+//!   generation, and the teleop stage then requires the operator to engage again;
+//! * a clutch from any console holds the slave, whatever the master's pedal says;
+//! * `mode hold` from any console stops motion until that console sets `mode teleop`;
+//! * the motion scale in force is the smallest one any console asked for.
+//!
+//! ```
+//! use microhand_watchdog::{Watchdog, Observation, STAGES};
+//! let cfg = microhand_types::config::Config::default_description().unwrap();
+//! let mut w = Watchdog::new(&cfg);
+//! let obs = Observation { last_output_ns: [Some(1_000_000); STAGES], ..Observation::default() };
+//! let (s, _) = w.step(&obs, 1_500_000);
+//! assert_eq!(s.motion_permitted, 1);
+//! ```
+
+use microhand_types::config::Config;
+use microhand_types::sample::{SafetySample, UserCommand, command, mode, reason};
+
+/// Number of watched stages.
+pub const STAGES: usize = 5;
+/// Names of the watched stages (also their node roles).
+pub const STAGE_NAMES: [&str; STAGES] = ["master", "teleop", "slave-ik", "tendon", "can-egress"];
+/// Distinct command sources remembered (consoles, pedals).
+pub const MAX_SOURCES: usize = 8;
+
+/// What the shell saw this cycle.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Observation {
+    /// Receive time of each stage's latest output, ns (None = never seen).
+    pub last_output_ns: [Option<u64>; STAGES],
+    /// Each stage's process was found dead (iceoryx2 node monitor) or gone.
+    pub dead: [bool; STAGES],
+    /// A drive reported a fault or EMCY, or its feedback is stale.
+    pub drive_fault: bool,
+}
+
+/// A state change to log (no allocation in the cycle).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Transition {
+    /// Newly latched reasons ([`reason`] bits).
+    pub latched: u32,
+    /// The stage whose fault latched, if any.
+    pub stage: Option<usize>,
+    /// Permission changed to this value.
+    pub permitted: Option<bool>,
+}
+
+/// The outcome of an operator command.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Outcome {
+    /// Accepted and applied.
+    Accepted(&'static str),
+    /// Refused, with the reason.
+    Refused(&'static str),
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+struct Source {
+    id: u32,
+    clutch: bool,
+    hold: bool,
+    scale: f64,
+    last_seq: u64,
+}
+
+/// The pure watchdog.
+#[derive(Debug, Clone)]
+pub struct Watchdog {
+    timeout_ns: u64,
+    latched: u32,
+    generation: u32,
+    seq: u64,
+    seen: [bool; STAGES],
+    sources: [Option<Source>; MAX_SOURCES],
+    scale_range: [f64; 2],
+    permitted: bool,
+}
+
+impl Watchdog {
+    /// A watchdog with the configured stage timeout.
+    pub fn new(cfg: &Config) -> Self {
+        Self {
+            timeout_ns: u64::from(cfg.watchdog.stage_timeout_us) * 1000,
+            latched: 0,
+            generation: 0,
+            seq: 0,
+            seen: [false; STAGES],
+            sources: [None; MAX_SOURCES],
+            scale_range: cfg.teleop.motion_scale_range,
+            permitted: false,
+        }
+    }
+
+    /// Latched e-stop reasons (0 = none).
+    pub fn latched(&self) -> u32 {
+        self.latched
+    }
+
+    fn faults(&self, obs: &Observation, now_ns: u64) -> (u32, Option<usize>) {
+        let mut bits = 0;
+        let mut stage = None;
+        for i in 0..STAGES {
+            if !self.seen[i] {
+                continue;
+            }
+            if obs.dead[i] {
+                bits |= reason::PROCESS_DEAD;
+                stage = stage.or(Some(i));
+            }
+            let stale = match obs.last_output_ns[i] {
+                Some(t) => now_ns.saturating_sub(t) > self.timeout_ns,
+                None => true,
+            };
+            if stale {
+                bits |= reason::STAGE_DEADLINE;
+                stage = stage.or(Some(i));
+            }
+        }
+        if obs.drive_fault && self.seen.iter().all(|s| *s) {
+            bits |= reason::DRIVE_FAULT;
+        }
+        (bits, stage)
+    }
+
+    /// Applies an operator command. `obs`/`now_ns` let `reset` check that the cause is gone.
+    pub fn command(&mut self, c: &UserCommand, obs: &Observation, now_ns: u64) -> Outcome {
+        let slot = match self.sources.iter().position(|s| s.is_some_and(|s| s.id == c.source)) {
+            Some(i) => i,
+            None => match self.sources.iter().position(|s| s.is_none()) {
+                Some(i) => {
+                    self.sources[i] = Some(Source {
+                        id: c.source,
+                        ..Source::default()
+                    });
+                    i
+                }
+                // An e-stop is never refused, even from an unknown source.
+                None if c.kind == command::ESTOP => {
+                    self.latched |= reason::ESTOP_COMMAND;
+                    return Outcome::Accepted("e-stop latched");
+                }
+                None => return Outcome::Refused("too many command sources"),
+            },
+        };
+        let Some(src) = self.sources[slot].as_mut() else {
+            return Outcome::Refused("internal: source slot empty");
+        };
+        if c.seq != 0 && c.seq <= src.last_seq && c.kind != command::ESTOP {
+            return Outcome::Refused("duplicate or out-of-order command");
+        }
+        src.last_seq = src.last_seq.max(c.seq);
+        match c.kind {
+            command::ESTOP => {
+                self.latched |= reason::ESTOP_COMMAND;
+                Outcome::Accepted("e-stop latched")
+            }
+            command::RESET => {
+                if self.latched == 0 {
+                    return Outcome::Refused("nothing to reset");
+                }
+                let (bits, _) = self.faults(obs, now_ns);
+                if bits != 0 {
+                    return Outcome::Refused("the fault persists");
+                }
+                self.latched = 0;
+                self.generation = self.generation.wrapping_add(1);
+                Outcome::Accepted("reset: the operator must engage again")
+            }
+            command::CLUTCH => {
+                if !(c.value == 0.0 || c.value == 1.0) {
+                    return Outcome::Refused("clutch value must be 0 or 1");
+                }
+                src.clutch = c.value == 1.0;
+                Outcome::Accepted(if src.clutch {
+                    "console clutch on"
+                } else {
+                    "console clutch off"
+                })
+            }
+            command::SCALE => {
+                if !(c.value.is_finite()
+                    && c.value >= self.scale_range[0]
+                    && c.value <= self.scale_range[1])
+                {
+                    return Outcome::Refused("motion scale outside teleop.motion_scale_range");
+                }
+                src.scale = c.value;
+                Outcome::Accepted("motion scale request")
+            }
+            command::MODE => {
+                if c.value == f64::from(mode::HOLD) {
+                    src.hold = true;
+                    Outcome::Accepted("mode hold")
+                } else if c.value == f64::from(mode::TELEOP) {
+                    src.hold = false;
+                    Outcome::Accepted("mode teleop")
+                } else {
+                    Outcome::Refused("unknown mode")
+                }
+            }
+            _ => Outcome::Refused("unknown command kind"),
+        }
+    }
+
+    /// One watchdog cycle.
+    pub fn step(&mut self, obs: &Observation, now_ns: u64) -> (SafetySample, Transition) {
+        let mut tr = Transition::default();
+        for i in 0..STAGES {
+            if obs.last_output_ns[i].is_some() && !obs.dead[i] {
+                self.seen[i] = true;
+            }
+        }
+        let (bits, stage) = self.faults(obs, now_ns);
+        let new = bits & !self.latched;
+        if new != 0 {
+            tr.latched = new;
+            tr.stage = stage;
+        }
+        self.latched |= bits;
+        let ready = self.seen.iter().all(|s| *s);
+        let srcs = self.sources.iter().flatten();
+        let console_clutch = srcs.clone().any(|s| s.clutch);
+        let hold = srcs.clone().any(|s| s.hold);
+        let scale = srcs
+            .filter(|s| s.scale > 0.0)
+            .map(|s| s.scale)
+            .fold(0.0, |a: f64, b| if a == 0.0 { b } else { a.min(b) });
+        let permitted = self.latched == 0 && ready && !hold;
+        if permitted != self.permitted {
+            tr.permitted = Some(permitted);
+            self.permitted = permitted;
+        }
+        self.seq += 1;
+        let s = SafetySample {
+            seq: self.seq,
+            t_ns: now_ns,
+            motion_scale: scale,
+            reason: self.latched | if ready { 0 } else { reason::NOT_READY },
+            motion_permitted: u8::from(permitted),
+            estop_latched: u8::from(self.latched != 0),
+            mode: if hold { mode::HOLD } else { mode::TELEOP },
+            console_clutch: u8::from(console_clutch),
+            generation: self.generation,
+            _pad: 0,
+        };
+        (s, tr)
+    }
+}
+
+/// Names of the set bits of a [`reason`] mask, for logs.
+pub fn reason_names(bits: u32) -> impl Iterator<Item = &'static str> {
+    reason::NAMES
+        .iter()
+        .enumerate()
+        .filter(move |(i, _)| bits & (1 << i) != 0)
+        .map(|(_, n)| *n)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cfg() -> Config {
+        Config::default_description().unwrap()
+    }
+
+    fn fresh(t: u64) -> Observation {
+        Observation {
+            last_output_ns: [Some(t); STAGES],
+            ..Observation::default()
+        }
+    }
+
+    fn cmd(kind: u32, value: f64, source: u32, seq: u64) -> UserCommand {
+        UserCommand {
+            seq,
+            t_ns: 0,
+            value,
+            kind,
+            source,
+        }
+    }
+
+    #[test]
+    fn not_permitted_until_every_stage_was_seen() {
+        let mut w = Watchdog::new(&cfg());
+        let mut obs = fresh(0);
+        obs.last_output_ns[3] = None;
+        let (s, _) = w.step(&obs, 100);
+        assert_eq!(s.motion_permitted, 0);
+        assert_ne!(s.reason & reason::NOT_READY, 0);
+        assert_eq!(s.estop_latched, 0, "startup is not a fault");
+        let (s, tr) = w.step(&fresh(200), 300);
+        assert_eq!(s.motion_permitted, 1);
+        assert_eq!(tr.permitted, Some(true));
+    }
+
+    #[test]
+    fn a_stale_stage_latches_until_reset_and_reset_needs_the_cause_gone() {
+        let c = cfg();
+        let timeout = u64::from(c.watchdog.stage_timeout_us) * 1000;
+        let mut w = Watchdog::new(&c);
+        w.step(&fresh(0), 10);
+        let mut obs = fresh(timeout + 1000);
+        obs.last_output_ns[2] = Some(0); // slave IK hung
+        let (s, tr) = w.step(&obs, timeout + 1000);
+        assert_eq!(s.motion_permitted, 0);
+        assert_eq!(s.estop_latched, 1);
+        assert_eq!(tr.stage, Some(2));
+        assert_ne!(tr.latched & reason::STAGE_DEADLINE, 0);
+        // still stale: reset refused
+        assert_eq!(
+            w.command(&cmd(command::RESET, 0.0, 7, 1), &obs, timeout + 2000),
+            Outcome::Refused("the fault persists")
+        );
+        // the stage recovers: still latched until reset
+        let t = 3 * timeout;
+        let (s, _) = w.step(&fresh(t), t);
+        assert_eq!(s.motion_permitted, 0);
+        assert!(matches!(
+            w.command(&cmd(command::RESET, 0.0, 7, 2), &fresh(t), t),
+            Outcome::Accepted(_)
+        ));
+        let (s, _) = w.step(&fresh(t), t + 1);
+        assert_eq!(s.motion_permitted, 1);
+        assert_eq!(s.generation, 1, "reset bumps the generation: engage again");
+    }
+
+    #[test]
+    fn a_dead_process_latches() {
+        let mut w = Watchdog::new(&cfg());
+        w.step(&fresh(0), 10);
+        let mut obs = fresh(20);
+        obs.dead[4] = true;
+        let (s, tr) = w.step(&obs, 30);
+        assert_eq!(s.motion_permitted, 0);
+        assert_ne!(s.reason & reason::PROCESS_DEAD, 0);
+        assert_eq!(tr.stage, Some(4));
+    }
+
+    #[test]
+    fn estop_wins_over_everything_and_stays_latched() {
+        let mut w = Watchdog::new(&cfg());
+        w.step(&fresh(0), 1);
+        assert!(matches!(
+            w.command(&cmd(command::ESTOP, 0.0, 1, 1), &fresh(2), 2),
+            Outcome::Accepted(_)
+        ));
+        // another console asks for teleop: e-stop still wins
+        w.command(&cmd(command::MODE, 0.0, 2, 1), &fresh(3), 3);
+        for t in 4..10 {
+            let (s, _) = w.step(&fresh(t), t);
+            assert_eq!(s.motion_permitted, 0);
+            assert_eq!(s.estop_latched, 1);
+        }
+        assert!(matches!(
+            w.command(&cmd(command::RESET, 0.0, 2, 2), &fresh(10), 10),
+            Outcome::Accepted(_)
+        ));
+        assert_eq!(w.step(&fresh(11), 11).0.motion_permitted, 1);
+    }
+
+    #[test]
+    fn most_conservative_console_wins() {
+        let mut w = Watchdog::new(&cfg());
+        w.command(&cmd(command::CLUTCH, 1.0, 1, 1), &fresh(0), 0);
+        w.command(&cmd(command::CLUTCH, 0.0, 2, 1), &fresh(0), 0);
+        w.command(&cmd(command::SCALE, 0.8, 1, 2), &fresh(0), 0);
+        w.command(&cmd(command::SCALE, 0.3, 2, 2), &fresh(0), 0);
+        w.command(&cmd(command::MODE, f64::from(mode::HOLD), 3, 1), &fresh(0), 0);
+        let (s, _) = w.step(&fresh(1), 1);
+        assert_eq!(s.console_clutch, 1);
+        assert_eq!(s.motion_scale, 0.3);
+        assert_eq!(s.motion_permitted, 0);
+        assert_eq!(s.mode, mode::HOLD);
+        assert_eq!(s.estop_latched, 0, "hold is not an e-stop");
+        w.command(&cmd(command::MODE, f64::from(mode::TELEOP), 3, 2), &fresh(1), 1);
+        w.command(&cmd(command::CLUTCH, 0.0, 1, 3), &fresh(1), 1);
+        let (s, _) = w.step(&fresh(2), 2);
+        assert_eq!(s.console_clutch, 0);
+        assert_eq!(s.motion_permitted, 1);
+    }
+
+    #[test]
+    fn bad_commands_are_refused() {
+        let mut w = Watchdog::new(&cfg());
+        let o = fresh(0);
+        assert!(matches!(w.command(&cmd(command::SCALE, 50.0, 1, 1), &o, 0), Outcome::Refused(_)));
+        assert!(matches!(w.command(&cmd(command::SCALE, f64::NAN, 1, 2), &o, 0), Outcome::Refused(_)));
+        assert!(matches!(w.command(&cmd(command::CLUTCH, 0.5, 1, 3), &o, 0), Outcome::Refused(_)));
+        assert!(matches!(w.command(&cmd(99, 0.0, 1, 4), &o, 0), Outcome::Refused(_)));
+        assert!(matches!(w.command(&cmd(command::MODE, 7.0, 1, 5), &o, 0), Outcome::Refused(_)));
+        assert!(matches!(w.command(&cmd(command::CLUTCH, 1.0, 1, 5), &o, 0), Outcome::Refused(_)), "replayed seq");
+        assert!(matches!(w.command(&cmd(command::RESET, 0.0, 1, 6), &o, 0), Outcome::Refused(_)), "nothing latched");
+        for src in 10..20 {
+            w.command(&cmd(command::CLUTCH, 0.0, src, 1), &o, 0);
+        }
+        // sources are full, yet an e-stop is never refused
+        assert!(matches!(w.command(&cmd(command::ESTOP, 0.0, 99, 1), &o, 0), Outcome::Accepted(_)));
+        assert_eq!(w.latched() & reason::ESTOP_COMMAND, reason::ESTOP_COMMAND);
+    }
+
+    #[test]
+    fn drive_fault_latches() {
+        let mut w = Watchdog::new(&cfg());
+        w.step(&fresh(0), 1);
+        let mut o = fresh(2);
+        o.drive_fault = true;
+        let (s, _) = w.step(&o, 2);
+        assert_ne!(s.reason & reason::DRIVE_FAULT, 0);
+        assert_eq!(reason_names(s.reason).collect::<Vec<_>>(), vec!["drive_fault"]);
+    }
+}

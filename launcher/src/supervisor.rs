@@ -1,0 +1,336 @@
+//! `microhand up`: starts every process of the pipeline in order, waits until each is ready,
+//! forwards their logs, stops them all cleanly on Ctrl-C, SIGTERM or the end of the duration, and
+//! exits non-zero if any process failed.
+//!
+//! Why process groups and `PR_SET_PDEATHSIG`: each child runs in its own process group so that a
+//! terminal's Ctrl-C reaches only the launcher, which then stops the children in a safe order
+//! (master first, so the slave holds; CAN egress before the drives, so it can quick-stop them;
+//! watchdog last). If the launcher itself is killed, the kernel sends SIGTERM to every child
+//! (PDEATHSIG), so no pipeline keeps running unsupervised.
+
+use crate::shell;
+use anyhow::{Context, bail};
+use microhand_types::config::{Config, MasterSource};
+use microhand_types::ipc;
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+/// `microhand up` arguments.
+#[derive(clap::Args, Debug, Clone)]
+pub struct UpArgs {
+    /// Configuration file (default: the built-in config/microhand-a.toml).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Run for this many seconds, then stop (default: until Ctrl-C or SIGTERM).
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Master source: `synthetic [SCRIPT]`, `replay FILE` or `udp ADDR`.
+    #[arg(long, num_args = 1..=2, value_names = ["KIND", "ARG"])]
+    pub source: Vec<String>,
+    /// Write every CAN frame sent and received to this candump-format log.
+    #[arg(long)]
+    pub can_log: Option<PathBuf>,
+    /// Directory for the run's effective config, logs and latency histograms
+    /// (default: a directory under the system temp dir named after the service prefix).
+    #[arg(long)]
+    pub run_dir: Option<PathBuf>,
+    /// Override `pipeline.service_prefix` (isolates concurrent runs, e.g. in tests).
+    #[arg(long)]
+    pub prefix: Option<String>,
+}
+
+/// One pipeline process.
+#[derive(Debug, Clone)]
+pub struct ProcSpec {
+    /// Role (node name suffix).
+    pub role: String,
+    /// Binary name.
+    pub bin: &'static str,
+    /// Extra arguments.
+    pub args: Vec<String>,
+}
+
+/// The processes in start order.
+pub fn process_specs(cfg: &Config, can_log: Option<&Path>) -> Vec<ProcSpec> {
+    let mut v = vec![ProcSpec {
+        role: "watchdog".into(),
+        bin: "microhand-watchdog",
+        args: vec![],
+    }];
+    if cfg.can.backend == microhand_types::config::CanBackend::Sim {
+        for b in 0..cfg.can.bus.len() {
+            v.push(ProcSpec {
+                role: format!("drive-sim-{b}"),
+                bin: "microhand-drive-sim",
+                args: vec!["--bus".into(), b.to_string()],
+            });
+        }
+    }
+    let mut egress_args = vec![];
+    if let Some(p) = can_log {
+        egress_args.push("--can-log".into());
+        egress_args.push(p.display().to_string());
+    }
+    v.push(ProcSpec {
+        role: "can-egress".into(),
+        bin: "microhand-can-egress",
+        args: egress_args,
+    });
+    for (role, bin) in [
+        ("tendon", "microhand-tendon"),
+        ("slave-ik", "microhand-slave-ik"),
+        ("teleop", "microhand-teleop"),
+        ("master", "microhand-master"),
+    ] {
+        v.push(ProcSpec {
+            role: role.into(),
+            bin,
+            args: vec![],
+        });
+    }
+    v
+}
+
+/// Applies the command-line overrides and validates the result.
+pub fn effective_config(args: &UpArgs) -> anyhow::Result<Config> {
+    let mut cfg = Config::load(args.config.as_deref())?;
+    if let Some(p) = &args.prefix {
+        cfg.pipeline.service_prefix = p.clone();
+    }
+    match args.source.as_slice() {
+        [] => {}
+        [k] if k == "synthetic" => cfg.master_acquisition.source = MasterSource::Synthetic,
+        [k, s] if k == "synthetic" => {
+            cfg.master_acquisition.source = MasterSource::Synthetic;
+            cfg.master_acquisition.synthetic_script = s.clone();
+        }
+        [k, f] if k == "replay" => {
+            cfg.master_acquisition.source = MasterSource::Replay;
+            cfg.master_acquisition.replay_file = std::fs::canonicalize(f)
+                .with_context(|| format!("replay file {f}"))?
+                .display()
+                .to_string();
+        }
+        [k, a] if k == "udp" => {
+            cfg.master_acquisition.source = MasterSource::Udp;
+            cfg.master_acquisition.udp_bind = a.clone();
+        }
+        other => bail!("--source takes `synthetic [SCRIPT]`, `replay FILE` or `udp ADDR`, not {other:?}"),
+    }
+    if microhand_master::synthetic::Script::by_name(&cfg.master_acquisition.synthetic_script).is_none() {
+        bail!(
+            "config key `master_acquisition.synthetic_script`: unknown script {:?} (known: {:?})",
+            cfg.master_acquisition.synthetic_script,
+            microhand_master::synthetic::NAMES
+        );
+    }
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+struct Running {
+    spec: ProcSpec,
+    child: Child,
+}
+
+fn spawn(
+    spec: &ProcSpec,
+    bin_dir: &Path,
+    config: &Path,
+    latency_dir: &Path,
+    ready_tx: &mpsc::Sender<String>,
+) -> anyhow::Result<Child> {
+    let path = bin_dir.join(spec.bin);
+    let mut cmd = Command::new(&path);
+    cmd.arg("--config")
+        .arg(config)
+        .arg("--latency-dir")
+        .arg(latency_dir)
+        .args(&spec.args)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    {
+        use std::os::unix::process::CommandExt;
+        cmd.process_group(0);
+        // SAFETY: prctl is async-signal-safe; it only sets this child's parent-death signal.
+        unsafe {
+            cmd.pre_exec(|| {
+                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+                Ok(())
+            });
+        }
+    }
+    let mut child = cmd
+        .spawn()
+        .with_context(|| format!("cannot start {} (build it with `cargo build --release`)", path.display()))?;
+    let role = spec.role.clone();
+    if let Some(out) = child.stdout.take() {
+        let tx = ready_tx.clone();
+        let role = role.clone();
+        std::thread::spawn(move || {
+            for line in BufReader::new(out).lines().map_while(Result::ok) {
+                if line.trim() == shell::READY_LINE {
+                    let _ = tx.send(role.clone());
+                } else {
+                    eprintln!("[{role}] {line}");
+                }
+            }
+        });
+    }
+    if let Some(err) = child.stderr.take() {
+        std::thread::spawn(move || {
+            for line in BufReader::new(err).lines().map_while(Result::ok) {
+                eprintln!("[{role}] {line}");
+            }
+        });
+    }
+    Ok(child)
+}
+
+fn signal(child: &Child, sig: i32) {
+    if let Ok(pid) = i32::try_from(child.id()) {
+        // SAFETY: kill(2) with a pid we own; no memory is involved.
+        unsafe {
+            libc::kill(pid, sig);
+        }
+    }
+}
+
+fn stop_all(running: &mut [Running]) -> Vec<(String, Option<i32>)> {
+    let mut results = Vec::new();
+    // Reverse start order: master first ... watchdog last.
+    for r in running.iter_mut().rev() {
+        if let Ok(Some(st)) = r.child.try_wait() {
+            results.push((r.spec.role.clone(), st.code()));
+            continue;
+        }
+        signal(&r.child, libc::SIGTERM);
+        let deadline = Instant::now() + Duration::from_secs(3);
+        let code = loop {
+            match r.child.try_wait() {
+                Ok(Some(st)) => break st.code(),
+                Ok(None) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(5)),
+                _ => {
+                    tracing::warn!(role = %r.spec.role, "did not stop on SIGTERM, killing");
+                    let _ = r.child.kill();
+                    break r.child.wait().ok().and_then(|s| s.code());
+                }
+            }
+        };
+        results.push((r.spec.role.clone(), code));
+    }
+    results
+}
+
+/// Runs `microhand up`. Returns the process exit code.
+pub fn up(args: &UpArgs) -> anyhow::Result<i32> {
+    let cfg = effective_config(args)?;
+    let loads = microhand_can::busload::check(&cfg)?;
+    for l in &loads {
+        tracing::info!("{l}");
+    }
+    let prefix = cfg.pipeline.service_prefix.clone();
+    let run_dir = args
+        .run_dir
+        .clone()
+        .unwrap_or_else(|| std::env::temp_dir().join(format!("microhand-{prefix}")));
+    std::fs::create_dir_all(&run_dir).with_context(|| format!("run dir {}", run_dir.display()))?;
+    let latency_dir = run_dir.join("latency");
+    std::fs::create_dir_all(&latency_dir)?;
+    let config_path = run_dir.join("config.toml");
+    std::fs::write(&config_path, toml::to_string(&cfg)?)?;
+    let cleaned = ipc::remove_stale(&prefix);
+    if cleaned > 0 {
+        tracing::info!(cleaned, "removed resources of dead processes of an earlier run");
+    }
+    let bin_dir = std::env::current_exe()?
+        .parent()
+        .map(Path::to_path_buf)
+        .context("launcher has no directory")?;
+    let term = shell::termination_flag()?;
+    let (ready_tx, ready_rx) = mpsc::channel::<String>();
+    let mut running: Vec<Running> = Vec::new();
+    let specs = process_specs(&cfg, args.can_log.as_deref());
+    let mut failed: Option<String> = None;
+    for spec in &specs {
+        let child = match spawn(spec, &bin_dir, &config_path, &latency_dir, &ready_tx) {
+            Ok(c) => c,
+            Err(e) => {
+                failed = Some(format!("{e:#}"));
+                break;
+            }
+        };
+        running.push(Running {
+            spec: spec.clone(),
+            child,
+        });
+        let deadline = Instant::now() + Duration::from_secs(15);
+        let ok = loop {
+            match ready_rx.recv_timeout(Duration::from_millis(20)) {
+                Ok(role) if role == spec.role => break true,
+                Ok(_) => {}
+                Err(_) => {}
+            }
+            if let Some(r) = running.last_mut() {
+                if let Ok(Some(st)) = r.child.try_wait() {
+                    failed = Some(format!("{} exited during start-up ({st})", spec.role));
+                    break false;
+                }
+            }
+            if Instant::now() > deadline {
+                failed = Some(format!("{} did not become ready within 15 s", spec.role));
+                break false;
+            }
+            if shell::terminating(&term) {
+                failed = Some("interrupted during start-up".into());
+                break false;
+            }
+        };
+        if !ok {
+            break;
+        }
+        tracing::info!(role = %spec.role, pid = running.last().map(|r| r.child.id()), "ready");
+    }
+    if failed.is_none() {
+        tracing::info!(prefix = %prefix, run_dir = %run_dir.display(), "pipeline running");
+        println!("{}", shell::READY_LINE);
+        let start = Instant::now();
+        'run: loop {
+            std::thread::sleep(Duration::from_millis(10));
+            if shell::terminating(&term) {
+                tracing::info!("termination requested, stopping");
+                break;
+            }
+            if args.duration.is_some_and(|d| start.elapsed().as_secs_f64() >= d) {
+                tracing::info!("duration reached, stopping");
+                break;
+            }
+            for r in running.iter_mut() {
+                if let Ok(Some(st)) = r.child.try_wait() {
+                    failed = Some(format!("{} exited unexpectedly ({st})", r.spec.role));
+                    break 'run;
+                }
+            }
+        }
+    }
+    if let Some(f) = &failed {
+        tracing::error!("{f}");
+    }
+    let results = stop_all(&mut running);
+    let cleaned = ipc::remove_stale(&prefix);
+    if cleaned > 0 {
+        tracing::info!(cleaned, "removed resources of killed processes");
+    }
+    let mut bad = failed.is_some();
+    for (role, code) in &results {
+        if *code != Some(0) {
+            tracing::error!(role = %role, code = ?code, "process did not exit cleanly");
+            bad = true;
+        }
+    }
+    Ok(if bad { 1 } else { 0 })
+}

@@ -1,0 +1,127 @@
+//! The tendon allocation service's pure stage: joint commands in, drive targets (encoder counts)
+//! out, through eq. 27 (tendons and least-squares motor angles) and the drive transmissions.
+//! A residual above the bound, or counts out of range, holds the last good targets and is
+//! flagged. [`FeedbackDecoder`] maps drive feedback back to joints (for the other stages' seeds).
+
+use crate::{TendonMap, Transmission, WristJoints};
+use microhand_types::config::{Config, SlaveGeometry};
+use microhand_types::sample::{
+    ARMS, DRIVES_PER_ARM, JointSample, MotorArm, MotorSample, flags, stage,
+};
+
+/// The pure tendon allocation stage.
+#[derive(Debug, Clone)]
+pub struct TendonStage {
+    map: TendonMap,
+    tx: Transmission,
+    last: [Option<MotorArm>; ARMS],
+    /// Allocations refused since start.
+    pub failures: u64,
+}
+
+/// Flags passed through.
+const PASS: u32 = flags::ENGAGED
+    | flags::CLUTCH
+    | flags::ALIGNING
+    | flags::FILTERED
+    | flags::VELOCITY_LIMITED
+    | flags::INPUT_REJECTED;
+
+impl TendonStage {
+    /// A stage for the configured wrist and drive train.
+    pub fn new(cfg: &Config) -> Result<Self, crate::TendonError> {
+        Ok(Self {
+            map: TendonMap::new(&cfg.tendon)?,
+            tx: Transmission::new(&cfg.drivetrain),
+            last: [None; ARMS],
+            failures: 0,
+        })
+    }
+
+    /// One cycle.
+    pub fn step(&mut self, j: &JointSample, now_ns: u64) -> MotorSample {
+        let mut out = MotorSample {
+            header: j.header,
+            arms: [MotorArm::default(); ARMS],
+        };
+        for i in 0..ARMS {
+            let ja = &j.arms[i];
+            if ja.flags & flags::VALID == 0 {
+                if let Some(mut l) = self.last[i] {
+                    l.flags = flags::VALID | flags::HOLD;
+                    out.arms[i] = l;
+                }
+                continue;
+            }
+            let pass = ja.flags & (PASS | flags::HOLD);
+            let w = WristJoints {
+                roll: ja.q[3],
+                pitch: ja.q[4],
+                yaw: ja.q[5],
+                grip: ja.grip_rad,
+            };
+            let result = self.map.allocate(&w).and_then(|a| {
+                let m = self.tx.motor_rad(&ja.actuators, &a.motors_rad);
+                let c = self.tx.to_counts(&m)?;
+                Ok((a, m, c))
+            });
+            match result {
+                Ok((a, m, c)) => {
+                    let arm = MotorArm {
+                        target_counts: c,
+                        _pad: 0,
+                        motor_rad: m,
+                        residual_m: a.residual_m,
+                        flags: flags::VALID | pass,
+                        error: ja.error,
+                    };
+                    self.last[i] = Some(arm);
+                    out.arms[i] = arm;
+                }
+                Err(e) => {
+                    self.failures += 1;
+                    if let Some(mut l) = self.last[i] {
+                        l.flags = flags::VALID | flags::HOLD | flags::TENDON_RESIDUAL | pass;
+                        l.error = e.code();
+                        out.arms[i] = l;
+                    }
+                }
+            }
+        }
+        out.header = out.header.stamped(stage::TENDON, now_ns);
+        out
+    }
+}
+
+/// Maps one arm's drive positions (counts) back to slave joints and grip.
+#[derive(Debug, Clone)]
+pub struct FeedbackDecoder {
+    map: TendonMap,
+    tx: Transmission,
+    geom: SlaveGeometry,
+}
+
+impl FeedbackDecoder {
+    /// A decoder for the configured robot.
+    pub fn new(cfg: &Config) -> Result<Self, crate::TendonError> {
+        Ok(Self {
+            map: TendonMap::new(&cfg.tendon)?,
+            tx: Transmission::new(&cfg.drivetrain),
+            geom: cfg.slave,
+        })
+    }
+
+    /// Actuator space (theta1, d, l, theta4, theta5, theta6) and grip from the arm's counts.
+    pub fn actuators(&self, counts: &[i32; DRIVES_PER_ARM]) -> Option<([f64; 6], f64)> {
+        let (rcm, motors) = self.tx.from_counts(counts);
+        let w = self.map.inverse(&motors).ok()?;
+        Some(([rcm[0], rcm[1], rcm[2], w.roll, w.pitch, w.yaw], w.grip))
+    }
+
+    /// Joints theta1..theta6 and grip from the arm's counts (eqs. 15-16 inverted, eq. 27 inverted).
+    pub fn joints(&self, counts: &[i32; DRIVES_PER_ARM]) -> Option<([f64; 6], f64)> {
+        let (a, grip) = self.actuators(counts)?;
+        let q = microhand_slave_ik::actuators::from_actuators(&self.geom, &a).ok()?;
+        Some((q, grip))
+    }
+}

@@ -1,1 +1,229 @@
-//! Integration tests (pipeline), filled in by the work on it.
+//! The whole pipeline with the real processes, started by `microhand up` (one test at a time: the
+//! CI machine has two cores). Each test observes the run through its own iceoryx2 subscriber on
+//! the test's private service prefix, and checks that nothing is left in shared memory.
+
+use microhand_testkit::{Proc, TestEnv, pipeline_lock};
+use microhand_types::config::Config;
+use microhand_types::ipc::{self, Inlet};
+use microhand_types::sample::{
+    ARMS, DRIVES_PER_ARM, FeedbackSample, JointSample, MotorSample, TargetSample, flags,
+};
+use std::collections::HashMap;
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+fn up(t: &TestEnv, extra: &[&str]) -> Proc {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_microhand"));
+    c.arg("up")
+        .arg("--prefix")
+        .arg(&t.prefix)
+        .arg("--run-dir")
+        .arg(t.path("run"))
+        .args(extra)
+        .env("RUST_LOG", "info");
+    let mut p = Proc::spawn(c, None);
+    p.wait_for_stdout("microhand-ready", Duration::from_secs(90));
+    p
+}
+
+fn cmd(t: &TestEnv, words: &[&str]) -> String {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_microhand"));
+    c.arg("cmd").arg("--prefix").arg(&t.prefix).args(words);
+    let (st, out, err) = microhand_testkit::run(c, None, Duration::from_secs(20));
+    assert!(st.success(), "cmd {words:?}: {out}{err}");
+    out
+}
+
+/// What a test records from the running pipeline.
+#[derive(Default)]
+struct Trace {
+    targets: Vec<TargetSample>,
+    joints: Vec<JointSample>,
+    motors: Vec<MotorSample>,
+    feedback: Vec<FeedbackSample>,
+}
+
+fn record(t: &TestEnv, secs: f64, mut during: impl FnMut(f64)) -> Trace {
+    let node = ipc::node(&t.prefix, "test-observer").unwrap();
+    let targets = Inlet::<TargetSample>::open(&node, &t.prefix, &ipc::TARGET, None).unwrap();
+    let joints = Inlet::<JointSample>::open(&node, &t.prefix, &ipc::JOINTS, None).unwrap();
+    let motors = Inlet::<MotorSample>::open(&node, &t.prefix, &ipc::MOTORS, None).unwrap();
+    let feedback = Inlet::<FeedbackSample>::open(&node, &t.prefix, &ipc::FEEDBACK, None).unwrap();
+    let mut tr = Trace::default();
+    let start = Instant::now();
+    while start.elapsed().as_secs_f64() < secs {
+        while let Ok(Some(s)) = targets.receive() {
+            tr.targets.push(s);
+        }
+        while let Ok(Some(s)) = joints.receive() {
+            tr.joints.push(s);
+        }
+        while let Ok(Some(s)) = motors.receive() {
+            tr.motors.push(s);
+        }
+        while let Ok(Some(s)) = feedback.receive() {
+            tr.feedback.push(s);
+        }
+        during(start.elapsed().as_secs_f64());
+        std::thread::sleep(Duration::from_micros(500));
+    }
+    tr
+}
+
+fn stop(mut p: Proc) -> String {
+    p.signal(libc::SIGTERM);
+    let st = p.wait(Duration::from_secs(30));
+    if !st.success() {
+        p.fail("microhand up did not exit cleanly");
+    }
+    p.stderr()
+}
+
+/// Largest per-cycle joint step of the commanded joints, per joint, over the trace.
+fn max_joint_steps(js: &[JointSample]) -> [[f64; 6]; ARMS] {
+    let mut m = [[0.0; 6]; ARMS];
+    for w in js.windows(2) {
+        if w[1].header.seq != w[0].header.seq + 1 {
+            continue;
+        }
+        for arm in 0..ARMS {
+            let (a, b) = (&w[0].arms[arm], &w[1].arms[arm]);
+            if a.flags & flags::VALID == 0 || b.flags & flags::VALID == 0 {
+                continue;
+            }
+            for j in 0..6 {
+                m[arm][j] = f64::max(m[arm][j], (b.q[j] - a.q[j]).abs());
+            }
+        }
+    }
+    m
+}
+
+fn limits_per_cycle(cfg: &Config) -> [f64; 6] {
+    let dt = f64::from(cfg.pipeline.cycle_period_us) * 1e-6;
+    let v = cfg.slave_ik.rotary_velocity_limit_rad_s;
+    [
+        v[0] * dt,
+        v[1] * dt,
+        cfg.slave_ik.insertion_velocity_limit_m_s * dt,
+        v[2] * dt,
+        v[3] * dt,
+        v[4] * dt,
+    ]
+}
+
+/// The slave's measured tool pose (drive actual counts -> tendons inverse -> eqs. 15-16 -> slave
+/// FK) follows the pose the teleop mapping computed from the master; engagement, clutch,
+/// re-engagement and a scale change make no jump; the CAN log decoded with the DBC carries the
+/// targets the tendon allocation published; nothing is left in shared memory.
+#[test]
+fn synthetic_washer_task_is_followed_without_jumps() {
+    let _g = pipeline_lock();
+    let t = TestEnv::new("washer");
+    let log = t.path("can.log");
+    let p = up(&t, &["--can-log", log.to_str().unwrap()]);
+    let mut scaled = false;
+    let tr = record(&t, 14.0, |s| {
+        if s > 7.0 && !scaled {
+            scaled = true;
+            let out = cmd(&t, &["scale", "0.3"]);
+            assert!(out.contains("motion_permitted=1"), "{out}");
+        }
+    });
+    let logs = stop(p);
+    let cfg = Config::default_description().unwrap();
+
+    // 1. The pipeline ran and engaged.
+    assert!(tr.targets.len() > 10_000, "only {} target samples", tr.targets.len());
+    let engaged = tr.targets.iter().filter(|s| s.arms[1].flags & flags::ENGAGED != 0).count();
+    assert!(engaged > 5_000, "right arm engaged only {engaged} cycles\n{logs}");
+    assert!(logs.contains("engaged"), "{logs}");
+    assert!(logs.contains("motion scale changed"), "{logs}");
+    assert!(tr.targets.last().unwrap().motion_scale == 0.3);
+
+    // 2. No jump: every commanded joint step within its velocity limit (plus rounding).
+    let lim = limits_per_cycle(&cfg);
+    let steps = max_joint_steps(&tr.joints);
+    for arm in 0..ARMS {
+        for j in 0..6 {
+            assert!(steps[arm][j] <= lim[j] * 1.0001, "arm {arm} joint {j}: step {} > {}", steps[arm][j], lim[j]);
+        }
+    }
+
+    // 3. Tracking: measured pose vs the target of the same cycle.
+    let decoder = microhand_tendon::stage::FeedbackDecoder::new(&cfg).unwrap();
+    let kin = microhand_slave_ik::kinematics::SlaveKinematics::new(&cfg.slave, &cfg.limits);
+    let by_seq: HashMap<u64, &TargetSample> = tr.targets.iter().map(|s| (s.header.seq, s)).collect();
+    let mut worst_mm: f64 = 0.0;
+    let mut compared = 0;
+    for fb in tr.feedback.iter().filter(|f| f.moving == 1) {
+        let Some(target) = by_seq.get(&fb.header.seq) else { continue };
+        let a = &target.arms[1];
+        if a.flags & flags::ENGAGED == 0 {
+            continue;
+        }
+        let mut c = [0i32; DRIVES_PER_ARM];
+        for k in 0..DRIVES_PER_ARM {
+            c[k] = fb.drives[DRIVES_PER_ARM + k].actual_counts;
+        }
+        let (q, _) = decoder.joints(&c).unwrap();
+        let g = kin.fk(&q);
+        let err = (g.p - a.pose.position()).norm() * 1e3;
+        worst_mm = worst_mm.max(err);
+        compared += 1;
+    }
+    assert!(compared > 3_000, "compared only {compared} cycles");
+    // Bound: the drive loop lags its target by a few cycles; at the script's hand speeds
+    // (scaled by Kp) this stays well under 1 mm.
+    assert!(worst_mm < 1.0, "worst tracking error {worst_mm:.3} mm");
+
+    // 4. The CAN log, decoded with the DBC, carries the tendon allocation's targets.
+    let dbc = microhand_can::dbc::load_dbc(std::path::Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../config/microhand-cia402.dbc"
+    )))
+    .unwrap();
+    let slots = cfg.drive_slots().unwrap();
+    let mut published: Vec<std::collections::HashSet<i32>> = vec![Default::default(); slots.len()];
+    for m in &tr.motors {
+        for arm in 0..ARMS {
+            if m.arms[arm].flags & flags::VALID != 0 {
+                for k in 0..DRIVES_PER_ARM {
+                    published[arm * DRIVES_PER_ARM + k].insert(m.arms[arm].target_counts[k]);
+                }
+            }
+        }
+    }
+    let text = std::fs::read_to_string(&log).unwrap();
+    let mut seen_targets = 0usize;
+    let mut matched = 0usize;
+    let mut held = 0usize;
+    for line in text.lines() {
+        let rec = microhand_can::candump::parse_line(line).unwrap();
+        let id = rec.frame.id();
+        if !(0x201..=0x27F).contains(&id) {
+            continue;
+        }
+        let bus = cfg.can.bus.iter().position(|b| b.interface == rec.iface).unwrap();
+        let node = (id - 0x200) as u8;
+        let drive = slots.iter().position(|s| s.bus == bus && s.node_id == node).unwrap();
+        let sig = dbc.decode(id, rec.frame.data()).unwrap();
+        let target = sig.iter().find(|(n, _)| *n == "TargetPosition").unwrap().1 as i32;
+        let cw = sig.iter().find(|(n, _)| *n == "Controlword").unwrap().1 as u16;
+        if cw != 0x0F {
+            continue;
+        }
+        seen_targets += 1;
+        if published[drive].contains(&target) {
+            matched += 1;
+        } else {
+            held += 1;
+        }
+    }
+    assert!(seen_targets > 10_000, "only {seen_targets} RPDOs with enable-operation in the log");
+    // Every moving target in the log came from the tendon allocation; the few others are the
+    // hold-at-actual targets sent while enabling, before the first command.
+    assert!(matched as f64 >= 0.97 * seen_targets as f64, "{matched} of {seen_targets} matched ({held} others)");
+
+    t.assert_no_ipc_left();
+}

@@ -58,6 +58,34 @@ pub fn terminating(flag: &AtomicBool) -> bool {
     flag.load(Ordering::Relaxed)
 }
 
+/// Applies the configured real-time settings: SCHED_FIFO at `pipeline.realtime_priority` and
+/// mlockall. Where the OS refuses (no CAP_SYS_NICE, RLIMIT_MEMLOCK), the process warns and keeps
+/// running on normal scheduling: timing then degrades, safety does not (deadlines still hold).
+pub fn apply_realtime(cfg: &Config) {
+    let prio = cfg.pipeline.realtime_priority;
+    if prio > 0 {
+        let param = libc::sched_param {
+            sched_priority: prio as libc::c_int,
+        };
+        // SAFETY: sched_setscheduler on this process with a valid sched_param.
+        let rc = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) };
+        if rc != 0 {
+            tracing::warn!(
+                priority = prio,
+                error = %std::io::Error::last_os_error(),
+                "SCHED_FIFO refused: running on normal scheduling (expect larger latency tails)"
+            );
+        }
+    }
+    if cfg.pipeline.lock_memory {
+        // SAFETY: mlockall has no memory-safety preconditions.
+        let rc = unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) };
+        if rc != 0 {
+            tracing::warn!(error = %std::io::Error::last_os_error(), "mlockall refused: pages may fault in a cycle");
+        }
+    }
+}
+
 /// Tells the launcher this process is ready.
 pub fn announce_ready() {
     let mut out = std::io::stdout().lock();

@@ -55,11 +55,25 @@ pub struct ProcSpec {
 
 /// The processes in start order.
 pub fn process_specs(cfg: &Config, can_log: Option<&Path>) -> Vec<ProcSpec> {
+    // Start order: the watchdog first; the stages that wait for input; then the drives and the
+    // CAN egress, which starts SYNC (from then on few processes start, so start-up churn cannot
+    // delay a SYNC); the master, which paces everything, last.
     let mut v = vec![ProcSpec {
         role: "watchdog".into(),
         bin: "microhand-watchdog",
         args: vec![],
     }];
+    for (role, bin) in [
+        ("tendon", "microhand-tendon"),
+        ("slave-ik", "microhand-slave-ik"),
+        ("teleop", "microhand-teleop"),
+    ] {
+        v.push(ProcSpec {
+            role: role.into(),
+            bin,
+            args: vec![],
+        });
+    }
     if cfg.can.backend == microhand_types::config::CanBackend::Sim {
         for b in 0..cfg.can.bus.len() {
             v.push(ProcSpec {
@@ -79,18 +93,11 @@ pub fn process_specs(cfg: &Config, can_log: Option<&Path>) -> Vec<ProcSpec> {
         bin: "microhand-can-egress",
         args: egress_args,
     });
-    for (role, bin) in [
-        ("tendon", "microhand-tendon"),
-        ("slave-ik", "microhand-slave-ik"),
-        ("teleop", "microhand-teleop"),
-        ("master", "microhand-master"),
-    ] {
-        v.push(ProcSpec {
-            role: role.into(),
-            bin,
-            args: vec![],
-        });
-    }
+    v.push(ProcSpec {
+        role: "master".into(),
+        bin: "microhand-master",
+        args: vec![],
+    });
     v
 }
 
@@ -129,6 +136,48 @@ pub fn effective_config(args: &UpArgs) -> anyhow::Result<Config> {
     }
     cfg.validate()?;
     Ok(cfg)
+}
+
+/// Makes sure every service binary exists next to the launcher and is not older than it.
+///
+/// `cargo run` builds only the binary it runs, so when the launcher was started by cargo (the
+/// `CARGO` variable is set) and a sibling is missing or stale, it asks the same cargo to build the
+/// launcher package's binaries, in the launcher's own profile. Started any other way, a missing
+/// binary is an error that says how to build it.
+fn ensure_binaries(bin_dir: &Path, specs: &[ProcSpec]) -> anyhow::Result<()> {
+    let me = std::env::current_exe()?;
+    let my_time = std::fs::metadata(&me).and_then(|m| m.modified()).ok();
+    let stale = specs.iter().any(|s| {
+        let t = std::fs::metadata(bin_dir.join(s.bin)).and_then(|m| m.modified()).ok();
+        match (t, my_time) {
+            (None, _) => true,
+            (Some(t), Some(mine)) => t < mine,
+            (Some(_), None) => false,
+        }
+    });
+    if !stale {
+        return Ok(());
+    }
+    let (Ok(cargo), Ok(manifest_dir)) = (std::env::var("CARGO"), std::env::var("CARGO_MANIFEST_DIR")) else {
+        let missing: Vec<&str> = specs.iter().map(|s| s.bin).filter(|b| !bin_dir.join(b).exists()).collect();
+        if missing.is_empty() {
+            return Ok(());
+        }
+        bail!("missing service binaries {missing:?} in {}: build them with `cargo build --release`", bin_dir.display());
+    };
+    let release = bin_dir.file_name().is_some_and(|n| n == "release");
+    tracing::info!("building the service binaries (cargo build --bins{})", if release { " --release" } else { "" });
+    let mut c = Command::new(cargo);
+    c.args(["build", "--bins", "--manifest-path"])
+        .arg(Path::new(&manifest_dir).join("Cargo.toml"));
+    if release {
+        c.arg("--release");
+    }
+    let st = c.status().context("running cargo build")?;
+    if !st.success() {
+        bail!("cargo build of the service binaries failed ({st})");
+    }
+    Ok(())
 }
 
 struct Running {
@@ -202,8 +251,19 @@ fn signal(child: &Child, sig: i32) {
 
 fn stop_all(running: &mut [Running]) -> Vec<(String, Option<i32>)> {
     let mut results = Vec::new();
-    // Reverse start order: master first ... watchdog last.
-    for r in running.iter_mut().rev() {
+    // Master first (the slave holds), then the stages, then the CAN egress (it quick-stops the
+    // drives), then the drives, the watchdog last.
+    let rank = |role: &str| match role {
+        "master" => 0,
+        "teleop" => 1,
+        "slave-ik" => 2,
+        "tendon" => 3,
+        "can-egress" => 4,
+        "watchdog" => 6,
+        _ => 5,
+    };
+    running.sort_by_key(|r| rank(&r.spec.role));
+    for r in running.iter_mut() {
         if let Ok(Some(st)) = r.child.try_wait() {
             results.push((r.spec.role.clone(), st.code()));
             continue;
@@ -251,10 +311,11 @@ pub fn up(args: &UpArgs) -> anyhow::Result<i32> {
         .parent()
         .map(Path::to_path_buf)
         .context("launcher has no directory")?;
+    let specs = process_specs(&cfg, args.can_log.as_deref());
+    ensure_binaries(&bin_dir, &specs)?;
     let term = shell::termination_flag()?;
     let (ready_tx, ready_rx) = mpsc::channel::<String>();
     let mut running: Vec<Running> = Vec::new();
-    let specs = process_specs(&cfg, args.can_log.as_deref());
     let mut failed: Option<String> = None;
     for spec in &specs {
         let child = match spawn(spec, &bin_dir, &config_path, &latency_dir, &ready_tx) {

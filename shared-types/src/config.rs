@@ -139,6 +139,11 @@ pub struct Pipeline {
     pub cycle_period_us: u32,
     /// Prefix of every iceoryx2 service and node name (letters, digits, `_`, `-`).
     pub service_prefix: String,
+    /// SCHED_FIFO priority of every pipeline process (1..=98), 0 = normal scheduling. Where
+    /// the OS refuses it, the process warns and runs on normal scheduling.
+    pub realtime_priority: u32,
+    /// Lock every pipeline process's memory (mlockall) so a page fault never stalls a cycle.
+    pub lock_memory: bool,
 }
 
 /// Master source selection.
@@ -528,6 +533,10 @@ impl Config {
                 "pipeline.service_prefix",
                 "must be 1..=48 characters of letters, digits, '_' or '-'",
             ));
+        }
+
+        if p.realtime_priority > 98 {
+            return Err(invalid("pipeline.realtime_priority", "must be 0 (off) or 1..=98"));
         }
 
         let ma = &self.master_acquisition;

@@ -298,12 +298,30 @@ impl<T: ZeroCopySend + Debug + Copy + 'static> Inlet<T> {
     }
 
     /// Blocks up to `timeout` for a wake-up (then consumes all pending ones). Returns true when
-    /// woken, false on timeout or on a termination signal.
+    /// woken, false on timeout or signal.
+    ///
+    /// Why not `Listener::timed_wait`: it sets `SO_RCVTIMEO`, whose resolution is the kernel tick
+    /// (4 ms at HZ = 250), far too coarse for a 1 ms cycle. `ppoll` on the listener's descriptor
+    /// uses high-resolution timers.
     pub fn wait(&self, timeout: core::time::Duration) -> bool {
-        let mut woke = false;
-        match self.listener.timed_wait(|_| woke = true, timeout) {
-            Ok(_) => woke,
-            Err(_) => false,
+        // SAFETY: the descriptor is owned by the listener, which outlives this call; we only poll it.
+        let fd = unsafe { self.listener.file_descriptor().native_handle() };
+        let mut pfd = libc::pollfd {
+            fd,
+            events: libc::POLLIN,
+            revents: 0,
+        };
+        let ts = libc::timespec {
+            tv_sec: timeout.as_secs() as libc::time_t,
+            tv_nsec: timeout.subsec_nanos() as libc::c_long,
+        };
+        // SAFETY: one valid pollfd, a valid timespec, no signal mask change.
+        let n = unsafe { libc::ppoll(&mut pfd, 1, &ts, core::ptr::null()) };
+        if n > 0 {
+            let _ = self.listener.try_wait(|_| {});
+            true
+        } else {
+            false
         }
     }
 

@@ -301,13 +301,22 @@ mod tests {
         assert_eq!(out.as_slice(), &frames);
 
         let ext = socketcan::CanFrame::new(ExtendedId::new(0x181).unwrap(), &[0]).unwrap();
-        assert!(matches!(accept(&ext, &mut out), Accepted::Ignored(FrameError::Extended { .. })));
+        assert!(matches!(
+            accept(&ext, &mut out),
+            Accepted::Ignored(FrameError::Extended { .. })
+        ));
         let rtr = socketcan::CanFrame::new_remote(StandardId::new(0x701).unwrap(), 1).unwrap();
-        assert!(matches!(accept(&rtr, &mut out), Accepted::Ignored(FrameError::Remote { .. })));
+        assert!(matches!(
+            accept(&rtr, &mut out),
+            Accepted::Ignored(FrameError::Remote { .. })
+        ));
         let mut full = FrameList::new();
         for _ in 0..crate::frame::FRAME_LIST_CAPACITY {
             full.push(sync()).unwrap();
         }
-        assert_eq!(accept(&frames[0].to_socketcan().unwrap(), &mut full), Accepted::Full);
+        assert_eq!(
+            accept(&frames[0].to_socketcan().unwrap(), &mut full),
+            Accepted::Full
+        );
     }
 }

@@ -45,6 +45,23 @@ pub struct BusLoad {
     pub budget: f64,
 }
 
+impl core::fmt::Display for BusLoad {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(
+            f,
+            "can.bus[{}] ({}): {} drives, {:.1} µs per {} µs cycle = {:.1} % worst-case load \
+             (budget {:.1} %)",
+            self.bus,
+            self.interface,
+            self.drives,
+            self.us_per_cycle,
+            self.cycle_us,
+            self.load * 100.0,
+            self.budget * 100.0
+        )
+    }
+}
+
 /// A bus over its budget.
 ///
 /// Safety reaction: the egress refuses to start (no frame is sent): an overloaded bus delays
@@ -142,7 +159,11 @@ mod tests {
         let mut cfg = Config::default_description().unwrap();
         let loads = check(&cfg).unwrap();
         assert_eq!(loads.len(), 7);
-        assert!(loads.iter().all(|l| l.drives == 2 && (l.load - 0.515).abs() < 1e-9));
+        assert!(
+            loads
+                .iter()
+                .all(|l| l.drives == 2 && (l.load - 0.515).abs() < 1e-9)
+        );
 
         let moved = cfg.can.bus[1].drives.pop().unwrap();
         cfg.can.bus[0].drives.push(moved);

@@ -207,7 +207,9 @@ pub fn parse_line(line: &str) -> Result<Record<'_>, CandumpError> {
         match hi.take() {
             None => hi = Some(v),
             Some(h) => {
-                let slot = bytes.get_mut(n).ok_or(FrameError::LengthOutOfRange { len: n + 1 })?;
+                let slot = bytes
+                    .get_mut(n)
+                    .ok_or(FrameError::LengthOutOfRange { len: n + 1 })?;
                 *slot = (h << 4) | v;
                 n += 1;
             }
@@ -253,7 +255,11 @@ mod tests {
         }
         .encode(1);
         let n = format_line(&mut buf, T, "mh0", &f).unwrap();
-        assert!(core::str::from_utf8(&buf[..n]).unwrap().ends_with(" 201#0F0040E20100"));
+        assert!(
+            core::str::from_utf8(&buf[..n])
+                .unwrap()
+                .ends_with(" 201#0F0040E20100")
+        );
     }
 
     #[test]
@@ -265,8 +271,14 @@ mod tests {
             Err(CandumpError::BufferTooSmall)
         );
         let mut buf = [0u8; MAX_LINE_LEN];
-        assert_eq!(format_line(&mut buf, T, "", &f), Err(CandumpError::BadInterface));
-        assert_eq!(format_line(&mut buf, T, "a b", &f), Err(CandumpError::BadInterface));
+        assert_eq!(
+            format_line(&mut buf, T, "", &f),
+            Err(CandumpError::BadInterface)
+        );
+        assert_eq!(
+            format_line(&mut buf, T, "a b", &f),
+            Err(CandumpError::BadInterface)
+        );
         assert!(format_line(&mut buf, u64::MAX, "abcdefghijklmno", &f).is_ok());
     }
 
@@ -348,7 +360,10 @@ mod tests {
             assert_eq!(rec.direction, None);
             match rec.frame {
                 socketcan::CanAnyFrame::Normal(sf) => {
-                    assert_eq!(CanFrame::try_from(&socketcan::CanFrame::Data(sf)).unwrap(), *f);
+                    assert_eq!(
+                        CanFrame::try_from(&socketcan::CanFrame::Data(sf)).unwrap(),
+                        *f
+                    );
                     assert_eq!(sf.data(), f.data());
                 }
                 other => panic!("unexpected frame {other:?}"),

@@ -206,7 +206,16 @@ impl Emcy {
         CanFrame::from_valid(
             emcy_id(node),
             EMCY_LEN as u8,
-            [c[0], c[1], self.error_register, m[0], m[1], m[2], m[3], m[4]],
+            [
+                c[0],
+                c[1],
+                self.error_register,
+                m[0],
+                m[1],
+                m[2],
+                m[3],
+                m[4],
+            ],
         )
     }
 
@@ -378,7 +387,8 @@ impl Message {
         match (id & !0x7F, node) {
             (COB_NMT, 0) => {
                 let d = exact(f, 2)?;
-                let command = NmtCommand::from_u8(d[0]).ok_or(DecodeError::UnknownNmtCommand(d[0]))?;
+                let command =
+                    NmtCommand::from_u8(d[0]).ok_or(DecodeError::UnknownNmtCommand(d[0]))?;
                 Ok(Self::Nmt {
                     command,
                     node: d[1],
@@ -396,8 +406,12 @@ impl Message {
                 Ok(Self::Sync)
             }
             (COB_EMCY, _) => Emcy::decode(f).map(|(node, emcy)| Self::Emcy { node, emcy }),
-            (COB_TPDO1, n) if n != 0 => Tpdo1::decode(f).map(|(node, pdo)| Self::Tpdo1 { node, pdo }),
-            (COB_RPDO1, n) if n != 0 => Rpdo1::decode(f).map(|(node, pdo)| Self::Rpdo1 { node, pdo }),
+            (COB_TPDO1, n) if n != 0 => {
+                Tpdo1::decode(f).map(|(node, pdo)| Self::Tpdo1 { node, pdo })
+            }
+            (COB_RPDO1, n) if n != 0 => {
+                Rpdo1::decode(f).map(|(node, pdo)| Self::Rpdo1 { node, pdo })
+            }
             (COB_HEARTBEAT, n) if n != 0 => {
                 let d = exact(f, 1)?;
                 let state = NmtState::from_u8(d[0]).ok_or(DecodeError::UnknownNmtState(d[0]))?;
@@ -491,18 +505,36 @@ mod tests {
                 got: 3
             })
         );
-        assert!(matches!(Message::decode(&short), Err(DecodeError::WrongLength { .. })));
+        assert!(matches!(
+            Message::decode(&short),
+            Err(DecodeError::WrongLength { .. })
+        ));
         let wrong = CanFrame::new(0x281, &[0; 6]).unwrap();
-        assert!(matches!(Tpdo1::decode(&wrong), Err(DecodeError::WrongId { .. })));
-        assert!(matches!(Rpdo1::decode(&short), Err(DecodeError::WrongId { .. })));
+        assert!(matches!(
+            Tpdo1::decode(&wrong),
+            Err(DecodeError::WrongId { .. })
+        ));
+        assert!(matches!(
+            Rpdo1::decode(&short),
+            Err(DecodeError::WrongId { .. })
+        ));
         let emcy7 = CanFrame::new(0x081, &[0; 7]).unwrap();
-        assert!(matches!(Emcy::decode(&emcy7), Err(DecodeError::WrongLength { .. })));
+        assert!(matches!(
+            Emcy::decode(&emcy7),
+            Err(DecodeError::WrongLength { .. })
+        ));
         let sync2 = CanFrame::new(0x080, &[0, 0]).unwrap();
         assert!(Message::decode(&sync2).is_err());
         let nmt_bad = CanFrame::new(0x000, &[0x05, 0]).unwrap();
-        assert_eq!(Message::decode(&nmt_bad), Err(DecodeError::UnknownNmtCommand(5)));
+        assert_eq!(
+            Message::decode(&nmt_bad),
+            Err(DecodeError::UnknownNmtCommand(5))
+        );
         let hb_bad = CanFrame::new(0x701, &[0x33]).unwrap();
-        assert_eq!(Message::decode(&hb_bad), Err(DecodeError::UnknownNmtState(0x33)));
+        assert_eq!(
+            Message::decode(&hb_bad),
+            Err(DecodeError::UnknownNmtState(0x33))
+        );
         let sdo = CanFrame::new(0x581, &[0; 8]).unwrap();
         assert_eq!(Message::decode(&sdo), Ok(Message::Other { id: 0x581 }));
     }

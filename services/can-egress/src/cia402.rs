@@ -256,10 +256,16 @@ mod tests {
     fn controlword_commands() {
         assert_eq!(Command::decode(CW_SHUTDOWN), Some(Command::Shutdown));
         assert_eq!(Command::decode(CW_SWITCH_ON), Some(Command::SwitchOn));
-        assert_eq!(Command::decode(CW_ENABLE_OPERATION), Some(Command::EnableOperation));
+        assert_eq!(
+            Command::decode(CW_ENABLE_OPERATION),
+            Some(Command::EnableOperation)
+        );
         assert_eq!(Command::decode(CW_QUICK_STOP), Some(Command::QuickStop));
         assert_eq!(Command::decode(0x000B), Some(Command::QuickStop));
-        assert_eq!(Command::decode(CW_DISABLE_VOLTAGE), Some(Command::DisableVoltage));
+        assert_eq!(
+            Command::decode(CW_DISABLE_VOLTAGE),
+            Some(Command::DisableVoltage)
+        );
         assert_eq!(Command::decode(CW_FAULT_RESET), None);
         assert!(fault_reset_edge(0x00, 0x80));
         assert!(!fault_reset_edge(0x80, 0x80));

@@ -140,7 +140,7 @@ impl CanFrame {
         self.data
     }
 
-    /// The socketcan frame, for [`socketcan::CanSocket::write_frame`].
+    /// The socketcan frame, for `socketcan::CanSocket::write_frame` ([`socketcan::Socket`]).
     ///
     /// Cannot fail for a valid [`CanFrame`]; the `Result` exists because the socketcan
     /// constructors return `Option`, and this crate does not `unwrap`.
@@ -148,9 +148,8 @@ impl CanFrame {
         let id = StandardId::new(self.id).ok_or(FrameError::IdOutOfRange {
             id: u32::from(self.id),
         })?;
-        socketcan::CanFrame::new(id, self.data()).ok_or(FrameError::LengthOutOfRange {
-            len: self.len(),
-        })
+        socketcan::CanFrame::new(id, self.data())
+            .ok_or(FrameError::LengthOutOfRange { len: self.len() })
     }
 }
 
@@ -188,9 +187,7 @@ impl TryFrom<&socketcan::CanFrame> for CanFrame {
     fn try_from(f: &socketcan::CanFrame) -> Result<Self, FrameError> {
         match f {
             socketcan::CanFrame::Error(_) => Err(FrameError::ErrorFrame),
-            socketcan::CanFrame::Remote(r) => Err(FrameError::Remote {
-                id: id_raw(r.id()),
-            }),
+            socketcan::CanFrame::Remote(r) => Err(FrameError::Remote { id: id_raw(r.id()) }),
             socketcan::CanFrame::Data(d) => match d.id() {
                 socketcan::Id::Extended(e) => Err(FrameError::Extended { id: e.as_raw() }),
                 socketcan::Id::Standard(s) => CanFrame::new(s.as_raw(), d.data()),
@@ -390,8 +387,8 @@ mod tests {
 
     #[test]
     fn socketcan_rejects_non_data_frames() {
-        let ext = socketcan::CanFrame::new(socketcan::ExtendedId::new(0x12345).unwrap(), &[1])
-            .unwrap();
+        let ext =
+            socketcan::CanFrame::new(socketcan::ExtendedId::new(0x12345).unwrap(), &[1]).unwrap();
         assert_eq!(
             CanFrame::try_from(&ext),
             Err(FrameError::Extended { id: 0x12345 })
@@ -414,7 +411,8 @@ mod tests {
     fn list_capacity_and_batch_round_trip() {
         let mut l = FrameList::new();
         for i in 0..FRAME_LIST_CAPACITY {
-            l.push(CanFrame::new(i as u16, &[i as u8]).unwrap()).unwrap();
+            l.push(CanFrame::new(i as u16, &[i as u8]).unwrap())
+                .unwrap();
         }
         assert!(l.is_full());
         assert_eq!(l.push(CanFrame::default()), Err(FrameListFull));

@@ -194,7 +194,7 @@ impl EgressOutput {
 }
 
 /// Why the egress cannot start or stopped enabling.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[derive(Debug, PartialEq, thiserror::Error)]
 pub enum EgressError {
     /// The drive layout is invalid. Reaction: egress does not start.
     #[error(transparent)]
@@ -244,7 +244,7 @@ pub enum EgressError {
 ///   columns of the larger |entry| of the pair's two rows times the joint rate limit
 ///   (pitch w5, yaw w6, roll w4, grip), `x n_k / r_mk`.
 ///
-/// Default description: theta1 99, d 2951, l 3786, m1 51, m2 96, m3 96, m4 67 counts per cycle.
+/// Default description: theta1 99, d 2951, l 3784, m1 51, m2 96, m3 96, m4 68 counts per cycle.
 pub fn max_step_counts(cfg: &Config) -> [i32; DRIVES_PER_ARM] {
     let ik = &cfg.slave_ik;
     let w = ik.rotary_velocity_limit_rad_s; // theta1, theta2, theta4, theta5, theta6
@@ -309,7 +309,7 @@ struct Drive {
 }
 
 /// The CANopen master / egress core. See the module docs.
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 pub struct Egress {
     drives: [Drive; DRIVES],
     buses: usize,
@@ -601,7 +601,10 @@ impl Egress {
                 continue;
             };
             if enabling && !d.operational {
-                overflow += u32::from(list.push(canopen::nmt(NmtCommand::Start, d.slot.node_id)).is_err());
+                overflow += u32::from(
+                    list.push(canopen::nmt(NmtCommand::Start, d.slot.node_id))
+                        .is_err(),
+                );
             }
         }
         for d in &self.drives {
@@ -809,3 +812,6 @@ const fn blank_report(phase: Phase) -> CycleReport {
         tx_overflow: 0,
     }
 }
+
+#[cfg(test)]
+mod tests;

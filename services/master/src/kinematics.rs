@@ -61,12 +61,13 @@ pub enum MasterError {
 }
 
 impl MasterError {
-    /// Nonzero code for the sample's `error` field, unique in this crate (1..=3).
+    /// Nonzero code for the sample's `error` field, unique in this crate (101..=103; the master
+    /// stage's own codes are 100 and 200..).
     pub fn code(&self) -> u32 {
         match self {
-            Self::NonFinite { .. } => 1,
-            Self::OutOfRange { .. } => 2,
-            Self::GripOutOfRange { .. } => 3,
+            Self::NonFinite { .. } => 101,
+            Self::OutOfRange { .. } => 102,
+            Self::GripOutOfRange { .. } => 103,
         }
     }
 }

@@ -63,6 +63,7 @@ fn main() -> anyhow::Result<()> {
     let mut next = t0 + period;
     let mut buf = [0u8; 256];
     let mut last_err = [0u32; ARMS];
+    shell::apply_realtime(&cfg);
     shell::announce_ready();
     while !shell::terminating(&term) {
         sleep_until_ns(next);

@@ -152,16 +152,18 @@ mod tests {
         assert!(codes.iter().all(|c| *c != 0));
     }
 
+    fn joints() -> impl Strategy<Value = [f64; 6]> {
+        let l = Config::default_description().unwrap().limits;
+        let r = |i: usize| l.q_min[i]..=l.q_max[i];
+        [r(0), r(1), r(2), r(3), r(4), r(5)]
+    }
+
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(2000))]
 
         #[test]
-        fn round_trip_over_the_joint_space(
-            t1 in -1.0472..1.0472f64, t2 in -1.0472..1.0472f64, t3 in -0.06..0.15f64,
-            t4 in -2.9671..2.9671f64, t5 in -1.4835..1.4835f64, t6 in -1.4835..1.4835f64,
-        ) {
+        fn round_trip_over_the_joint_space(q in joints()) {
             let g = geometry();
-            let q = [t1, t2, t3, t4, t5, t6];
             let act = to_actuators(&g, &q).unwrap();
             let back = from_actuators(&g, &act).unwrap();
             for i in 0..6 {

@@ -24,7 +24,7 @@
 //! ```
 
 use crate::subproblems::{subproblem2, subproblem3, wrap_angle};
-use core::f64::consts::TAU;
+use core::f64::consts::{FRAC_PI_2, TAU};
 use microhand_types::config::{SlaveGeometry, SlaveLimits};
 use microhand_types::screw::{Rigid, prismatic, revolute};
 use nalgebra::{Matrix3, Vector3};
@@ -39,6 +39,9 @@ pub const RESIDUAL_ROT_TOL: f64 = 1e-6;
 /// Below this distance of the tool point from the line through the RCM along the tool x-axis
 /// (|r5 x w|, eq. 13), the direction n of eq. 13 is undefined, m.
 pub const DEGENERATE_M: f64 = 1e-9;
+/// Tolerance of the theta6 pre-filter of [`SlaveKinematics::ik`] (looser than
+/// [`RESIDUAL_ROT_TOL`], so it never drops a candidate the rotation check would accept).
+const PREFILTER_TOL: f64 = 4.0 * RESIDUAL_ROT_TOL;
 /// Slack on the joint limits for values that differ from a limit by rounding only (the value is
 /// then clamped onto the limit), rad or m.
 const LIMIT_SLACK: f64 = 1e-12;
@@ -127,11 +130,10 @@ fn max_abs(m: &Matrix3<f64>) -> f64 {
     m.iter().fold(0.0f64, |a, v| a.max(v.abs()))
 }
 
-/// Rz(a) Ry(b) Rx(c), the wrist rotation of eq. 17 (rad).
-fn rzyx(a: f64, b: f64, c: f64) -> Matrix3<f64> {
+/// Rz(a) Ry(b) Rx(c), the wrist rotation of eq. 17 (a, b in rad; `(sc, cc)` = sin, cos of c).
+fn rzyx(a: f64, b: f64, (sc, cc): (f64, f64)) -> Matrix3<f64> {
     let (sa, ca) = a.sin_cos();
     let (sb, cb) = b.sin_cos();
-    let (sc, cc) = c.sin_cos();
     Matrix3::new(
         ca * cb,
         ca * sb * sc - sa * cc,
@@ -146,9 +148,9 @@ fn rzyx(a: f64, b: f64, c: f64) -> Matrix3<f64> {
 }
 
 impl SlaveKinematics {
-    /// Builds the kinematics (eqs. 6-9) for geometry `g` (b in m, any finite value; l4, l5 in m,
-    /// > 0) and limits `limits` (theta3 in m, others in rad; `rcm_min_distance_m` in m, > 0), as
-    /// validated by `Config::validate`.
+    /// Builds the kinematics (eqs. 6-9) for geometry `g` (b in m, any finite value; l4 and l5
+    /// in m, both positive) and limits `limits` (theta3 in m, others in rad;
+    /// `rcm_min_distance_m` in m, positive), as validated by `Config::validate`.
     pub fn new(g: &SlaveGeometry, limits: &SlaveLimits) -> Self {
         Self {
             b: g.b_m,
@@ -327,7 +329,7 @@ impl SlaveKinematics {
         let rd = target.r;
         let ortho = max_abs(&(rd.transpose() * rd - Matrix3::identity()))
             .max((rd.determinant() - 1.0).abs());
-        if !(ortho <= ORTHONORMAL_TOL) {
+        if ortho.is_nan() || ortho > ORTHONORMAL_TOL {
             return Err(IkError::NotOrthonormal { error: ortho });
         }
         // Re-orthonormalise (Gram-Schmidt, keeping the tool x-axis w of eq. 13).
@@ -353,7 +355,7 @@ impl SlaveKinematics {
         // Eq. 13: n is the unit of w x (r5 x w), the part of r5 perpendicular to w.
         let perp = r5 - w * w.dot(&r5);
         let perp_norm = perp.norm();
-        if !(perp_norm > DEGENERATE_M) {
+        if perp_norm.is_nan() || perp_norm <= DEGENERATE_M {
             return Err(IkError::DegenerateWrist);
         }
         if perp_norm <= self.l5 {
@@ -381,19 +383,26 @@ impl SlaveKinematics {
         self.limit(&mut arm, 0..3)?;
         let [t1, t2, t3, ..] = arm;
 
-        // Eq. 17: g1 = e^{-xi3 t3} e^{-xi2 t2} e^{-xi1 t1} g_d g_sst(0)^-1.
+        // Eq. 17: g1 = e^{-xi3 t3} e^{-xi2 t2} e^{-xi1 t1} g_d g_sst(0)^-1. With
+        // R12 = Rx(t1) Ry(t2) (its third column is s, eq. 14) and r_s on the theta1 axis:
+        // g1 = [R12^T R_d, R12^T (r - r_s - R_d p6) + r_s - t3 z]. sin and cos of t1, t2 are
+        // read off s (no trigonometry): s2 = s.x, c2 = |(s.y, s.z)|, s1 = -s.y / c2, c1 = s.z / c2.
         let (x, y, z) = (Vector3::x(), Vector3::y(), Vector3::z());
         let pw = Vector3::new(self.b, 0.0, self.l4);
         let p6 = Vector3::new(self.b, 0.0, self.l4 + self.l5);
-        let g0_inv = Rigid {
-            r: Matrix3::identity(),
-            p: -p6,
+        let c2 = s.y.hypot(s.z);
+        let (s1, c1) = if c2 > 0.0 {
+            (-s.y / c2, s.z / c2)
+        } else {
+            (0.0, 1.0)
         };
-        let g1 = prismatic(&z, -t3)
-            .compose(&revolute(&y, &rs, -t2))
-            .compose(&revolute(&x, &Vector3::zeros(), -t1))
-            .compose(&goal)
-            .compose(&g0_inv);
+        let s2 = s.x;
+        let r12 = Matrix3::new(c2, 0.0, s2, s1 * s2, c1, -s1 * c2, -c1 * s2, s1, c1 * c2);
+        let r12t = r12.transpose();
+        let g1 = Rigid {
+            r: r12t * goal.r,
+            p: r12t * (goal.p - rs - goal.r * p6) + rs - z * t3,
+        };
 
         // Eqs. 18-20: |e^{xi6 t6} p_r - p_w| = |g1 p_r - p_w|, subproblem 3 about the jaw axis.
         let pr = Vector3::new(self.b, self.l5, self.l4 + self.l5);
@@ -405,10 +414,30 @@ impl SlaveKinematics {
         let mut inside: Option<([f64; 6], f64)> = None;
         let mut outside: Option<(IkError, f64)> = None;
         for &t6 in sols6.iter() {
-            let q2 = g1.apply(&revolute(&x, &p6, -t6).apply(&p2));
+            let sc6 = t6.sin_cos();
+            // Necessary condition (a cheap pre-filter; the rotation check below is stricter).
+            // The shaft s = -s5 w + c5 n' and, by eqs. 13-14, s = ((r5.w) w + (|r5 x w| - l5) n)
+            // / |r4|; the position needs n' = n, so the solution has c5 = (|r5 x w| - l5) / |r4|
+            // > 0 (checked above). Then the third row of Rz Ry Rx, (-s5, c5 s6, c5 c6), puts
+            // (g1.R[2][1], g1.R[2][2]) along (s6, c6): this drops the second subproblem-3 root
+            // (pi - theta6) early.
+            let (r21, r22) = (g1.r[(2, 1)], g1.r[(2, 2)]);
+            if (sc6.0 * r22 - sc6.1 * r21).abs() > PREFILTER_TOL
+                || sc6.0 * r21 + sc6.1 * r22 < -PREFILTER_TOL
+            {
+                continue;
+            }
+            // p_r2 = e^{-xi6 t6} p2 = p6 + Rx(-t6) (p2 - p6), p2 - p6 = (l5, 0, -l5).
+            let pr2 = p6 + Vector3::new(self.l5, -self.l5 * sc6.0, -self.l5 * sc6.1);
+            let q2 = g1.apply(&pr2);
             let sols45 = subproblem2(&z, &y, &pw, &p2, &q2).ok_or(IkError::DegenerateWrist)?;
             for &(t4, t5) in sols45.iter() {
-                if !(max_abs(&(rzyx(t4, t5, t6) - g1.r)) <= RESIDUAL_ROT_TOL) {
+                // The root with cos(theta5) <= 0 puts the jaw axis on the wrong side (2 l5 off).
+                if t5.abs() >= FRAC_PI_2 {
+                    continue;
+                }
+                let wrist_err = max_abs(&(rzyx(t4, t5, sc6) - g1.r));
+                if wrist_err.is_nan() || wrist_err > RESIDUAL_ROT_TOL {
                     continue;
                 }
                 let mut q = [
@@ -642,10 +671,11 @@ mod tests {
 
     #[test]
     fn ik_finds_the_configuration_within_the_pitch_range() {
-        // A pose made with a pitch of 143 deg is also reached with |pitch| < 90 deg by another
-        // shaft direction (eq. 13 picks it); the answer is exact and within the limits.
+        // A pose made with a pitch of 143 deg (and yaw 166 deg) is also reached with
+        // |pitch| < 90 deg by another shaft direction (eq. 13 picks it; the yaw turns by pi):
+        // the answer is exact and within the limits.
         let (k, _) = setup();
-        let g = k.fk_poe(&[0.0, 0.0, 0.0, -2.0, 2.5, 0.0]);
+        let g = k.fk_poe(&[0.0, 0.0, 0.0, -2.0, 2.5, 2.9]);
         let q = k.ik(&g, &[0.0; 6]).unwrap();
         assert!(q[4].abs() < core::f64::consts::FRAC_PI_2);
         assert!(max_diff(&k.fk(&q), &g) < 1e-9);

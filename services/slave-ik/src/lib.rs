@@ -5,7 +5,8 @@
 //!
 //! * [`kinematics`]: [`SlaveKinematics`] (FK, IK, joint checks) and [`IkError`];
 //! * [`subproblems`]: Paden-Kahan subproblems 1-3 (Murray, Li & Sastry), reusable;
-//! * [`actuators`]: joints <-> [theta1, d, l, theta4, theta5, theta6] (eqs. 15-16).
+//! * [`actuators`]: joints <-> [theta1, d, l, theta4, theta5, theta6] (eqs. 15-16);
+//! * [`stage`]: the service's pure per-cycle stage (IK, velocity limits, hold on error).
 //!
 //! Units: metres and radians (theta3, d, l in m). All per-cycle functions are allocation-free,
 //! never panic and never return NaN: bad input is an error whose `code()` goes into the sample's
@@ -23,6 +24,7 @@
 
 pub mod actuators;
 pub mod kinematics;
+pub mod stage;
 pub mod subproblems;
 
 pub use actuators::{ActuatorError, from_actuators, to_actuators};

@@ -38,6 +38,7 @@ fn main() -> anyhow::Result<()> {
     let mut permitted = false;
     let mut last_seq = 0u64;
     let mut last_err = [0u32; ARMS];
+    shell::apply_realtime(&cfg);
     shell::announce_ready();
     while !shell::terminating(&term) {
         targets.wait(timeout);

@@ -77,6 +77,16 @@ impl<T: Copy + Default> Solutions<T> {
 
 /// Wraps an angle into (-pi, pi], rad.
 pub fn wrap_angle(theta: f64) -> f64 {
+    // Fast paths for the usual case (atan2 results and their sums), no floating-point modulo.
+    if theta > -PI && theta <= PI {
+        return theta;
+    }
+    if theta > PI && theta <= 3.0 * PI {
+        return theta - 2.0 * PI;
+    }
+    if theta > -3.0 * PI && theta <= -PI {
+        return theta + 2.0 * PI;
+    }
     let t = theta.rem_euclid(2.0 * PI);
     if t > PI { t - 2.0 * PI } else { t }
 }
@@ -241,6 +251,11 @@ mod tests {
         assert_eq!(Solutions::two(1.0, 2.0).iter().sum::<f64>(), 3.0);
         assert!((wrap_angle(3.0 * PI) - PI).abs() < 1e-12);
         assert!((wrap_angle(-0.5) + 0.5).abs() < 1e-15);
+        assert!((wrap_angle(-PI) - PI).abs() < 1e-15);
+        assert!((wrap_angle(2.5 * PI) - 0.5 * PI).abs() < 1e-12);
+        assert!((wrap_angle(-2.5 * PI) + 0.5 * PI).abs() < 1e-12);
+        assert!((wrap_angle(-7.5 * PI) - 0.5 * PI).abs() < 1e-12);
+        assert!((wrap_angle(PI) - PI).abs() < 1e-15);
     }
 
     #[test]
@@ -310,8 +325,8 @@ mod tests {
         )
         .unwrap();
         assert!(s.is_empty());
-        // Tangent case: p = (1, 0, 0) about y then z; q = (0, 1, 0) is reached by t2 = 0,
-        // t1 = 90 deg only (gamma = 0).
+        // p = (1, 0, 0) about y then z onto q = (0, 1, 0): (c1 c2, s1 c2, -s2) = (0, 1, 0), so
+        // (t1, t2) = (90 deg, 0) or (-90 deg, 180 deg).
         let s = subproblem2(
             &Vector3::z(),
             &Vector3::y(),
@@ -320,8 +335,30 @@ mod tests {
             &v(0.0, 1.0, 0.0),
         )
         .unwrap();
+        let mut got: Vec<(f64, f64)> = s.iter().copied().collect();
+        got.sort_by(|a, b| a.0.total_cmp(&b.0));
+        assert_eq!(got.len(), 2);
+        assert!((got[0].0 + FRAC_PI_2).abs() < 1e-12 && (got[0].1.abs() - PI).abs() < 1e-12);
+        assert!((got[1].0 - FRAC_PI_2).abs() < 1e-12 && got[1].1.abs() < 1e-12);
+        // Tangent case (gamma = 0): axes z and w2 = (1, 0, 1)/sqrt(2) at 45 deg; the intermediate
+        // point c = (1, 0, 0) lies in their plane. p = e^{-w2 90deg} c = (1/2, -1/sqrt(2), 1/2),
+        // q = e^{z 90deg} c = (0, 1, 0): the one solution is (90 deg, 90 deg).
+        let w2 = v(1.0, 0.0, 1.0).normalize();
+        let h = core::f64::consts::FRAC_1_SQRT_2;
+        let s = subproblem2(
+            &Vector3::z(),
+            &w2,
+            &v(0.0, 0.0, 0.0),
+            &v(0.5, -h, 0.5),
+            &v(0.0, 1.0, 0.0),
+        )
+        .unwrap();
         assert_eq!(s.len(), 1);
-        assert!((s.as_slice()[0].0 - FRAC_PI_2).abs() < 1e-12 && s.as_slice()[0].1.abs() < 1e-12);
+        let (a, b) = s.as_slice()[0];
+        assert!(
+            (a - FRAC_PI_2).abs() < 1e-9 && (b - FRAC_PI_2).abs() < 1e-9,
+            "{a} {b}"
+        );
         // Parallel axes: degenerate.
         assert!(
             subproblem2(

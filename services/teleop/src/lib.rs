@@ -414,3 +414,6 @@ impl Teleop {
         (out, ev)
     }
 }
+
+#[cfg(test)]
+mod tests;

@@ -41,6 +41,7 @@ fn main() -> anyhow::Result<()> {
     let mut last_seq = 0u64;
     let mut errors = 0u64;
     tracing::info!(scale = teleop.motion_scale(), mode = ?cfg.teleop.orientation_mode, "teleop starting");
+    shell::apply_realtime(&cfg);
     shell::announce_ready();
     while !shell::terminating(&term) {
         master.wait(timeout);

@@ -31,6 +31,7 @@ fn main() -> anyhow::Result<()> {
     let timeout = Duration::from_nanos(2 * cfg.cycle_ns());
     let mut last_seq = 0u64;
     let mut last_err = [0u32; ARMS];
+    shell::apply_realtime(&cfg);
     shell::announce_ready();
     while !shell::terminating(&term) {
         joints.wait(timeout);

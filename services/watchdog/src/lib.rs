@@ -108,6 +108,11 @@ impl Watchdog {
     fn faults(&self, obs: &Observation, now_ns: u64) -> (u32, Option<usize>) {
         let mut bits = 0;
         let mut stage = None;
+        // Armed only once every stage has produced output: start-up is not a fault (the
+        // launcher reports a process that fails to start), and motion is not permitted yet.
+        if !self.seen.iter().all(|s| *s) {
+            return (0, None);
+        }
         for i in 0..STAGES {
             if !self.seen[i] {
                 continue;
@@ -125,7 +130,7 @@ impl Watchdog {
                 stage = stage.or(Some(i));
             }
         }
-        if obs.drive_fault && self.seen.iter().all(|s| *s) {
+        if obs.drive_fault {
             bits |= reason::DRIVE_FAULT;
         }
         (bits, stage)
@@ -333,6 +338,19 @@ mod tests {
         let (s, _) = w.step(&fresh(t), t + 1);
         assert_eq!(s.motion_permitted, 1);
         assert_eq!(s.generation, 1, "reset bumps the generation: engage again");
+    }
+
+    #[test]
+    fn faults_before_the_pipeline_is_complete_do_not_latch() {
+        let mut w = Watchdog::new(&cfg());
+        let mut obs = fresh(0);
+        obs.last_output_ns[0] = None;
+        obs.dead[1] = true;
+        obs.drive_fault = true;
+        let (s, tr) = w.step(&obs, 10_000_000_000);
+        assert_eq!(s.estop_latched, 0);
+        assert_eq!(tr.latched, 0);
+        assert_eq!(s.motion_permitted, 0);
     }
 
     #[test]

@@ -19,9 +19,13 @@ struct Args {
     common: ServiceArgs,
 }
 
-/// Node-list scan period: dead-node detection by file lock is immediate, the scan costs a
-/// directory walk, so it runs every few watchdog cycles.
-const NODE_SCAN_NS: u64 = 1_000_000;
+/// Node-list scan period. iceoryx2 sees a dead process at once (its node's file lock is gone),
+/// but a scan walks the node directory and costs about 0.8 ms here, so it runs every 50 ms; the
+/// per-stage output deadline (`watchdog.stage_timeout_us`) is what detects a death or a hang
+/// within 5 ms, and the scan names the cause.
+const NODE_SCAN_NS: u64 = 50_000_000;
+/// Feedback samples without a drive's TPDO after which that drive counts as missing.
+const MISSING_CYCLES: u32 = 5;
 
 fn drain<T: iceoryx2::prelude::ZeroCopySend + core::fmt::Debug + Copy + 'static>(
     inlet: &Inlet<T>,
@@ -59,6 +63,9 @@ fn main() -> anyhow::Result<()> {
     let node_names: Vec<String> = STAGE_NAMES.iter().map(|r| format!("{prefix}.{r}")).collect();
     let mut known = [false; STAGES];
     let mut drive_fault_logged = false;
+    let mut silent = [0u32; microhand_types::sample::DRIVES];
+    let mut enabled_once = false;
+    shell::apply_realtime(&cfg);
     shell::announce_ready();
     while !shell::terminating(&term) {
         sleep_until_ns(next);
@@ -69,8 +76,15 @@ fn main() -> anyhow::Result<()> {
         drain(&joints, now, &mut obs.last_output_ns[2]);
         drain(&motors, now, &mut obs.last_output_ns[3]);
         if let Some(fb) = drain(&feedback, now, &mut obs.last_output_ns[4]) {
-            let fault = fb.drives.iter().any(|d| d.state == 7 || d.state == 6)
-                || (fb.all_enabled == 1 && fb.drives.iter().any(|d| d.fresh == 0));
+            // A drive silent for more than MISSING_CYCLES feedback samples counts as failed.
+            for (k, d) in fb.drives.iter().enumerate() {
+                silent[k] = if d.fresh == 1 { 0 } else { silent[k].saturating_add(1) };
+            }
+            let fault = fb.drives.iter().any(|d| {
+                d.state == microhand_can::cia402::State402::Fault as u8
+                    || d.state == microhand_can::cia402::State402::FaultReactionActive as u8
+            }) || (enabled_once && silent.iter().any(|n| *n > MISSING_CYCLES));
+            enabled_once |= fb.all_enabled == 1;
             obs.drive_fault = fault;
             if fault && !drive_fault_logged {
                 tracing::error!("drive fault or missing drive feedback");

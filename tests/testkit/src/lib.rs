@@ -232,9 +232,15 @@ impl Proc {
 
 impl Drop for Proc {
     fn drop(&mut self) {
+        let pid = self.pid();
         if let Some(c) = self.child.as_mut() {
             if let Ok(None) = c.try_wait() {
-                self.signal(libc::SIGTERM);
+                if let Ok(pid) = i32::try_from(pid) {
+                    // SAFETY: kill(2) on our own child.
+                    unsafe {
+                        libc::kill(pid, libc::SIGTERM);
+                    }
+                }
                 let end = Instant::now() + Duration::from_secs(5);
                 while Instant::now() < end {
                     if let Ok(Some(_)) = c.try_wait() {

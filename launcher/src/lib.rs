@@ -5,7 +5,10 @@
 //! * [`console`]: `microhand status` and `microhand cmd`;
 //! * [`kinematics_cli`], [`stability_cli`]: the offline tools.
 
+pub mod chaos;
+pub mod bench;
 pub mod console;
+pub mod experiment;
 pub mod kinematics_cli;
 pub mod shell;
 pub mod stability_cli;

@@ -40,6 +40,15 @@ enum Cmd {
         #[arg(required = true, num_args = 1..=2)]
         words: Vec<String>,
     },
+    /// Fault injection on a running pipeline: kill and freeze each process, measure detection.
+    Chaos(microhand::chaos::ChaosArgs),
+    /// Experiments of the paper on the real pipeline (tracking response: Table 1, Figure 15).
+    Experiment {
+        #[command(subcommand)]
+        what: microhand::experiment::ExperimentCmd,
+    },
+    /// Latency benchmark: the iceoryx2 pipeline against a socket baseline, histograms, report.
+    Bench(microhand::bench::BenchArgs),
     /// Offline kinematics: JSON Lines on stdin, one JSON line per input line on stdout.
     Kinematics {
         /// Which map.
@@ -116,6 +125,16 @@ fn run(cli: Cli) -> anyhow::Result<u8> {
             let cfg = load(&config, &prefix)?;
             Ok(if console::cmd(&cfg, &words, source, &mut stdout.lock())? { 0 } else { 1 })
         }
+        Cmd::Chaos(args) => {
+            let cfg = load(&args.config, &args.prefix)?;
+            Ok(if microhand::chaos::run(&args, &cfg, &mut stdout.lock())? { 0 } else { 1 })
+        }
+        Cmd::Experiment { what } => match what {
+            microhand::experiment::ExperimentCmd::Tracking(args) => {
+                microhand::experiment::tracking(&args, &mut stdout.lock())
+            }
+        },
+        Cmd::Bench(args) => Ok(u8::try_from(microhand::bench::run(&args)?).unwrap_or(1)),
         Cmd::Kinematics { tool, config } => {
             let cfg = Config::load(config.as_deref())?;
             let stdin = std::io::stdin();

@@ -2,9 +2,14 @@
 //! readiness line the launcher waits for, and the periodic status report. This is the thin
 //! shell around each service's pure `step`; nothing here runs the algorithm.
 
-use microhand_types::config::Config;
-use microhand_types::ipc::{self, Outlet, Svc};
-use microhand_types::sample::ProcessStatus;
+use core::fmt::Debug;
+use iceoryx2::prelude::ZeroCopySend;
+use microhand_latency::{HistId, PipelineIds, Recorder};
+use microhand_types::config::{Config, WaitStrategy};
+use microhand_types::ipc::{self, Inlet, Outlet, Svc};
+use microhand_types::sample::{Header, ProcessStatus};
+use microhand_types::time::monotonic_ns;
+use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -22,6 +27,9 @@ pub struct ServiceArgs {
     /// Directory where the process writes its latency histograms at exit.
     #[arg(long)]
     pub latency_dir: Option<PathBuf>,
+    /// Set by the launcher when it restarts this process after a failure.
+    #[arg(long)]
+    pub restarted: bool,
 }
 
 impl ServiceArgs {
@@ -58,10 +66,67 @@ pub fn terminating(flag: &AtomicBool) -> bool {
     flag.load(Ordering::Relaxed)
 }
 
-/// Applies the configured real-time settings: SCHED_FIFO at `pipeline.realtime_priority` and
-/// mlockall. Where the OS refuses (no CAP_SYS_NICE, RLIMIT_MEMLOCK), the process warns and keeps
-/// running on normal scheduling: timing then degrades, safety does not (deadlines still hold).
+/// Which CPU set (`pipeline.chain_cpus` or `pipeline.support_cpus`) a process is pinned to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CpuClass {
+    /// The cycle's critical path: master, teleop, slave IK, tendon, CAN egress (and the socket
+    /// baseline's stages).
+    Chain,
+    /// Everything else: drive simulators, watchdog.
+    Support,
+}
+
+impl CpuClass {
+    /// The class of this process, from its executable's name (`microhand-watchdog` and
+    /// `microhand-drive-sim` are [`CpuClass::Support`]).
+    pub fn of_this_process() -> Self {
+        let exe = std::env::args_os().next().unwrap_or_default();
+        let name = std::path::Path::new(&exe)
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or("");
+        if name.starts_with("microhand-watchdog") || name.starts_with("microhand-drive-sim") {
+            Self::Support
+        } else {
+            Self::Chain
+        }
+    }
+}
+
+/// Pins the calling process (all its threads created afterwards) to `cpus`; empty = no change.
+/// Where the OS refuses (a CPU that does not exist), the process warns and runs unpinned.
+pub fn pin_to(cpus: &[u32]) {
+    if cpus.is_empty() {
+        return;
+    }
+    // SAFETY: cpu_set_t is plain data; zeroed is the empty set.
+    let mut set: libc::cpu_set_t = unsafe { core::mem::zeroed() };
+    for c in cpus {
+        // SAFETY: CPU_SET writes inside `set`; config validation keeps c < 1024 = CPU_SETSIZE.
+        unsafe { libc::CPU_SET(*c as usize, &mut set) };
+    }
+    // SAFETY: a valid cpu_set_t of the size given, for this process (pid 0).
+    let rc = unsafe { libc::sched_setaffinity(0, core::mem::size_of::<libc::cpu_set_t>(), &set) };
+    if rc != 0 {
+        tracing::warn!(?cpus, error = %std::io::Error::last_os_error(), "CPU pinning refused: running unpinned");
+    }
+}
+
+/// Applies the configured real-time settings: CPU pinning by the class of this executable (see
+/// [`CpuClass::of_this_process`]), SCHED_FIFO at `pipeline.realtime_priority` and mlockall.
+/// Where the OS refuses (no CAP_SYS_NICE, RLIMIT_MEMLOCK, a missing CPU), the process warns and
+/// keeps running on normal scheduling: timing then degrades, safety does not (deadlines still
+/// hold).
 pub fn apply_realtime(cfg: &Config) {
+    apply_realtime_as(cfg, CpuClass::of_this_process());
+}
+
+/// [`apply_realtime`] for an explicit [`CpuClass`].
+pub fn apply_realtime_as(cfg: &Config, class: CpuClass) {
+    pin_to(match class {
+        CpuClass::Chain => &cfg.pipeline.chain_cpus,
+        CpuClass::Support => &cfg.pipeline.support_cpus,
+    });
     let prio = cfg.pipeline.realtime_priority;
     if prio > 0 {
         let param = libc::sched_param {
@@ -138,6 +203,223 @@ impl StatusReporter {
             self.next_ns = now_ns + STATUS_PERIOD_NS;
             self.status.t_ns = now_ns;
             let _ = self.outlet.send(self.status);
+        }
+    }
+}
+
+/// How a downstream stage waits for its input: `pipeline.wait_strategy` (see its documentation in
+/// `config/microhand-a.toml`).
+///
+/// Poll window: the master paces the pipeline on absolute deadlines, so the next sample's
+/// acquisition is predictable: the lower envelope of the acquisition times seen (the master's
+/// wake-up is late, never early) plus one period. The stage sleeps (`ppoll` on its event, so an
+/// early sample still wakes it) until `poll_window_us` before that, then polls the subscriber's shared-memory queue, yielding
+/// the CPU between polls (`sched_yield`: the producer, at the same SCHED_FIFO priority on the
+/// same CPU, runs as soon as it is runnable), until the sample is there or `poll_budget_us` past
+/// the prediction. Then, or when there is no prediction (start, the master stopped), it falls
+/// back to the event wait, so a late or missing sample is handled as before: the timeouts are the
+/// same. The producers keep notifying (one datagram per listener), so the fallback always works.
+/// Nothing here allocates.
+#[derive(Debug, Clone)]
+pub struct Waiter {
+    strategy: WaitStrategy,
+    period_ns: u64,
+    window_ns: u64,
+    budget_ns: u64,
+    next_cycle_ns: Option<u64>,
+    /// Waits that found the sample by polling.
+    pub polled: u64,
+    /// Waits whose poll budget ran out (then waited on the event).
+    pub fallbacks: u64,
+}
+
+impl Waiter {
+    /// A waiter with the configured strategy.
+    pub fn new(cfg: &Config) -> Self {
+        Self {
+            strategy: cfg.pipeline.wait_strategy,
+            period_ns: cfg.cycle_ns(),
+            window_ns: u64::from(cfg.pipeline.poll_window_us) * 1000,
+            budget_ns: u64::from(cfg.pipeline.poll_budget_us) * 1000,
+            next_cycle_ns: None,
+            polled: 0,
+            fallbacks: 0,
+        }
+    }
+
+    /// The predicted acquisition time of the next master cycle, if any.
+    pub fn next_cycle_ns(&self) -> Option<u64> {
+        self.next_cycle_ns
+    }
+
+    /// Learns the master's cycle phase from the header of a sample just processed (call in
+    /// order, for every sample).
+    pub fn observe(&mut self, h: &Header) {
+        let t = h.t_acquire_ns;
+        if t == 0 {
+            return;
+        }
+        let tolerance = self.period_ns / 4;
+        let scheduled = match self.next_cycle_ns {
+            // On the predicted grid, woken late: keep the grid.
+            Some(p) if t >= p && t - p < tolerance => p,
+            // Earlier than predicted (the previous one was late): the grid moves down.
+            Some(p) if t < p && p - t < tolerance => t,
+            // First sample, a skipped cycle, a restarted master: re-phase.
+            _ => t,
+        };
+        self.next_cycle_ns = Some(scheduled.saturating_add(self.period_ns));
+    }
+
+    /// Waits until `inlet` has a sample or until the absolute time `limit_ns`. Returns true when
+    /// a sample may be there (woken or found), false on timeout.
+    pub fn wait<T: ZeroCopySend + Debug + Copy + 'static>(
+        &mut self,
+        inlet: &Inlet<T>,
+        limit_ns: u64,
+    ) -> bool {
+        if self.strategy == WaitStrategy::PollWindow {
+            if let Some(next) = self.next_cycle_ns {
+                let start = next.saturating_sub(self.window_ns);
+                let stop = next.saturating_add(self.budget_ns).min(limit_ns);
+                let now = monotonic_ns();
+                if now < stop {
+                    if now < start && !inlet.has_samples() {
+                        // Sleep until the window opens; an early sample's notification ends
+                        // the sleep at once (a mispredicted phase costs nothing).
+                        inlet.wait(core::time::Duration::from_nanos(start - now));
+                    }
+                    loop {
+                        if inlet.has_samples() {
+                            self.polled += 1;
+                            return true;
+                        }
+                        if monotonic_ns() >= stop {
+                            break;
+                        }
+                        // SAFETY: sched_yield has no preconditions.
+                        unsafe {
+                            libc::sched_yield();
+                        }
+                    }
+                    self.fallbacks += 1;
+                }
+            }
+        }
+        let now = monotonic_ns();
+        if now >= limit_ns {
+            return inlet.has_samples();
+        }
+        inlet.wait(core::time::Duration::from_nanos(limit_ns - now)) || inlet.has_samples()
+    }
+
+    /// After the cycle's output is published: consumes the wake-ups the producer sent while this
+    /// stage polled (so that the fallback event wait does not return at once for an old one).
+    pub fn done<T: ZeroCopySend + Debug + Copy + 'static>(&self, inlet: &Inlet<T>) {
+        if self.strategy == WaitStrategy::PollWindow {
+            inlet.clear_events();
+        }
+    }
+}
+
+/// Resource usage of this process, for the CPU time per process of `microhand bench`.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Usage {
+    /// `CLOCK_MONOTONIC`, ns.
+    pub wall_ns: u64,
+    /// User + system CPU time, µs.
+    pub cpu_us: u64,
+    /// Voluntary context switches.
+    pub voluntary: u64,
+    /// Involuntary context switches (preemptions).
+    pub involuntary: u64,
+}
+
+impl Usage {
+    /// Now (`getrusage(RUSAGE_SELF)`).
+    pub fn now() -> Self {
+        // SAFETY: rusage is plain data; getrusage only writes to it.
+        let mut ru: libc::rusage = unsafe { core::mem::zeroed() };
+        // SAFETY: a valid, writable rusage.
+        unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut ru) };
+        let us = |t: libc::timeval| (t.tv_sec as u64) * 1_000_000 + t.tv_usec as u64;
+        Self {
+            wall_ns: monotonic_ns(),
+            cpu_us: us(ru.ru_utime) + us(ru.ru_stime),
+            voluntary: ru.ru_nvcsw as u64,
+            involuntary: ru.ru_nivcsw as u64,
+        }
+    }
+}
+
+/// The latency histograms of one process ([`microhand_latency::Recorder::pipeline`]) and what it
+/// writes to `--latency-dir` at exit: `<role>.hist.json` (merged by `microhand bench`) and one
+/// `<role>.<name>.hgrm` per histogram. Recording never allocates.
+pub struct Latency {
+    /// The histograms.
+    pub rec: Recorder,
+    /// The standard pipeline histogram ids.
+    pub ids: PipelineIds,
+    dir: Option<PathBuf>,
+    role: String,
+    start: Option<Usage>,
+}
+
+impl Latency {
+    /// The standard pipeline histograms plus `extra` ones, for process `role`.
+    pub fn new(args: &ServiceArgs, role: &str, extra: &[&str]) -> anyhow::Result<Self> {
+        Self::with_dir(args.latency_dir.clone(), role, extra)
+    }
+
+    /// As [`Latency::new`] with an explicit output directory (None = write nothing).
+    pub fn with_dir(dir: Option<PathBuf>, role: &str, extra: &[&str]) -> anyhow::Result<Self> {
+        let rec = Recorder::pipeline(extra)?;
+        let ids = *rec
+            .pipeline_ids()
+            .ok_or_else(|| anyhow::anyhow!("pipeline recorder without ids"))?;
+        Ok(Self {
+            rec,
+            ids,
+            dir,
+            role: role.to_string(),
+            start: None,
+        })
+    }
+
+    /// Id of an extra histogram created by [`Latency::new`].
+    pub fn id(&self, name: &str) -> anyhow::Result<HistId> {
+        self.rec
+            .id(name)
+            .ok_or_else(|| anyhow::anyhow!("no histogram {name:?}"))
+    }
+
+    /// Marks the start of the measured run (CPU time is counted from here): call once, when
+    /// the process starts cycling.
+    pub fn start(&mut self) {
+        self.start = Some(Usage::now());
+    }
+
+    /// At exit: writes the histograms with `counters` plus this process's CPU time
+    /// (`cpu_us.<role>`, `wall_us.<role>`, `ctx_voluntary.<role>`, `ctx_involuntary.<role>`,
+    /// measured since [`Latency::start`]). Errors are logged, not returned: a failed report must
+    /// not turn a clean stop into a failure.
+    pub fn finish(&self, counters: &[(&str, u64)]) {
+        let Some(dir) = &self.dir else {
+            return;
+        };
+        let mut map: BTreeMap<String, u64> =
+            counters.iter().map(|(k, v)| ((*k).to_string(), *v)).collect();
+        if let Some(s) = self.start {
+            let e = Usage::now();
+            let r = &self.role;
+            map.insert(format!("cpu_us.{r}"), e.cpu_us.saturating_sub(s.cpu_us));
+            map.insert(format!("wall_us.{r}"), e.wall_ns.saturating_sub(s.wall_ns) / 1000);
+            map.insert(format!("ctx_voluntary.{r}"), e.voluntary.saturating_sub(s.voluntary));
+            map.insert(format!("ctx_involuntary.{r}"), e.involuntary.saturating_sub(s.involuntary));
+        }
+        match self.rec.write_exit_dir(dir, &self.role, &map) {
+            Ok(p) => tracing::debug!(path = %p.display(), "latency histograms written"),
+            Err(e) => tracing::error!(error = %e, "cannot write the latency histograms"),
         }
     }
 }

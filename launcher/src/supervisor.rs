@@ -10,7 +10,7 @@
 
 use crate::shell;
 use anyhow::{Context, bail};
-use microhand_types::config::{Config, MasterSource};
+use microhand_types::config::{Config, MasterSource, RestartPolicy};
 use microhand_types::ipc;
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -183,6 +183,7 @@ fn ensure_binaries(bin_dir: &Path, specs: &[ProcSpec]) -> anyhow::Result<()> {
 struct Running {
     spec: ProcSpec,
     child: Child,
+    restarts: Vec<Instant>,
 }
 
 fn spawn(
@@ -191,6 +192,7 @@ fn spawn(
     config: &Path,
     latency_dir: &Path,
     ready_tx: &mpsc::Sender<String>,
+    restarted: bool,
 ) -> anyhow::Result<Child> {
     let path = bin_dir.join(spec.bin);
     let mut cmd = Command::new(&path);
@@ -199,6 +201,7 @@ fn spawn(
         .arg("--latency-dir")
         .arg(latency_dir)
         .args(&spec.args)
+        .args(if restarted { &["--restarted"][..] } else { &[][..] })
         .stdin(Stdio::null())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped());
@@ -318,7 +321,7 @@ pub fn up(args: &UpArgs) -> anyhow::Result<i32> {
     let mut running: Vec<Running> = Vec::new();
     let mut failed: Option<String> = None;
     for spec in &specs {
-        let child = match spawn(spec, &bin_dir, &config_path, &latency_dir, &ready_tx) {
+        let child = match spawn(spec, &bin_dir, &config_path, &latency_dir, &ready_tx, false) {
             Ok(c) => c,
             Err(e) => {
                 failed = Some(format!("{e:#}"));
@@ -328,6 +331,7 @@ pub fn up(args: &UpArgs) -> anyhow::Result<i32> {
         running.push(Running {
             spec: spec.clone(),
             child,
+            restarts: Vec::new(),
         });
         let deadline = Instant::now() + Duration::from_secs(15);
         let ok = loop {
@@ -372,9 +376,42 @@ pub fn up(args: &UpArgs) -> anyhow::Result<i32> {
             }
             for r in running.iter_mut() {
                 if let Ok(Some(st)) = r.child.try_wait() {
-                    failed = Some(format!("{} exited unexpectedly ({st})", r.spec.role));
-                    break 'run;
+                    let role = r.spec.role.clone();
+                    let window = Duration::from_secs_f64(cfg.supervision.restart_window_s);
+                    r.restarts.retain(|t| t.elapsed() < window);
+                    let policy = cfg.supervision.policy(&role);
+                    if policy == RestartPolicy::Never
+                        || r.restarts.len() >= cfg.supervision.max_restarts as usize
+                    {
+                        failed = Some(format!(
+                            "{role} exited unexpectedly ({st}); policy {policy:?}, {} restart(s) in the window",
+                            r.restarts.len()
+                        ));
+                        break 'run;
+                    }
+                    tracing::error!(
+                        role = %role,
+                        status = %st,
+                        restart = r.restarts.len() + 1,
+                        max = cfg.supervision.max_restarts,
+                        "process died: restarting it (motion stays stopped until the operator resets and engages)"
+                    );
+                    ipc::remove_stale(&prefix);
+                    match spawn(&r.spec, &bin_dir, &config_path, &latency_dir, &ready_tx, true) {
+                        Ok(c) => {
+                            r.child = c;
+                            r.restarts.push(Instant::now());
+                        }
+                        Err(e) => {
+                            failed = Some(format!("restart of {role} failed: {e:#}"));
+                            break 'run;
+                        }
+                    }
                 }
+            }
+            // Readiness lines of restarted processes.
+            while let Ok(role) = ready_rx.try_recv() {
+                tracing::info!(role = %role, "ready again");
             }
         }
     }
@@ -394,4 +431,105 @@ pub fn up(args: &UpArgs) -> anyhow::Result<i32> {
         }
     }
     Ok(if bad { 1 } else { 0 })
+}
+
+/// A pipeline started programmatically (by `microhand bench`): the processes of `specs`, in
+/// order, each waited for until ready, with the given configuration file and latency directory;
+/// stopped in the safe order by [`Pipeline::stop`]. No restarts: a process that exits is a
+/// failed run ([`Pipeline::check`]).
+pub struct Pipeline {
+    running: Vec<Running>,
+}
+
+impl Pipeline {
+    /// Starts `specs` in order (binaries next to this executable). On any failure the processes
+    /// already started are stopped and the error says which one failed.
+    pub fn start(
+        specs: &[ProcSpec],
+        config_path: &Path,
+        latency_dir: &Path,
+        term: &std::sync::atomic::AtomicBool,
+    ) -> anyhow::Result<Self> {
+        let bin_dir = std::env::current_exe()?
+            .parent()
+            .map(Path::to_path_buf)
+            .context("launcher has no directory")?;
+        ensure_binaries(&bin_dir, specs)?;
+        std::fs::create_dir_all(latency_dir)
+            .with_context(|| format!("latency dir {}", latency_dir.display()))?;
+        let (ready_tx, ready_rx) = mpsc::channel::<String>();
+        let mut p = Self { running: Vec::new() };
+        for spec in specs {
+            let child = match spawn(spec, &bin_dir, config_path, latency_dir, &ready_tx, false) {
+                Ok(c) => c,
+                Err(e) => {
+                    p.stop();
+                    return Err(e);
+                }
+            };
+            p.running.push(Running {
+                spec: spec.clone(),
+                child,
+                restarts: Vec::new(),
+            });
+            let deadline = Instant::now() + Duration::from_secs(15);
+            let failure = loop {
+                if let Ok(role) = ready_rx.recv_timeout(Duration::from_millis(10)) {
+                    if role == spec.role {
+                        break None;
+                    }
+                }
+                if let Some(r) = p.running.last_mut() {
+                    if let Ok(Some(st)) = r.child.try_wait() {
+                        break Some(format!("{} exited during start-up ({st})", spec.role));
+                    }
+                }
+                if Instant::now() > deadline {
+                    break Some(format!("{} did not become ready within 15 s", spec.role));
+                }
+                if term.load(std::sync::atomic::Ordering::Relaxed) {
+                    break Some("interrupted during start-up".into());
+                }
+            };
+            if let Some(f) = failure {
+                p.stop();
+                bail!("{f}");
+            }
+        }
+        Ok(p)
+    }
+
+    /// Role and process id of every process, in start order.
+    pub fn pids(&self) -> Vec<(String, u32)> {
+        self.running
+            .iter()
+            .map(|r| (r.spec.role.clone(), r.child.id()))
+            .collect()
+    }
+
+    /// The first process that exited by itself, with its status, if any.
+    pub fn check(&mut self) -> Option<String> {
+        for r in self.running.iter_mut() {
+            if let Ok(Some(st)) = r.child.try_wait() {
+                return Some(format!("{} exited unexpectedly ({st})", r.spec.role));
+            }
+        }
+        None
+    }
+
+    /// Stops every process (SIGTERM in the safe order of `microhand up`; SIGKILL after 3 s) and
+    /// returns each role's exit code.
+    pub fn stop(&mut self) -> Vec<(String, Option<i32>)> {
+        let results = stop_all(&mut self.running);
+        self.running.clear();
+        results
+    }
+}
+
+impl Drop for Pipeline {
+    fn drop(&mut self) {
+        if !self.running.is_empty() {
+            self.stop();
+        }
+    }
 }

@@ -144,6 +144,33 @@ pub struct Pipeline {
     pub realtime_priority: u32,
     /// Lock every pipeline process's memory (mlockall) so a page fault never stalls a cycle.
     pub lock_memory: bool,
+    /// How a downstream stage (teleop, slave IK, tendon, CAN egress) waits for its input.
+    pub wait_strategy: WaitStrategy,
+    /// Poll window: the stage sleeps until this long before the predicted arrival of the next
+    /// sample (the next master cycle), then polls, µs (1..cycle_period_us/2).
+    pub poll_window_us: u32,
+    /// Poll window: the longest a stage polls past the predicted arrival before it falls back to
+    /// the event wait, µs (0..=cycle_period_us).
+    pub poll_budget_us: u32,
+    /// CPUs the chain processes (master, teleop, slave IK, tendon, CAN egress) are pinned to;
+    /// empty = not pinned. Where the OS refuses, the process warns and runs unpinned.
+    pub chain_cpus: Vec<u32>,
+    /// CPUs the drive simulators and the watchdog are pinned to; empty = not pinned.
+    pub support_cpus: Vec<u32>,
+}
+
+/// How a downstream pipeline stage waits for its input sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum WaitStrategy {
+    /// Block on the topic's event (an iceoryx2 listener, a Unix datagram socket) until the
+    /// producer's notification, with a timeout.
+    Event,
+    /// Sleep (absolute `clock_nanosleep`) until `poll_window_us` before the predicted arrival,
+    /// then poll the subscriber, yielding the CPU between polls, for at most `poll_budget_us`
+    /// past the prediction; then fall back to the event wait. No wake-up is on the sample's
+    /// path when the prediction holds.
+    PollWindow,
 }
 
 /// Master source selection.
@@ -314,6 +341,57 @@ pub struct Stability {
     pub delay_slave_to_master_s: f64,
 }
 
+/// What the launcher does when a process exits unexpectedly.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RestartPolicy {
+    /// Never restart: the run stops (the launcher exits non-zero).
+    Never,
+    /// Restart, at most `supervision.max_restarts` times per `supervision.restart_window_s`.
+    OnFailure,
+}
+
+/// Restart policy per process. A restarted process never re-enables motion by itself: the
+/// watchdog has latched an e-stop and the operator must reset and engage again.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Supervision {
+    /// Master acquisition.
+    pub master: RestartPolicy,
+    /// Teleop mapping.
+    pub teleop: RestartPolicy,
+    /// Slave IK.
+    pub slave_ik: RestartPolicy,
+    /// Tendon allocation.
+    pub tendon: RestartPolicy,
+    /// CAN egress.
+    pub can_egress: RestartPolicy,
+    /// Watchdog (a restarted watchdog starts latched).
+    pub watchdog: RestartPolicy,
+    /// Drive simulators (a real controller's reboot is not the launcher's to restart).
+    pub drive_sim: RestartPolicy,
+    /// Restarts allowed per process within the window before the run stops.
+    pub max_restarts: u32,
+    /// The window, s (> 0).
+    pub restart_window_s: f64,
+}
+
+impl Supervision {
+    /// The policy of a process role (`drive-sim-3` -> `drive_sim`).
+    pub fn policy(&self, role: &str) -> RestartPolicy {
+        match role {
+            "master" => self.master,
+            "teleop" => self.teleop,
+            "slave-ik" => self.slave_ik,
+            "tendon" => self.tendon,
+            "can-egress" => self.can_egress,
+            "watchdog" => self.watchdog,
+            r if r.starts_with("drive-sim") => self.drive_sim,
+            _ => RestartPolicy::Never,
+        }
+    }
+}
+
 /// The whole configuration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -344,6 +422,8 @@ pub struct Config {
     pub watchdog: Watchdog,
     /// Two-port stability model.
     pub stability: Stability,
+    /// Restart policies of the launcher.
+    pub supervision: Supervision,
 }
 
 /// The axes of one arm's drives, in [`crate::sample::DRIVES_PER_ARM`] order.
@@ -538,6 +618,28 @@ impl Config {
         if p.realtime_priority > 98 {
             return Err(invalid("pipeline.realtime_priority", "must be 0 (off) or 1..=98"));
         }
+        if p.poll_window_us == 0 || p.poll_window_us > p.cycle_period_us / 2 {
+            return Err(invalid(
+                "pipeline.poll_window_us",
+                "must be 1..=cycle_period_us/2 µs",
+            ));
+        }
+        if p.poll_budget_us > p.cycle_period_us {
+            return Err(invalid(
+                "pipeline.poll_budget_us",
+                "must be at most pipeline.cycle_period_us",
+            ));
+        }
+        for (key, cpus) in [("pipeline.chain_cpus", &p.chain_cpus), ("pipeline.support_cpus", &p.support_cpus)] {
+            for (i, c) in cpus.iter().enumerate() {
+                if *c >= 1024 {
+                    return Err(invalid(format!("{key}[{i}]"), "CPU numbers are 0..1024"));
+                }
+                if cpus[..i].contains(c) {
+                    return Err(invalid(format!("{key}[{i}]"), format!("CPU {c} is listed twice")));
+                }
+            }
+        }
 
         let ma = &self.master_acquisition;
         if ma.source == MasterSource::Replay && ma.replay_file.is_empty() {
@@ -678,6 +780,8 @@ impl Config {
         non_negative("stability.delay_master_to_slave_s", st.delay_master_to_slave_s)?;
         non_negative("stability.delay_slave_to_master_s", st.delay_slave_to_master_s)?;
 
+        positive("supervision.restart_window_s", self.supervision.restart_window_s)?;
+
         let w = &self.watchdog;
         if w.period_us == 0 || w.period_us > p.cycle_period_us {
             return Err(invalid(
@@ -728,6 +832,7 @@ impl Config {
             "drive_sim": self.drive_sim,
             "watchdog": self.watchdog,
             "stability": self.stability,
+            "supervision": self.supervision,
         })
     }
 }

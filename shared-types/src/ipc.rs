@@ -223,9 +223,22 @@ impl<T: ZeroCopySend + Debug + Copy + 'static> Outlet<T> {
 
     /// Publishes `value` (copied once into shared memory) and wakes the listeners.
     pub fn send(&self, value: T) -> Result<(), IpcError> {
+        self.publish(value)?;
+        self.notify()
+    }
+
+    /// Publishes `value` without waking anyone: the sample is visible to a polling subscriber at
+    /// once; call [`Outlet::notify`] afterwards for the listeners (e.g. after the cycle's
+    /// timestamp, so that the wake-ups are off the measured path).
+    pub fn publish(&self, value: T) -> Result<(), IpcError> {
         self.publisher
             .send_copy(value)
             .map_err(iox("send", "sample"))?;
+        Ok(())
+    }
+
+    /// Wakes the listeners of this topic (after one or more [`Outlet::publish`]).
+    pub fn notify(&self) -> Result<(), IpcError> {
         self.notifier.notify().map_err(iox("notify", "sample"))?;
         Ok(())
     }
@@ -271,6 +284,11 @@ impl<T: ZeroCopySend + Debug + Copy + 'static> Inlet<T> {
             Ok(None) => Ok(None),
             Err(e) => Err(iox("receive", "sample")(e)),
         }
+    }
+
+    /// Whether a sample is queued (no copy, no syscall: a look at the shared-memory queue).
+    pub fn has_samples(&self) -> bool {
+        self.subscriber.has_samples().unwrap_or(false)
     }
 
     /// Drains the queue and returns the newest sample and how many were dropped before it.
@@ -328,6 +346,58 @@ impl<T: ZeroCopySend + Debug + Copy + 'static> Inlet<T> {
     /// The wake-up listener (for attaching to a WaitSet).
     pub fn listener(&self) -> &iceoryx2::port::listener::Listener<Svc> {
         &self.listener
+    }
+}
+
+/// A subscriber without a wake-up listener: for inputs a process only samples (the latest
+/// safety state, drive feedback) and never waits on. Having no listener, it costs the producer no
+/// notification (each listener of an event is one datagram per `notify`).
+pub struct Reader<T: ZeroCopySend + Debug + 'static> {
+    subscriber: iceoryx2::port::subscriber::Subscriber<Svc, T, ()>,
+    _topic: Topic<T>,
+}
+
+impl<T: ZeroCopySend + Debug + Copy + 'static> Reader<T> {
+    /// Opens the topic and creates the subscriber.
+    pub fn open(
+        node: &Node<Svc>,
+        prefix: &str,
+        spec: &TopicSpec,
+        name: Option<&str>,
+    ) -> Result<Self, IpcError> {
+        let n = name.unwrap_or(spec.name);
+        let topic = topic::<T>(node, prefix, spec, name)?;
+        let subscriber = topic
+            .subscriber_builder()
+            .buffer_size(spec.buffer)
+            .create()
+            .map_err(iox("subscriber", n))?;
+        Ok(Self {
+            subscriber,
+            _topic: topic,
+        })
+    }
+
+    /// The next queued sample, oldest first.
+    pub fn receive(&self) -> Result<Option<T>, IpcError> {
+        match self.subscriber.receive() {
+            Ok(Some(s)) => Ok(Some(*s)),
+            Ok(None) => Ok(None),
+            Err(e) => Err(iox("receive", "sample")(e)),
+        }
+    }
+
+    /// Drains the queue and returns the newest sample and how many were dropped before it.
+    pub fn latest(&self) -> Result<(Option<T>, u32), IpcError> {
+        let mut last = None;
+        let mut skipped = 0u32;
+        while let Some(v) = self.receive()? {
+            if last.is_some() {
+                skipped = skipped.saturating_add(1);
+            }
+            last = Some(v);
+        }
+        Ok((last, skipped))
     }
 }
 

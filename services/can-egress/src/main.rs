@@ -5,16 +5,23 @@
 //!
 //! Timing: a step runs as soon as the cycle's command arrives (lowest latency); if none arrives
 //! within 1.5 cycles of the previous step, the step runs without one (the drives hold, SYNC keeps
-//! coming), so the bus never goes silent while this process lives.
+//! coming), so the bus never goes silent while this process lives. The wait for the command
+//! follows `pipeline.wait_strategy` ([`shell::Waiter`]); the deadline is the same either way.
+//!
+//! Latency: this process records the hop tendon -> egress and the end-to-end latency, master
+//! acquisition -> the cycle's last CAN frame written (`t_stage_ns[EGRESS]`, taken after the
+//! frames of every bus were handed to the backend: for `sim`, published in shared memory, where
+//! the drive simulators read them; the simulators are woken after the timestamp). A cycle whose
+//! end-to-end latency exceeds the period is a deadline miss; sequence gaps are lost samples.
 
 use anyhow::Context;
 use clap::Parser;
-use microhand::shell::{self, ServiceArgs, StatusReporter};
+use microhand::shell::{self, CpuClass, Latency, ServiceArgs, StatusReporter, Waiter};
 use microhand_can::backend::{CanBackend, SocketCanBackend};
 use microhand_can::master::Phase;
 use microhand_can::{CanFrame, Egress, EgressInput, FrameList, Permit};
 use microhand_types::config::CanBackend as BackendKind;
-use microhand_types::ipc::{self, Inlet, Outlet};
+use microhand_types::ipc::{self, Inlet, Outlet, Reader};
 use microhand_types::sample::{
     CanBatch, FeedbackSample, Header, MotorSample, SafetySample, stage,
 };
@@ -22,7 +29,6 @@ use microhand_types::time::{monotonic_ns, realtime_ns};
 use std::io::Write;
 use std::path::PathBuf;
 use std::sync::mpsc;
-use std::time::Duration;
 
 #[derive(Parser, Debug)]
 #[command(about = "MicroHand CAN egress (CANopen master, CiA 402 CSP)")]
@@ -51,7 +57,10 @@ impl CanBackend for SimBackend {
         let mut list = FrameList::new();
         let _ = list.extend_from_slice(frames);
         if let Some(o) = self.tx.get(bus) {
-            let _ = o.send(list.to_batch(self.header, bus as u32));
+            // Published (visible to the drive simulator) now; woken by `notify_all` after the
+            // cycle's timestamp. The batch carries its own publish time as the EGRESS stamp.
+            let header = self.header.stamped(stage::EGRESS, monotonic_ns());
+            let _ = o.publish(list.to_batch(header, bus as u32));
         }
         Ok(())
     }
@@ -69,6 +78,15 @@ impl CanBackend for SimBackend {
             }
         }
         Ok(())
+    }
+}
+
+impl SimBackend {
+    /// Wakes every bus's drive simulator (after the frames of all buses were published).
+    fn notify_all(&self) {
+        for o in &self.tx {
+            let _ = o.notify();
+        }
     }
 }
 
@@ -107,7 +125,7 @@ fn main() -> anyhow::Result<()> {
     let prefix = cfg.pipeline.service_prefix.clone();
     let node = ipc::node(&prefix, "can-egress")?;
     let motors = Inlet::<MotorSample>::open(&node, &prefix, &ipc::MOTORS, None)?;
-    let safety = Inlet::<SafetySample>::open(&node, &prefix, &ipc::SAFETY, None)?;
+    let safety = Reader::<SafetySample>::open(&node, &prefix, &ipc::SAFETY, None)?;
     let feedback = Outlet::<FeedbackSample>::open(&node, &prefix, &ipc::FEEDBACK, None)?;
     let mut status = StatusReporter::new(&node, &prefix, "can-egress")?;
     let buses = cfg.can.bus.len();
@@ -160,8 +178,15 @@ fn main() -> anyhow::Result<()> {
     let mut last_permit_ok = false;
     let mut stopping_cycles = 0u32;
     let mut last_generation: Option<u32> = None;
-    shell::apply_realtime(&cfg);
+    let mut last_fault_mask = 0u16;
+    let mut waiter = Waiter::new(&cfg);
+    let mut lat = Latency::new(&args.common, "can-egress", &[])?;
+    let hop = lat.ids.hops[stage::EGRESS - 1];
+    let (mut commands, mut deadline_misses, mut lost, mut idle_steps) = (0u64, 0u64, 0u64, 0u64);
+    let mut last_cmd_seq = 0u64;
+    shell::apply_realtime_as(&cfg, CpuClass::Chain);
     shell::announce_ready();
+    lat.start();
     loop {
         if shell::terminating(&term) {
             stopping_cycles += 1;
@@ -170,11 +195,14 @@ fn main() -> anyhow::Result<()> {
         let deadline = last_step + period + period / 2;
         let now0 = monotonic_ns();
         if now0 < deadline && stopping_cycles == 0 {
-            motors.wait(Duration::from_nanos(deadline - now0));
+            waiter.wait(&motors, deadline);
         }
-        let mut command = None;
+        let mut command: Option<MotorSample> = None;
         while let Ok(Some(m)) = motors.receive() {
             command = Some(m);
+        }
+        if let Some(c) = &command {
+            waiter.observe(&c.header);
         }
         if command.is_none() && monotonic_ns() < deadline && stopping_cycles == 0 {
             continue; // spurious wake-up
@@ -235,6 +263,9 @@ fn main() -> anyhow::Result<()> {
             }
         }
         let t_sent = monotonic_ns();
+        if let Backend::Sim(sim) = &backend {
+            sim.notify_all();
+        }
         let wall_sent = realtime_ns();
         if let Some((tx, _)) = &log_tx {
             for b in 0..buses {
@@ -248,6 +279,24 @@ fn main() -> anyhow::Result<()> {
         fb.header = fb.header.stamped(stage::EGRESS, t_sent);
         let _ = feedback.send(fb);
         last_step = now;
+        match &command {
+            Some(c) if stopping_cycles == 0 => {
+                let h = &fb.header;
+                commands += 1;
+                if last_cmd_seq != 0 && c.header.seq > last_cmd_seq {
+                    lost += c.header.seq - last_cmd_seq - 1;
+                }
+                last_cmd_seq = last_cmd_seq.max(c.header.seq);
+                lat.rec.record_interval(hop, h.t_stage_ns[stage::TENDON], t_sent);
+                lat.rec.record_interval(lat.ids.end_to_end, h.t_acquire_ns, t_sent);
+                if t_sent.saturating_sub(h.t_acquire_ns) > period {
+                    deadline_misses += 1;
+                }
+            }
+            None if stopping_cycles == 0 && commands > 0 => idle_steps += 1,
+            _ => {}
+        }
+        waiter.done(&motors);
         // State-change logging only.
         if report.phase != last_phase {
             tracing::info!(from = ?last_phase, to = ?report.phase, "egress phase");
@@ -267,8 +316,13 @@ fn main() -> anyhow::Result<()> {
         if let microhand_can::master::CommandVerdict::RejectedSeq { seq, last } = report.command {
             tracing::warn!(seq, last, "out-of-order motor command rejected");
         }
-        if report.fault_mask != 0 {
-            tracing::error!(fault_mask = report.fault_mask, "drive fault");
+        if report.fault_mask != last_fault_mask {
+            if report.fault_mask != 0 {
+                tracing::error!(fault_mask = report.fault_mask, "drive fault (latched until the operator's reset)");
+            } else {
+                tracing::info!("drive faults cleared");
+            }
+            last_fault_mask = report.fault_mask;
         }
         for (d, e) in report.emcy.iter().enumerate() {
             if let Some(e) = e {
@@ -291,6 +345,15 @@ fn main() -> anyhow::Result<()> {
     if log_dropped > 0 {
         tracing::warn!(log_dropped, "CAN log lines dropped (logger too slow)");
     }
+    lat.finish(&[
+        ("cycles", commands),
+        ("deadline_misses", deadline_misses),
+        ("lost", lost),
+        ("egress.idle_steps", idle_steps),
+        ("egress.steps", egress.counters().cycles),
+        ("polled.can-egress", waiter.polled),
+        ("poll_fallbacks.can-egress", waiter.fallbacks),
+    ]);
     tracing::info!(counters = ?egress.counters(), "CAN egress stopped (drives quick-stopped)");
     Ok(())
 }

@@ -5,11 +5,11 @@
 //! loss and the drives fault (latched).
 
 use clap::Parser;
-use microhand::shell::{self, ServiceArgs, StatusReporter};
+use microhand::shell::{self, CpuClass, Latency, ServiceArgs, StatusReporter};
 use microhand_can::FrameList;
 use microhand_drive_sim::Bus;
 use microhand_types::ipc::{self, Inlet, Outlet};
-use microhand_types::sample::{CanBatch, Header};
+use microhand_types::sample::{CanBatch, Header, stage};
 use microhand_types::time::monotonic_ns;
 use std::time::Duration;
 
@@ -40,13 +40,22 @@ fn main() -> anyhow::Result<()> {
     let mut rejected = 0u64;
     let mut faults_seen = 0u64;
     tracing::info!(bus = args.bus, interface = %cfg.can.bus[args.bus].interface, drives = bus.drives().len(), "drive simulator starting");
-    shell::apply_realtime(&cfg);
+    // This process records the bus hop: the egress's publish of the batch -> its receipt here
+    // (t_stage_ns[FEEDBACK] - t_stage_ns[EGRESS]); one value per bus and cycle.
+    let mut lat = Latency::new(&args.common, &role, &[])?;
+    let hop = lat.ids.hops[stage::FEEDBACK - 1];
+    shell::apply_realtime_as(&cfg, CpuClass::Support);
     shell::announce_ready();
+    lat.start();
     while !shell::terminating(&term) {
         let woke = rx.wait(period);
         let mut header = Header::default();
         let mut any = false;
         while let Ok(Some(batch)) = rx.receive() {
+            let t_egress = batch.header.t_stage_ns[stage::EGRESS];
+            if t_egress != 0 {
+                lat.rec.record_interval(hop, t_egress, monotonic_ns());
+            }
             let (frames, bad) = FrameList::from_batch(&batch);
             rejected += u64::from(bad);
             header = batch.header;
@@ -72,6 +81,7 @@ fn main() -> anyhow::Result<()> {
         }
         status.cycle(monotonic_ns(), rejected);
     }
+    lat.finish(&[]);
     tracing::info!(bus = args.bus, "drive simulator stopped");
     Ok(())
 }

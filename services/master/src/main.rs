@@ -3,12 +3,15 @@
 
 use anyhow::Context;
 use clap::Parser;
-use microhand::shell::{self, ServiceArgs, StatusReporter};
+use microhand::shell::{self, CpuClass, Latency, ServiceArgs, StatusReporter};
 use microhand_master::{Acquisition, ArmInput, datagram, replay::Replay, synthetic::Script};
 use microhand_types::config::MasterSource;
 use microhand_types::ipc::{self, Outlet};
-use microhand_types::sample::{ARMS, MasterSample};
+use microhand_types::sample::{ARMS, MasterSample, stage};
 use microhand_types::time::{monotonic_ns, sleep_until_ns};
+
+/// Histogram of the master's wake-up lateness (actual wake-up minus the absolute deadline).
+const WAKE_LATENESS: &str = "master.wake_lateness";
 
 #[derive(Parser, Debug)]
 #[command(about = "MicroHand master acquisition")]
@@ -63,11 +66,18 @@ fn main() -> anyhow::Result<()> {
     let mut next = t0 + period;
     let mut buf = [0u8; 256];
     let mut last_err = [0u32; ARMS];
-    shell::apply_realtime(&cfg);
+    // The master records its cycle period (jitter), how late it woke, and acquisition -> publish.
+    let mut lat = Latency::new(&args.common, "master", &[WAKE_LATENESS])?;
+    let wake_id = lat.id(WAKE_LATENESS)?;
+    let (mut cycles, mut skips) = (0u64, 0u64);
+    shell::apply_realtime_as(&cfg, CpuClass::Chain);
     shell::announce_ready();
+    lat.start();
     while !shell::terminating(&term) {
         sleep_until_ns(next);
         let now = monotonic_ns();
+        lat.rec.record_cycle(now);
+        lat.rec.record_interval(wake_id, next, now);
         let t_s = (now - t0) as f64 * 1e-9;
         let mut inputs = [ArmInput::NoNews; ARMS];
         match &mut source {
@@ -118,7 +128,18 @@ fn main() -> anyhow::Result<()> {
                 }
             }
         }
-        let sample = acq.step(&inputs, now);
+        let mut sample = acq.step(&inputs, now);
+        // t_stage_ns[MASTER] is the publish time (acquisition is t_acquire_ns).
+        sample.header = sample.header.stamped(stage::MASTER, monotonic_ns());
+        if let Err(e) = outlet.send(sample) {
+            tracing::error!(error = %e, "publish failed");
+        }
+        cycles += 1;
+        lat.rec.record_interval(
+            lat.ids.acquire_to_master,
+            sample.header.t_acquire_ns,
+            sample.header.t_stage_ns[stage::MASTER],
+        );
         for arm in 0..ARMS {
             let e = sample.arms[arm].error;
             if e != last_err[arm] {
@@ -130,16 +151,15 @@ fn main() -> anyhow::Result<()> {
                 last_err[arm] = e;
             }
         }
-        if let Err(e) = outlet.send(sample) {
-            tracing::error!(error = %e, "publish failed");
-        }
         status.cycle(now, acq.rejected());
         next += period;
         if now > next + 10 * period {
             // Far behind (host stall): skip the lost cycles instead of bursting.
             next = now + period;
+            skips += 1;
         }
     }
+    lat.finish(&[("master.cycles", cycles), ("master.skips", skips)]);
     tracing::info!("master acquisition stopped");
     Ok(())
 }

@@ -23,8 +23,8 @@
 //! assert!(q.iter().zip(back.iter()).all(|(a, b)| (a - b).abs() < 1e-9));
 //! ```
 
-use crate::subproblems::{subproblem2, subproblem3, wrap_angle};
-use core::f64::consts::{FRAC_PI_2, TAU};
+use crate::subproblems::{subproblem1, subproblem2_points, subproblem3, wrap_angle};
+use core::f64::consts::TAU;
 use microhand_types::config::{SlaveGeometry, SlaveLimits};
 use microhand_types::screw::{Rigid, prismatic, revolute};
 use nalgebra::{Matrix3, Vector3};
@@ -130,10 +130,8 @@ fn max_abs(m: &Matrix3<f64>) -> f64 {
     m.iter().fold(0.0f64, |a, v| a.max(v.abs()))
 }
 
-/// Rz(a) Ry(b) Rx(c), the wrist rotation of eq. 17 (a, b in rad; `(sc, cc)` = sin, cos of c).
-fn rzyx(a: f64, b: f64, (sc, cc): (f64, f64)) -> Matrix3<f64> {
-    let (sa, ca) = a.sin_cos();
-    let (sb, cb) = b.sin_cos();
+/// Rz(a) Ry(b) Rx(c), the wrist rotation of eq. 17, from the (sin, cos) of a, b and c.
+fn rzyx((sa, ca): (f64, f64), (sb, cb): (f64, f64), (sc, cc): (f64, f64)) -> Matrix3<f64> {
     Matrix3::new(
         ca * cb,
         ca * sb * sc - sa * cc,
@@ -174,12 +172,21 @@ impl SlaveKinematics {
     /// checked by [`Self::check_joints`]). Returns the tool frame in S, position in m. NaN in
     /// `q` propagates: check first. Per-cycle, allocation-free.
     pub fn fk(&self, q: &[f64; 6]) -> Rigid {
-        let (s1, c1) = q[0].sin_cos();
-        let (s2, c2) = q[1].sin_cos();
-        let t3 = q[2];
-        let (s4, c4) = q[3].sin_cos();
-        let (s5, c5) = q[4].sin_cos();
-        let (s6, c6) = q[5].sin_cos();
+        let sc = [
+            q[0].sin_cos(),
+            q[1].sin_cos(),
+            (0.0, 1.0),
+            q[3].sin_cos(),
+            q[4].sin_cos(),
+            q[5].sin_cos(),
+        ];
+        self.closed_form(&sc, q[2])
+    }
+
+    /// Appendix 2 from the (sin, cos) of theta1, theta2, theta4, theta5, theta6 (`sc[2]` is
+    /// unused) and theta3 in m: the body of [`Self::fk`], shared with the IK's own check.
+    fn closed_form(&self, sc: &[(f64, f64); 6], t3: f64) -> Rigid {
+        let [(s1, c1), (s2, c2), _, (s4, c4), (s5, c5), (s6, c6)] = *sc;
         // The appendix entries as printed.
         let r11 = c2 * c4 * c5 - s2 * s5;
         let r12 = s1 * s2 * c4 * c5 + c1 * s4 * c5 + s1 * c2 * s5;
@@ -430,13 +437,20 @@ impl SlaveKinematics {
             // p_r2 = e^{-xi6 t6} p2 = p6 + Rx(-t6) (p2 - p6), p2 - p6 = (l5, 0, -l5).
             let pr2 = p6 + Vector3::new(self.l5, -self.l5 * sc6.0, -self.l5 * sc6.1);
             let q2 = g1.apply(&pr2);
-            let sols45 = subproblem2(&z, &y, &pw, &p2, &q2).ok_or(IkError::DegenerateWrist)?;
-            for &(t4, t5) in sols45.iter() {
-                // The root with cos(theta5) <= 0 puts the jaw axis on the wrong side (2 l5 off).
-                if t5.abs() >= FRAC_PI_2 {
+            let points =
+                subproblem2_points(&z, &y, &pw, &p2, &q2).ok_or(IkError::DegenerateWrist)?;
+            for c in points.iter() {
+                // Subproblem 2's intermediate point is c = p_w + Ry(t5) (l5 x), whose x offset is
+                // l5 cos(t5): the branch with cos(t5) <= 0 puts the jaw axis on the wrong side
+                // (2 l5 off, see above) and is skipped before any trigonometry.
+                if c.x - pw.x <= 0.0 {
                     continue;
                 }
-                let wrist_err = max_abs(&(rzyx(t4, t5, sc6) - g1.r));
+                let t5 = subproblem1(&y, &pw, &p2, c).ok_or(IkError::DegenerateWrist)?;
+                let t4 = subproblem1(&z, &pw, c, &q2).ok_or(IkError::DegenerateWrist)?;
+                let sc4 = t4.sin_cos();
+                let sc5 = t5.sin_cos();
+                let wrist_err = max_abs(&(rzyx(sc4, sc5, sc6) - g1.r));
                 if wrist_err.is_nan() || wrist_err > RESIDUAL_ROT_TOL {
                     continue;
                 }
@@ -449,7 +463,8 @@ impl SlaveKinematics {
                     self.wrap_into(5, t6, near[5]),
                 ];
                 let limits = self.limit(&mut q, 3..6);
-                let check = self.fk(&q);
+                // FK of the candidate (appendix 2 with the sines and cosines of its angles).
+                let check = self.closed_form(&[(s1, c1), (s2, c2), (0.0, 1.0), sc4, sc5, sc6], t3);
                 let pos_err = (check.p - goal.p).norm();
                 let rot_err = max_abs(&(check.r - goal.r));
                 if !(pos_err <= RESIDUAL_POS_TOL_M && rot_err <= RESIDUAL_ROT_TOL) {

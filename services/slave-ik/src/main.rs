@@ -3,15 +3,14 @@
 //! the drives are stopped.
 
 use clap::Parser;
-use microhand::shell::{self, ServiceArgs, StatusReporter};
+use microhand::shell::{self, CpuClass, Latency, ServiceArgs, StatusReporter, Waiter};
 use microhand_slave_ik::stage::IkStage;
 use microhand_tendon::stage::FeedbackDecoder;
-use microhand_types::ipc::{self, Inlet, Outlet};
+use microhand_types::ipc::{self, Inlet, Outlet, Reader};
 use microhand_types::sample::{
-    ARMS, DRIVES_PER_ARM, FeedbackSample, JointSample, SafetySample, TargetSample, flags,
+    ARMS, DRIVES_PER_ARM, FeedbackSample, JointSample, SafetySample, TargetSample, flags, stage,
 };
 use microhand_types::time::monotonic_ns;
-use std::time::Duration;
 
 #[derive(Parser, Debug)]
 #[command(about = "MicroHand slave inverse kinematics")]
@@ -30,24 +29,30 @@ fn main() -> anyhow::Result<()> {
     let prefix = &cfg.pipeline.service_prefix;
     let node = ipc::node(prefix, "slave-ik")?;
     let targets = Inlet::<TargetSample>::open(&node, prefix, &ipc::TARGET, None)?;
-    let safety = Inlet::<SafetySample>::open(&node, prefix, &ipc::SAFETY, None)?;
-    let feedback = Inlet::<FeedbackSample>::open(&node, prefix, &ipc::FEEDBACK, None)?;
+    let safety = Reader::<SafetySample>::open(&node, prefix, &ipc::SAFETY, None)?;
+    let feedback = Reader::<FeedbackSample>::open(&node, prefix, &ipc::FEEDBACK, None)?;
     let outlet = Outlet::<JointSample>::open(&node, prefix, &ipc::JOINTS, None)?;
     let mut status = StatusReporter::new(&node, prefix, "slave-ik")?;
-    let timeout = Duration::from_nanos(2 * cfg.cycle_ns());
+    let timeout_ns = 2 * cfg.cycle_ns();
+    let mut waiter = Waiter::new(&cfg);
+    // This process records the hop that ends at it: teleop publish -> slave IK publish.
+    let mut lat = Latency::new(&args.common, "slave-ik", &[])?;
+    let hop = lat.ids.hops[stage::SLAVE_IK - 1];
+    let mut gaps = 0u64;
     let mut permitted = false;
     let mut last_seq = 0u64;
     let mut last_err = [0u32; ARMS];
-    shell::apply_realtime(&cfg);
+    shell::apply_realtime_as(&cfg, CpuClass::Chain);
     shell::announce_ready();
+    lat.start();
     while !shell::terminating(&term) {
-        targets.wait(timeout);
+        waiter.wait(&targets, monotonic_ns() + timeout_ns);
         if let Ok((Some(s), _)) = safety.latest() {
             permitted = s.motion_permitted == 1;
         }
         if let Ok((Some(fb), _)) = feedback.latest() {
             for arm in 0..ARMS {
-                if (!permitted || !stage.is_seeded(arm)) && fb.all_enabled == 1 {
+                if (!permitted || !stage.is_seeded(arm)) && fb.drives.iter().all(|d| d.fresh == 1) {
                     let mut c = [0i32; DRIVES_PER_ARM];
                     for (k, d) in fb.drives[arm * DRIVES_PER_ARM..(arm + 1) * DRIVES_PER_ARM]
                         .iter()
@@ -66,9 +71,21 @@ fn main() -> anyhow::Result<()> {
                 tracing::warn!(seq = t.header.seq, last_seq, "out-of-order target dropped");
                 continue;
             }
+            if last_seq != 0 {
+                gaps += t.header.seq - last_seq - 1;
+            }
             last_seq = t.header.seq;
+            waiter.observe(&t.header);
             let now = monotonic_ns();
-            let out = stage.step(&t, now);
+            let mut out = stage.step(&t, now);
+            // Publish first (the logging below is off the cycle's path); t_stage_ns is the
+            // publish time.
+            out.header = out.header.stamped(stage::SLAVE_IK, monotonic_ns());
+            if let Err(e) = outlet.send(out) {
+                tracing::error!(error = %e, "publish failed");
+            }
+            let h = &out.header;
+            lat.rec.record_interval(hop, h.t_stage_ns[stage::TELEOP], h.t_stage_ns[stage::SLAVE_IK]);
             for arm in 0..ARMS {
                 let a = &out.arms[arm];
                 let e = if a.flags & flags::INPUT_REJECTED != 0 { a.error.max(1) } else { 0 };
@@ -81,13 +98,16 @@ fn main() -> anyhow::Result<()> {
                     last_err[arm] = e;
                 }
             }
-            if let Err(e) = outlet.send(out) {
-                tracing::error!(error = %e, "publish failed");
-            }
             status.cycle(now, stage.failures);
         }
+        waiter.done(&targets);
         status.tick(monotonic_ns());
     }
+    lat.finish(&[
+        ("gaps.slave-ik", gaps),
+        ("polled.slave-ik", waiter.polled),
+        ("poll_fallbacks.slave-ik", waiter.fallbacks),
+    ]);
     tracing::info!(failures = stage.failures, limited = stage.limited, "slave IK stopped");
     Ok(())
 }

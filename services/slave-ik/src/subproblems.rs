@@ -114,33 +114,32 @@ pub fn subproblem1(
     let v = q - r;
     let up = project(w, &u);
     let vp = project(w, &v);
-    let scale = u.norm().max(v.norm());
-    let tol = DEGENERATE_REL * scale;
-    if !(up.norm() > tol && vp.norm() > tol) {
+    // Squared lengths against the squared tolerance: no square roots on the per-cycle path.
+    let tol2 = DEGENERATE_REL * DEGENERATE_REL * u.norm_squared().max(v.norm_squared());
+    if !(up.norm_squared() > tol2 && vp.norm_squared() > tol2) {
         return None;
     }
     Some(w.dot(&up.cross(&vp)).atan2(up.dot(&vp)))
 }
 
-/// Subproblem 2 (Murray 3.3.2, eq. 21 of the paper): the angles (theta1, theta2) with
-/// e^{xi1 theta1} e^{xi2 theta2} p = q for two revolute twists whose unit axes `w1`, `w2` meet at
-/// the point `r`.
+/// The intermediate points of subproblem 2 (Murray 3.3.2, eq. 21 of the paper): the points c
+/// with c = e^{xi2 theta2} p and q = e^{xi1 theta1} c, for two revolute twists whose unit axes
+/// `w1`, `w2` meet at the point `r`.
 ///
-/// `w1`, `w2`: unit axes, not parallel; `r`, `p`, `q`: points, m. With u = p - r, v = q - r the
-/// intermediate point c = r + z, z = alpha w1 + beta w2 + gamma (w1 x w2), has
-/// alpha = ((w1.w2) w2.u - w1.v) / ((w1.w2)^2 - 1), beta = ((w1.w2) w1.v - w2.u) / ((w1.w2)^2 - 1),
-/// gamma^2 = (|u|^2 - alpha^2 - beta^2 - 2 alpha beta w1.w2) / |w1 x w2|^2; then theta2 is
-/// subproblem 1 from p to c about w2 and theta1 subproblem 1 from c to q about w1.
-/// Returns 0 solutions when |u| and |v| differ (relative 1e-9) or gamma^2 < 0 (q not reachable), 1 when gamma = 0 (tangent), else 2,
-/// each as (theta1, theta2) in rad. `None` when the axes are parallel or a subproblem 1 is
-/// degenerate (p or c on an axis).
-pub fn subproblem2(
+/// `w1`, `w2`: unit axes, not parallel; `r`, `p`, `q`: points, m. With u = p - r, v = q - r,
+/// c = r + alpha w1 + beta w2 + gamma (w1 x w2) where
+/// alpha = ((w1.w2) w2.u - w1.v) / ((w1.w2)^2 - 1), beta = ((w1.w2) w1.v - w2.u) / ((w1.w2)^2 - 1)
+/// and gamma^2 = (|u|^2 - alpha^2 - beta^2 - 2 alpha beta w1.w2) / |w1 x w2|^2.
+/// Returns 0 points when |u| and |v| differ (relative 1e-9) or gamma^2 < 0 (q not reachable),
+/// 1 when gamma = 0 (tangent), else 2 (gamma > 0 first). `None` when the axes are parallel.
+/// Lets a caller that knows which branch it needs solve only that one (two subproblems 1).
+pub fn subproblem2_points(
     w1: &Vector3<f64>,
     w2: &Vector3<f64>,
     r: &Vector3<f64>,
     p: &Vector3<f64>,
     q: &Vector3<f64>,
-) -> Option<Solutions<(f64, f64)>> {
+) -> Option<Solutions<Vector3<f64>>> {
     let u = p - r;
     let v = q - r;
     let a = w1.dot(w2);
@@ -160,19 +159,42 @@ pub fn subproblem2(
     }
     let gamma2 = (u2 - alpha * alpha - beta * beta - 2.0 * alpha * beta * a) / cross2;
     let tol = TANGENT_REL * u2.max(v2);
-    let solve = |gamma: f64| -> Option<(f64, f64)> {
-        let c = r + w1 * alpha + w2 * beta + cross * gamma;
-        let theta2 = subproblem1(w2, r, p, &c)?;
-        let theta1 = subproblem1(w1, r, &c, q)?;
-        Some((theta1, theta2))
-    };
+    let base = r + w1 * alpha + w2 * beta;
     if gamma2 < -tol {
         Some(Solutions::none())
     } else if gamma2 <= tol {
-        solve(0.0).map(Solutions::one)
+        Some(Solutions::one(base))
     } else {
-        let g = gamma2.sqrt();
-        Some(Solutions::two(solve(g)?, solve(-g)?))
+        let g = cross * gamma2.sqrt();
+        Some(Solutions::two(base + g, base - g))
+    }
+}
+
+/// Subproblem 2 (Murray 3.3.2, eq. 21 of the paper): the angles (theta1, theta2) with
+/// e^{xi1 theta1} e^{xi2 theta2} p = q for two revolute twists whose unit axes `w1`, `w2` meet at
+/// the point `r`.
+///
+/// `w1`, `w2`: unit axes, not parallel; `r`, `p`, `q`: points, m. For each intermediate point c
+/// of [`subproblem2_points`], theta2 is subproblem 1 from p to c about w2 and theta1 subproblem 1
+/// from c to q about w1. Returns 0, 1 (tangent) or 2 solutions, each (theta1, theta2) in rad.
+/// `None` when the axes are parallel or a subproblem 1 is degenerate (p or c on an axis).
+pub fn subproblem2(
+    w1: &Vector3<f64>,
+    w2: &Vector3<f64>,
+    r: &Vector3<f64>,
+    p: &Vector3<f64>,
+    q: &Vector3<f64>,
+) -> Option<Solutions<(f64, f64)>> {
+    let points = subproblem2_points(w1, w2, r, p, q)?;
+    let solve = |c: &Vector3<f64>| -> Option<(f64, f64)> {
+        let theta2 = subproblem1(w2, r, p, c)?;
+        let theta1 = subproblem1(w1, r, c, q)?;
+        Some((theta1, theta2))
+    };
+    match points.as_slice() {
+        [c] => solve(c).map(Solutions::one),
+        [c1, c2] => Some(Solutions::two(solve(c1)?, solve(c2)?)),
+        _ => Some(Solutions::none()),
     }
 }
 
@@ -199,16 +221,15 @@ pub fn subproblem3(
     let v = q - r;
     let up = project(w, &u);
     let vp = project(w, &v);
-    let (nu, nv) = (up.norm(), vp.norm());
-    let scale = u.norm().max(v.norm());
-    let tol = DEGENERATE_REL * scale;
-    if !(nu > tol && nv > tol) {
+    let (nu2, nv2) = (up.norm_squared(), vp.norm_squared());
+    let tol2 = DEGENERATE_REL * DEGENERATE_REL * u.norm_squared().max(v.norm_squared());
+    if !(nu2 > tol2 && nv2 > tol2) {
         return None;
     }
     let axial = w.dot(&(p - q));
     let delta_p2 = delta * delta - axial * axial;
     let theta0 = w.dot(&up.cross(&vp)).atan2(up.dot(&vp));
-    let cos_phi = (nu * nu + nv * nv - delta_p2) / (2.0 * nu * nv);
+    let cos_phi = (nu2 + nv2 - delta_p2) / (2.0 * (nu2 * nv2).sqrt());
     if !cos_phi.is_finite() {
         return None;
     }
@@ -370,6 +391,24 @@ mod tests {
             )
             .is_none()
         );
+    }
+
+    #[test]
+    fn subproblem2_points_hand_worked() {
+        // p = (0, 0, 1) about y to c, then about z onto q = (0, 1, 0): c = (+-1, 0, 0).
+        let pts = subproblem2_points(
+            &Vector3::z(),
+            &Vector3::y(),
+            &v(0.0, 0.0, 0.0),
+            &v(0.0, 0.0, 1.0),
+            &v(0.0, 1.0, 0.0),
+        )
+        .unwrap();
+        let mut xs: Vec<f64> = pts.iter().map(|c| c.x).collect();
+        xs.sort_by(f64::total_cmp);
+        assert_eq!(xs.len(), 2);
+        assert!((xs[0] + 1.0).abs() < 1e-12 && (xs[1] - 1.0).abs() < 1e-12);
+        assert!(pts.iter().all(|c| c.y.abs() < 1e-12 && c.z.abs() < 1e-12));
     }
 
     #[test]

@@ -3,16 +3,15 @@
 //! slave's measured pose for holding and engagement.
 
 use clap::Parser;
-use microhand::shell::{self, ServiceArgs, StatusReporter};
+use microhand::shell::{self, CpuClass, Latency, ServiceArgs, StatusReporter, Waiter};
 use microhand_slave_ik::kinematics::SlaveKinematics;
 use microhand_teleop::Teleop;
 use microhand_tendon::stage::FeedbackDecoder;
-use microhand_types::ipc::{self, Inlet, Outlet};
+use microhand_types::ipc::{self, Inlet, Outlet, Reader};
 use microhand_types::sample::{
-    ARMS, DRIVES_PER_ARM, FeedbackSample, MasterSample, Pose, SafetySample, TargetSample,
+    ARMS, DRIVES_PER_ARM, FeedbackSample, MasterSample, Pose, SafetySample, TargetSample, stage,
 };
 use microhand_types::time::monotonic_ns;
-use std::time::Duration;
 
 #[derive(Parser, Debug)]
 #[command(about = "MicroHand teleoperation mapping")]
@@ -32,19 +31,25 @@ fn main() -> anyhow::Result<()> {
     let prefix = &cfg.pipeline.service_prefix;
     let node = ipc::node(prefix, "teleop")?;
     let master = Inlet::<MasterSample>::open(&node, prefix, &ipc::MASTER, None)?;
-    let safety = Inlet::<SafetySample>::open(&node, prefix, &ipc::SAFETY, None)?;
-    let feedback = Inlet::<FeedbackSample>::open(&node, prefix, &ipc::FEEDBACK, None)?;
+    let safety = Reader::<SafetySample>::open(&node, prefix, &ipc::SAFETY, None)?;
+    let feedback = Reader::<FeedbackSample>::open(&node, prefix, &ipc::FEEDBACK, None)?;
     let outlet = Outlet::<TargetSample>::open(&node, prefix, &ipc::TARGET, None)?;
     let mut status = StatusReporter::new(&node, prefix, "teleop")?;
-    let timeout = Duration::from_nanos(2 * cfg.cycle_ns());
+    let timeout_ns = 2 * cfg.cycle_ns();
+    let mut waiter = Waiter::new(&cfg);
+    // This process records the hop that ends at it: master publish -> teleop publish.
+    let mut lat = Latency::new(&args.common, "teleop", &[])?;
+    let hop = lat.ids.hops[stage::TELEOP - 1];
+    let mut gaps = 0u64;
     let mut last_safety: Option<SafetySample> = None;
     let mut last_seq = 0u64;
     let mut errors = 0u64;
     tracing::info!(scale = teleop.motion_scale(), mode = ?cfg.teleop.orientation_mode, "teleop starting");
-    shell::apply_realtime(&cfg);
+    shell::apply_realtime_as(&cfg, CpuClass::Chain);
     shell::announce_ready();
+    lat.start();
     while !shell::terminating(&term) {
-        master.wait(timeout);
+        waiter.wait(&master, monotonic_ns() + timeout_ns);
         if let Ok((Some(s), _)) = safety.latest() {
             last_safety = Some(s);
         }
@@ -54,7 +59,7 @@ fn main() -> anyhow::Result<()> {
                 for (k, d) in fb.drives[arm * DRIVES_PER_ARM..(arm + 1) * DRIVES_PER_ARM].iter().enumerate() {
                     c[k] = d.actual_counts;
                 }
-                if fb.all_enabled == 1 {
+                if fb.drives.iter().all(|d| d.fresh == 1) {
                     if let Some((q, grip)) = decoder.joints(&c) {
                         let g = kin.fk(&q);
                         teleop.observe_slave(arm, &Pose::from_parts(&g.r, &g.p), grip);
@@ -68,10 +73,22 @@ fn main() -> anyhow::Result<()> {
                 tracing::warn!(seq = m.header.seq, last_seq, "out-of-order master sample dropped");
                 continue;
             }
+            if last_seq != 0 {
+                gaps += m.header.seq - last_seq - 1;
+            }
             last_seq = m.header.seq;
+            waiter.observe(&m.header);
             let now = monotonic_ns();
             let before: [_; ARMS] = [teleop.state(0), teleop.state(1)];
-            let (out, ev) = teleop.step(&m, last_safety.as_ref(), now);
+            let (mut out, ev) = teleop.step(&m, last_safety.as_ref(), now);
+            // Publish first (the logging below is off the cycle's path); t_stage_ns is the
+            // publish time.
+            out.header = out.header.stamped(stage::TELEOP, monotonic_ns());
+            if let Err(e) = outlet.send(out) {
+                tracing::error!(error = %e, "publish failed");
+            }
+            let h = &out.header;
+            lat.rec.record_interval(hop, h.t_stage_ns[stage::MASTER], h.t_stage_ns[stage::TELEOP]);
             for arm in 0..ARMS {
                 if ev.engaged[arm] {
                     tracing::info!(arm, "engaged");
@@ -92,13 +109,16 @@ fn main() -> anyhow::Result<()> {
                     }
                 }
             }
-            if let Err(e) = outlet.send(out) {
-                tracing::error!(error = %e, "publish failed");
-            }
             status.cycle(now, errors);
         }
+        waiter.done(&master);
         status.tick(monotonic_ns());
     }
+    lat.finish(&[
+        ("gaps.teleop", gaps),
+        ("polled.teleop", waiter.polled),
+        ("poll_fallbacks.teleop", waiter.fallbacks),
+    ]);
     tracing::info!("teleop stopped");
     Ok(())
 }

@@ -3,12 +3,11 @@
 //! the drive targets in encoder counts.
 
 use clap::Parser;
-use microhand::shell::{self, ServiceArgs, StatusReporter};
+use microhand::shell::{self, CpuClass, Latency, ServiceArgs, StatusReporter, Waiter};
 use microhand_tendon::stage::TendonStage;
 use microhand_types::ipc::{self, Inlet, Outlet};
-use microhand_types::sample::{ARMS, JointSample, MotorSample};
+use microhand_types::sample::{ARMS, JointSample, MotorSample, stage};
 use microhand_types::time::monotonic_ns;
-use std::time::Duration;
 
 #[derive(Parser, Debug)]
 #[command(about = "MicroHand tendon allocation")]
@@ -28,21 +27,39 @@ fn main() -> anyhow::Result<()> {
     let joints = Inlet::<JointSample>::open(&node, prefix, &ipc::JOINTS, None)?;
     let outlet = Outlet::<MotorSample>::open(&node, prefix, &ipc::MOTORS, None)?;
     let mut status = StatusReporter::new(&node, prefix, "tendon")?;
-    let timeout = Duration::from_nanos(2 * cfg.cycle_ns());
+    let timeout_ns = 2 * cfg.cycle_ns();
+    let mut waiter = Waiter::new(&cfg);
+    // This process records the hop that ends at it: slave IK publish -> tendon publish.
+    let mut lat = Latency::new(&args.common, "tendon", &[])?;
+    let hop = lat.ids.hops[stage::TENDON - 1];
+    let mut gaps = 0u64;
     let mut last_seq = 0u64;
     let mut last_err = [0u32; ARMS];
-    shell::apply_realtime(&cfg);
+    shell::apply_realtime_as(&cfg, CpuClass::Chain);
     shell::announce_ready();
+    lat.start();
     while !shell::terminating(&term) {
-        joints.wait(timeout);
+        waiter.wait(&joints, monotonic_ns() + timeout_ns);
         while let Ok(Some(j)) = joints.receive() {
             if j.header.seq <= last_seq {
                 tracing::warn!(seq = j.header.seq, last_seq, "out-of-order joint sample dropped");
                 continue;
             }
+            if last_seq != 0 {
+                gaps += j.header.seq - last_seq - 1;
+            }
             last_seq = j.header.seq;
+            waiter.observe(&j.header);
             let now = monotonic_ns();
-            let out = stage.step(&j, now);
+            let mut out = stage.step(&j, now);
+            // Publish first (the logging below is off the cycle's path); t_stage_ns is the
+            // publish time.
+            out.header = out.header.stamped(stage::TENDON, monotonic_ns());
+            if let Err(e) = outlet.send(out) {
+                tracing::error!(error = %e, "publish failed");
+            }
+            let h = &out.header;
+            lat.rec.record_interval(hop, h.t_stage_ns[stage::SLAVE_IK], h.t_stage_ns[stage::TENDON]);
             for arm in 0..ARMS {
                 let e = out.arms[arm].error;
                 let refused = out.arms[arm].flags & microhand_types::sample::flags::TENDON_RESIDUAL != 0;
@@ -52,13 +69,16 @@ fn main() -> anyhow::Result<()> {
                 }
                 last_err[arm] = e;
             }
-            if let Err(e) = outlet.send(out) {
-                tracing::error!(error = %e, "publish failed");
-            }
             status.cycle(now, stage.failures);
         }
+        waiter.done(&joints);
         status.tick(monotonic_ns());
     }
+    lat.finish(&[
+        ("gaps.tendon", gaps),
+        ("polled.tendon", waiter.polled),
+        ("poll_fallbacks.tendon", waiter.fallbacks),
+    ]);
     tracing::info!(failures = stage.failures, "tendon allocation stopped");
     Ok(())
 }

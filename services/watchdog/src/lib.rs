@@ -83,7 +83,13 @@ pub struct Watchdog {
     sources: [Option<Source>; MAX_SOURCES],
     scale_range: [f64; 2],
     permitted: bool,
+    drive_grace_until_ns: u64,
 }
+
+/// After a reset the drives get this long to clear their faults (the egress sends the fault
+/// reset edge and re-enables them); meanwhile a drive fault does not latch again, but motion is
+/// not permitted either.
+pub const DRIVE_RESET_GRACE_NS: u64 = 300_000_000;
 
 impl Watchdog {
     /// A watchdog with the configured stage timeout.
@@ -97,7 +103,14 @@ impl Watchdog {
             sources: [None; MAX_SOURCES],
             scale_range: cfg.teleop.motion_scale_range,
             permitted: false,
+            drive_grace_until_ns: 0,
         }
+    }
+
+    /// Latches an e-stop (e.g. a restarted watchdog starts latched: it cannot know what happened
+    /// while it was away). Cleared only by `reset`.
+    pub fn latch(&mut self, bits: u32) {
+        self.latched |= bits;
     }
 
     /// Latched e-stop reasons (0 = none).
@@ -172,12 +185,15 @@ impl Watchdog {
                 if self.latched == 0 {
                     return Outcome::Refused("nothing to reset");
                 }
+                // A drive fault is cleared by the reset itself (the egress sends the drives the
+                // fault reset edge on the new generation); any other cause must be gone.
                 let (bits, _) = self.faults(obs, now_ns);
-                if bits != 0 {
+                if bits & !reason::DRIVE_FAULT != 0 {
                     return Outcome::Refused("the fault persists");
                 }
                 self.latched = 0;
                 self.generation = self.generation.wrapping_add(1);
+                self.drive_grace_until_ns = now_ns + DRIVE_RESET_GRACE_NS;
                 Outcome::Accepted("reset: the operator must engage again")
             }
             command::CLUTCH => {
@@ -224,7 +240,12 @@ impl Watchdog {
                 self.seen[i] = true;
             }
         }
-        let (bits, stage) = self.faults(obs, now_ns);
+        let (mut bits, stage) = self.faults(obs, now_ns);
+        let in_grace = now_ns < self.drive_grace_until_ns;
+        let drive_wait = in_grace && bits & reason::DRIVE_FAULT != 0;
+        if in_grace {
+            bits &= !reason::DRIVE_FAULT;
+        }
         let new = bits & !self.latched;
         if new != 0 {
             tr.latched = new;
@@ -239,7 +260,7 @@ impl Watchdog {
             .filter(|s| s.scale > 0.0)
             .map(|s| s.scale)
             .fold(0.0, |a: f64, b| if a == 0.0 { b } else { a.min(b) });
-        let permitted = self.latched == 0 && ready && !hold;
+        let permitted = self.latched == 0 && ready && !hold && !drive_wait;
         if permitted != self.permitted {
             tr.permitted = Some(permitted);
             self.permitted = permitted;
@@ -425,6 +446,31 @@ mod tests {
         // sources are full, yet an e-stop is never refused
         assert!(matches!(w.command(&cmd(command::ESTOP, 0.0, 99, 1), &o, 0), Outcome::Accepted(_)));
         assert_eq!(w.latched() & reason::ESTOP_COMMAND, reason::ESTOP_COMMAND);
+    }
+
+    #[test]
+    fn reset_clears_a_drive_fault_with_a_grace_period() {
+        let mut w = Watchdog::new(&cfg());
+        w.step(&fresh(0), 1);
+        let mut o = fresh(2);
+        o.drive_fault = true;
+        assert_eq!(w.step(&o, 2).0.estop_latched, 1);
+        assert!(matches!(w.command(&cmd(command::RESET, 0.0, 1, 1), &o, 3), Outcome::Accepted(_)));
+        // Still faulted during the grace: not latched again, not permitted.
+        let (s, _) = w.step(&o, 4);
+        assert_eq!((s.estop_latched, s.motion_permitted), (0, 0));
+        // Cleared: permitted.
+        let (s, _) = w.step(&fresh(5), 5);
+        assert_eq!(s.motion_permitted, 1);
+        // Still faulted after the grace: latched again.
+        let mut w2 = Watchdog::new(&cfg());
+        w2.step(&fresh(0), 1);
+        w2.step(&o, 2);
+        w2.command(&cmd(command::RESET, 0.0, 1, 1), &o, 3);
+        let late = 3 + DRIVE_RESET_GRACE_NS + 1;
+        let mut o2 = fresh(late);
+        o2.drive_fault = true;
+        assert_eq!(w2.step(&o2, late).0.estop_latched, 1);
     }
 
     #[test]

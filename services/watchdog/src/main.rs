@@ -8,6 +8,7 @@ use microhand::shell::{self, ServiceArgs, StatusReporter};
 use microhand_types::ipc::{self, Inlet, Outlet};
 use microhand_types::sample::{
     FeedbackSample, JointSample, MasterSample, MotorSample, SafetySample, TargetSample, UserCommand,
+    stage,
 };
 use microhand_types::time::{monotonic_ns, sleep_until_ns};
 use microhand_watchdog::{Observation, Outcome, STAGE_NAMES, STAGES, Watchdog, reason_names};
@@ -25,17 +26,21 @@ struct Args {
 /// within 5 ms, and the scan names the cause.
 const NODE_SCAN_NS: u64 = 50_000_000;
 /// Feedback samples without a drive's TPDO after which that drive counts as missing.
-const MISSING_CYCLES: u32 = 5;
+const MISSING_CYCLES: u32 = 3;
 
+/// Drains a stage's topic; the stage's output time is its own publish stamp (not our drain
+/// time, which lags by up to one watchdog period), capped at `now`.
 fn drain<T: iceoryx2::prelude::ZeroCopySend + core::fmt::Debug + Copy + 'static>(
     inlet: &Inlet<T>,
     now: u64,
     seen: &mut Option<u64>,
+    stamp: impl Fn(&T) -> u64,
 ) -> Option<T> {
     let mut last = None;
     while let Ok(Some(s)) = inlet.receive() {
+        let t = stamp(&s).min(now);
+        *seen = Some(seen.map_or(t, |p| p.max(t)));
         last = Some(s);
-        *seen = Some(now);
     }
     last
 }
@@ -56,6 +61,10 @@ fn main() -> anyhow::Result<()> {
     let outlet = Outlet::<SafetySample>::open(&node, &prefix, &ipc::SAFETY, None)?;
     let mut status = StatusReporter::new(&node, &prefix, "watchdog")?;
     let mut wd = Watchdog::new(&cfg);
+    if args.common.restarted {
+        wd.latch(microhand_types::sample::reason::PROCESS_DEAD);
+        tracing::error!("watchdog restarted after a failure: starting with the e-stop latched (reset needed)");
+    }
     let mut obs = Observation::default();
     let period = u64::from(cfg.watchdog.period_us) * 1000;
     let mut next = monotonic_ns() + period;
@@ -71,11 +80,11 @@ fn main() -> anyhow::Result<()> {
         sleep_until_ns(next);
         next += period;
         let now = monotonic_ns();
-        drain(&master, now, &mut obs.last_output_ns[0]);
-        drain(&target, now, &mut obs.last_output_ns[1]);
-        drain(&joints, now, &mut obs.last_output_ns[2]);
-        drain(&motors, now, &mut obs.last_output_ns[3]);
-        if let Some(fb) = drain(&feedback, now, &mut obs.last_output_ns[4]) {
+        drain(&master, now, &mut obs.last_output_ns[0], |s| s.header.t_stage_ns[stage::MASTER]);
+        drain(&target, now, &mut obs.last_output_ns[1], |s| s.header.t_stage_ns[stage::TELEOP]);
+        drain(&joints, now, &mut obs.last_output_ns[2], |s| s.header.t_stage_ns[stage::SLAVE_IK]);
+        drain(&motors, now, &mut obs.last_output_ns[3], |s| s.header.t_stage_ns[stage::TENDON]);
+        if let Some(fb) = drain(&feedback, now, &mut obs.last_output_ns[4], |s| s.header.t_stage_ns[stage::EGRESS]) {
             // A drive silent for more than MISSING_CYCLES feedback samples counts as failed.
             for (k, d) in fb.drives.iter().enumerate() {
                 silent[k] = if d.fresh == 1 { 0 } else { silent[k].saturating_add(1) };
@@ -119,6 +128,7 @@ fn main() -> anyhow::Result<()> {
             tracing::error!(
                 stage = tr.stage.map(|i| STAGE_NAMES[i]),
                 ?reasons,
+                t_mono_ns = now,
                 "E-STOP latched"
             );
         }

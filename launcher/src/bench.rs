@@ -1,0 +1,741 @@
+//! `microhand bench`: the latency benchmark of the whole pipeline against a socket baseline.
+//!
+//! One invocation runs the iceoryx2 pipeline (`microhand up`'s processes: synthetic master,
+//! simulated drives, watchdog) and the socket baseline (`microhand-uds-stage`, the same five
+//! stages and step functions chained over Unix datagram sockets with blocking `recv`, see
+//! `launcher/src/baseline.rs`) in alternating segments (iceoryx2, sockets, iceoryx2, ...), so
+//! that drift of the machine's load hits both. Both run with the same configuration, hence the
+//! same scheduling: `pipeline.realtime_priority` (SCHED_FIFO), `pipeline.lock_memory`,
+//! `pipeline.chain_cpus` for the five chain processes (the iceoryx2 drive simulators and
+//! watchdog on `pipeline.support_cpus`). Every process records its histograms
+//! ([`crate::shell::Latency`]) and writes them at exit; the bench merges them per transport and
+//! writes, under `--out DIR`:
+//!
+//! * `iceoryx2/` and `sockets/`: one `<histogram>.hgrm` each (HdrHistogram percentile format)
+//!   and `summary.json`;
+//! * `e2e.svg`: the end-to-end percentile distributions of both;
+//! * `bench.json` (also `--json FILE`): `{"iceoryx2": {...}, "sockets": {...}, ...}`, each with
+//!   `e2e` (`p50_us` .. `max_us`), `deadline_misses`, `lost`, `cycles`, hops, period, CPU;
+//! * `report.txt`: the printed table;
+//! * `segments/<transport>-<n>/`: each segment's config, per-process dumps and `.hgrm` files.
+//!
+//! A benchmark, not a test: it reports and exits 0 whenever every segment ran and stopped
+//! cleanly, whatever the figures.
+
+use crate::supervisor::{self, Pipeline, ProcSpec};
+use anyhow::{Context, bail};
+use microhand_latency::recorder::{ACQUIRE_TO_MASTER, CYCLE_PERIOD, END_TO_END, HOP_NAMES};
+use microhand_latency::svg::{Series, percentile_plot};
+use microhand_latency::{HistSummary, HistogramSet, merge, read_dumps};
+use microhand_types::config::{Config, MasterSource};
+use microhand_types::ipc;
+use serde_json::{Value, json};
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+use std::time::{Duration, Instant};
+
+/// Which transports a bench runs.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Transports {
+    /// iceoryx2 and the socket baseline, alternating.
+    Both,
+    /// Only the iceoryx2 pipeline.
+    Iceoryx2,
+    /// Only the socket baseline.
+    Sockets,
+}
+
+/// `microhand bench` arguments.
+#[derive(clap::Args, Debug, Clone)]
+pub struct BenchArgs {
+    /// Measured seconds per transport, split into `--segments` alternating segments.
+    #[arg(long, default_value_t = 30.0)]
+    pub duration: f64,
+    /// Cycle rate, Hz: sets `pipeline.cycle_period_us` = round(1e6 / HZ) (and lowers
+    /// `watchdog.period_us` to one cycle where it is longer). The CAN bus-load check applies at
+    /// that rate: a layout over `can.bus_load_budget` is refused (use a config with more buses).
+    #[arg(long)]
+    pub rate: Option<f64>,
+    /// Configuration file (default: the built-in config/microhand-a.toml).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Override one configuration key, `SECTION.KEY=VALUE` (VALUE in TOML syntax, e.g.
+    /// `pipeline.wait_strategy=event`, `pipeline.chain_cpus=[]`); repeatable.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Also write the JSON result to this file.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Output directory (default: a directory under the system temp dir named after the prefix).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Alternating segments per transport.
+    #[arg(long, default_value_t = 3)]
+    pub segments: u32,
+    /// Which transports to run.
+    #[arg(long, value_enum, default_value_t = Transports::Both)]
+    pub transports: Transports,
+    /// iceoryx2 service prefix (default: `bench<pid>`; each segment appends its own suffix).
+    #[arg(long)]
+    pub prefix: Option<String>,
+}
+
+/// The two transports.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Transport {
+    Iceoryx2,
+    Sockets,
+}
+
+impl Transport {
+    fn name(self) -> &'static str {
+        match self {
+            Transport::Iceoryx2 => "iceoryx2",
+            Transport::Sockets => "sockets",
+        }
+    }
+}
+
+/// The histograms reported, in table order: (name, label).
+const REPORTED: [(&str, &str); 7] = [
+    (END_TO_END, "end to end (acquire -> last CAN frame)"),
+    (ACQUIRE_TO_MASTER, "master: acquire -> publish"),
+    (HOP_NAMES[0], "hop master -> teleop"),
+    (HOP_NAMES[1], "hop teleop -> slave IK"),
+    (HOP_NAMES[2], "hop slave IK -> tendon"),
+    (HOP_NAMES[3], "hop tendon -> egress (frames written)"),
+    (CYCLE_PERIOD, "master cycle period"),
+];
+
+/// Percentiles of the table and of the JSON: (quantile, JSON key, column title).
+const PERCENTILES: [(f64, &str, &str); 5] = [
+    (0.5, "p50_us", "p50"),
+    (0.9, "p90_us", "p90"),
+    (0.99, "p99_us", "p99"),
+    (0.999, "p999_us", "p99.9"),
+    (0.9999, "p9999_us", "p99.99"),
+];
+
+/// CPU time counters, as `/proc/stat`'s first line (jiffies).
+#[derive(Debug, Clone, Copy, Default)]
+struct HostStat {
+    total: u64,
+    idle: u64,
+    steal: u64,
+}
+
+impl HostStat {
+    fn read() -> Self {
+        let text = std::fs::read_to_string("/proc/stat").unwrap_or_default();
+        let Some(line) = text.lines().next() else {
+            return Self::default();
+        };
+        let v: Vec<u64> = line
+            .split_whitespace()
+            .skip(1)
+            .filter_map(|x| x.parse().ok())
+            .collect();
+        let get = |i: usize| v.get(i).copied().unwrap_or(0);
+        Self {
+            // user nice system idle iowait irq softirq steal (guest time is inside user)
+            total: (0..8).map(get).sum(),
+            idle: get(3) + get(4),
+            steal: get(7),
+        }
+    }
+
+    fn delta(self, before: Self) -> Self {
+        Self {
+            total: self.total.saturating_sub(before.total),
+            idle: self.idle.saturating_sub(before.idle),
+            steal: self.steal.saturating_sub(before.steal),
+        }
+    }
+
+    fn add(&mut self, o: Self) {
+        self.total += o.total;
+        self.idle += o.idle;
+        self.steal += o.steal;
+    }
+
+    fn pct(part: u64, total: u64) -> f64 {
+        if total == 0 {
+            0.0
+        } else {
+            100.0 * part as f64 / total as f64
+        }
+    }
+}
+
+/// Everything measured for one transport.
+#[derive(Default)]
+struct Measured {
+    merged: HistogramSet,
+    host: HostStat,
+    segments: u32,
+    seconds: f64,
+}
+
+/// Sets `key` (dotted) to the TOML `value` in `table`.
+fn set_key(table: &mut toml::Table, key: &str, value: &str) -> anyhow::Result<()> {
+    let parsed: toml::Value = match toml::from_str::<toml::Table>(&format!("v = {value}")) {
+        Ok(mut t) => t.remove("v").context("no value")?,
+        Err(_) => toml::Value::String(value.to_string()),
+    };
+    let mut parts: Vec<&str> = key.split('.').collect();
+    let last = parts.pop().filter(|l| !l.is_empty()).context("empty key")?;
+    let mut t = table;
+    for p in parts {
+        t = t
+            .get_mut(p)
+            .and_then(toml::Value::as_table_mut)
+            .with_context(|| format!("--set {key}: no section {p:?}"))?;
+    }
+    if !t.contains_key(last) {
+        bail!("--set {key}: no such key");
+    }
+    t.insert(last.to_string(), parsed);
+    Ok(())
+}
+
+/// The bench's configuration: the file, `--rate`, `--set`, a synthetic master; validated, and
+/// the CAN bus load checked at the rate. Returns it with notes on what was adjusted.
+fn bench_config(args: &BenchArgs) -> anyhow::Result<(Config, Vec<String>)> {
+    let base = Config::load(args.config.as_deref())?;
+    let mut table: toml::Table = toml::from_str(&toml::to_string(&base)?)?;
+    let mut notes = Vec::new();
+    for s in &args.set {
+        let (k, v) = s
+            .split_once('=')
+            .with_context(|| format!("--set {s:?}: expected KEY=VALUE"))?;
+        set_key(&mut table, k.trim(), v.trim())?;
+    }
+    let mut cfg = Config::parse(&toml::to_string(&table)?, Path::new("<bench>"))?;
+    if let Some(hz) = args.rate {
+        if !(hz.is_finite() && hz > 0.0) {
+            bail!("--rate must be a positive number of Hz");
+        }
+        let us = (1e6 / hz).round();
+        if !(125.0..=10_000.0).contains(&us) {
+            bail!("--rate {hz} Hz gives a {us} µs cycle; pipeline.cycle_period_us must be 125..=10000");
+        }
+        cfg.pipeline.cycle_period_us = us as u32;
+        if (1e6 / us - hz).abs() > 1e-6 * hz {
+            notes.push(format!("--rate {hz} Hz: cycle {us} µs = {:.3} Hz", 1e6 / us));
+        }
+        if cfg.watchdog.period_us > cfg.pipeline.cycle_period_us {
+            notes.push(format!(
+                "watchdog.period_us lowered from {} to one cycle, {} µs",
+                cfg.watchdog.period_us, cfg.pipeline.cycle_period_us
+            ));
+            cfg.watchdog.period_us = cfg.pipeline.cycle_period_us;
+        }
+        let half = cfg.pipeline.cycle_period_us / 2;
+        if cfg.pipeline.poll_window_us > half {
+            notes.push(format!("pipeline.poll_window_us lowered to half a cycle, {half} µs"));
+            cfg.pipeline.poll_window_us = half;
+        }
+        if cfg.pipeline.poll_budget_us > cfg.pipeline.cycle_period_us {
+            cfg.pipeline.poll_budget_us = cfg.pipeline.cycle_period_us;
+            notes.push(format!("pipeline.poll_budget_us lowered to one cycle, {us} µs"));
+        }
+    }
+    cfg.master_acquisition.source = MasterSource::Synthetic;
+    cfg.validate()?;
+    microhand_can::busload::check(&cfg).with_context(|| {
+        format!(
+            "CAN bus load at {:.0} Hz (the drive simulators run the real bus timing)",
+            1e6 / f64::from(cfg.pipeline.cycle_period_us)
+        )
+    })?;
+    Ok((cfg, notes))
+}
+
+/// The socket baseline's processes, downstream first (each connects to the next one's socket).
+fn socket_specs(socket_dir: &Path) -> Vec<ProcSpec> {
+    ["can-egress", "tendon", "slave-ik", "teleop", "master"]
+        .iter()
+        .map(|role| ProcSpec {
+            role: (*role).to_string(),
+            bin: "microhand-uds-stage",
+            args: vec![
+                "--role".into(),
+                (*role).to_string(),
+                "--socket-dir".into(),
+                socket_dir.display().to_string(),
+            ],
+        })
+        .collect()
+}
+
+/// Runs one segment and returns the merged histograms of its processes.
+fn segment(
+    cfg: &Config,
+    transport: Transport,
+    index: u32,
+    seconds: f64,
+    out: &Path,
+    term: &AtomicBool,
+) -> anyhow::Result<(HistogramSet, HostStat)> {
+    let dir = out.join("segments").join(format!("{}-{index}", transport.name()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).with_context(|| format!("{}", dir.display()))?;
+    let latency_dir = dir.join("latency");
+    let mut cfg = cfg.clone();
+    let prefix = format!("{}s{index}", cfg.pipeline.service_prefix);
+    cfg.pipeline.service_prefix = prefix.clone();
+    let config_path = dir.join("config.toml");
+    std::fs::write(&config_path, toml::to_string(&cfg)?)?;
+    let specs = match transport {
+        Transport::Iceoryx2 => {
+            ipc::remove_stale(&prefix);
+            supervisor::process_specs(&cfg, None)
+        }
+        Transport::Sockets => {
+            let sock = dir.join("sock");
+            std::fs::create_dir_all(&sock)?;
+            socket_specs(&sock)
+        }
+    };
+    tracing::info!(transport = transport.name(), segment = index, seconds, "segment starting");
+    let mut pipeline = Pipeline::start(&specs, &config_path, &latency_dir, term)
+        .with_context(|| format!("{} segment {index}", transport.name()))?;
+    let before = HostStat::read();
+    let start = Instant::now();
+    let mut failed = None;
+    while start.elapsed().as_secs_f64() < seconds {
+        std::thread::sleep(Duration::from_millis(20));
+        if crate::shell::terminating(term) {
+            failed = Some("interrupted".to_string());
+            break;
+        }
+        if let Some(f) = pipeline.check() {
+            failed = Some(f);
+            break;
+        }
+    }
+    let host = HostStat::read().delta(before);
+    let results = pipeline.stop();
+    if transport == Transport::Iceoryx2 {
+        ipc::remove_stale(&prefix);
+    }
+    if let Some(f) = failed {
+        bail!("{} segment {index}: {f}", transport.name());
+    }
+    let bad: Vec<String> = results
+        .iter()
+        .filter(|(_, c)| *c != Some(0))
+        .map(|(r, c)| format!("{r} ({c:?})"))
+        .collect();
+    if !bad.is_empty() {
+        bail!("{} segment {index}: processes did not exit cleanly: {}", transport.name(), bad.join(", "));
+    }
+    let dumps = read_dumps(&latency_dir)?;
+    let merged = merge(dumps.iter().map(|(_, s)| s))?;
+    Ok((merged, host))
+}
+
+fn quantile_us(h: &microhand_latency::Histogram, q: f64) -> f64 {
+    if h.is_empty() {
+        0.0
+    } else {
+        h.value_at_quantile(q) as f64 / 1000.0
+    }
+}
+
+fn hist_json(set: &HistogramSet, name: &str) -> Value {
+    let Some(h) = set.get(name) else {
+        return Value::Null;
+    };
+    let s = HistSummary::of(h);
+    let mut m = serde_json::Map::new();
+    m.insert("count".into(), json!(s.count));
+    for (q, key, _) in PERCENTILES {
+        m.insert(key.into(), json!(quantile_us(&h.hist, q)));
+    }
+    m.insert("max_us".into(), json!(s.max_us));
+    m.insert("mean_us".into(), json!(s.mean_us));
+    m.insert("min_us".into(), json!(s.min_us));
+    Value::Object(m)
+}
+
+/// Per-process CPU use from the counters `cpu_us.<role>` and `wall_us.<role>`: (role, % of one
+/// CPU, CPU µs per cycle, voluntary and involuntary context switches per second).
+fn cpu_table(set: &HistogramSet, cycles_per_s: f64) -> Vec<(String, f64, f64, f64, f64)> {
+    let mut out = Vec::new();
+    for (k, cpu) in &set.counters {
+        let Some(role) = k.strip_prefix("cpu_us.") else {
+            continue;
+        };
+        let wall = set.counters.get(&format!("wall_us.{role}")).copied().unwrap_or(0);
+        if wall == 0 {
+            continue;
+        }
+        let secs = wall as f64 / 1e6;
+        let c = |name: &str| {
+            set.counters
+                .get(&format!("{name}.{role}"))
+                .copied()
+                .unwrap_or(0) as f64
+                / secs
+        };
+        out.push((
+            role.to_string(),
+            100.0 * *cpu as f64 / wall as f64,
+            *cpu as f64 / secs / cycles_per_s,
+            c("ctx_voluntary"),
+            c("ctx_involuntary"),
+        ));
+    }
+    out
+}
+
+fn counter(set: &HistogramSet, k: &str) -> u64 {
+    set.counters.get(k).copied().unwrap_or(0)
+}
+
+fn transport_json(m: &Measured, cycles_per_s: f64) -> Value {
+    let set = &m.merged;
+    let mut hops = serde_json::Map::new();
+    for (name, _) in REPORTED.iter().skip(1).take(5) {
+        hops.insert((*name).into(), hist_json(set, name));
+    }
+    hops.insert(HOP_NAMES[4].into(), hist_json(set, HOP_NAMES[4]));
+    let mut cpu = serde_json::Map::new();
+    for (role, pct, per_cycle, vol, invol) in cpu_table(set, cycles_per_s) {
+        cpu.insert(
+            role,
+            json!({"cpu_pct": pct, "cpu_us_per_cycle": per_cycle, "ctx_voluntary_per_s": vol, "ctx_involuntary_per_s": invol}),
+        );
+    }
+    json!({
+        "e2e": hist_json(set, END_TO_END),
+        "period": hist_json(set, CYCLE_PERIOD),
+        "wake_lateness": hist_json(set, "master.wake_lateness"),
+        "hops": hops,
+        "deadline_misses": counter(set, "deadline_misses"),
+        "lost": counter(set, "lost"),
+        "cycles": counter(set, "cycles"),
+        "master_cycles": counter(set, "master.cycles"),
+        "egress_idle_steps": counter(set, "egress.idle_steps"),
+        "segments": m.segments,
+        "seconds": m.seconds,
+        "cpu": cpu,
+        "counters": set.counters,
+        "host": {
+            "busy_pct": HostStat::pct(m.host.total - m.host.idle, m.host.total),
+            "steal_pct": HostStat::pct(m.host.steal, m.host.total),
+        },
+    })
+}
+
+fn fmt_us(v: f64) -> String {
+    if v >= 1000.0 {
+        format!("{v:.0}")
+    } else {
+        format!("{v:.1}")
+    }
+}
+
+/// The printed report.
+fn table(cfg: &Config, notes: &[String], results: &[(Transport, Measured)]) -> String {
+    let p = &cfg.pipeline;
+    let hz = 1e6 / f64::from(p.cycle_period_us);
+    let mut s = String::new();
+    let _ = writeln!(s, "MicroHand bench: {hz:.0} Hz (cycle {} µs)", p.cycle_period_us);
+    for (t, m) in results {
+        let _ = writeln!(
+            s,
+            "  {}: {} segment(s), {:.1} s measured, host busy {:.0} %, steal {:.1} %",
+            t.name(),
+            m.segments,
+            m.seconds,
+            HostStat::pct(m.host.total - m.host.idle, m.host.total),
+            HostStat::pct(m.host.steal, m.host.total)
+        );
+    }
+    let _ = writeln!(
+        s,
+        "  scheduling (both): {}, mlockall {}, chain CPUs {:?}, support CPUs {:?}",
+        if p.realtime_priority > 0 {
+            format!("SCHED_FIFO {}", p.realtime_priority)
+        } else {
+            "SCHED_OTHER".to_string()
+        },
+        if p.lock_memory { "on" } else { "off" },
+        p.chain_cpus,
+        p.support_cpus
+    );
+    let _ = writeln!(
+        s,
+        "  iceoryx2 wait: {:?} (window {} µs, budget {} µs); sockets: blocking recv",
+        p.wait_strategy, p.poll_window_us, p.poll_budget_us
+    );
+    for n in notes {
+        let _ = writeln!(s, "  note: {n}");
+    }
+    let _ = writeln!(s);
+    let _ = write!(s, "{:<40} {:<9}", "latency, µs", "");
+    for (_, _, title) in PERCENTILES {
+        let _ = write!(s, " {title:>8}");
+    }
+    let _ = writeln!(s, " {:>8} {:>9}", "max", "n");
+    let get = |t: Transport, name: &str| {
+        results
+            .iter()
+            .find(|(x, _)| *x == t)
+            .and_then(|(_, m)| m.merged.get(name))
+    };
+    for (name, label) in REPORTED {
+        for (t, _) in results {
+            let Some(h) = get(*t, name) else { continue };
+            let _ = write!(s, "{label:<40} {:<9}", t.name());
+            for (q, _, _) in PERCENTILES {
+                let _ = write!(s, " {:>8}", fmt_us(quantile_us(&h.hist, q)));
+            }
+            let max = if h.hist.is_empty() { 0.0 } else { h.hist.max() as f64 / 1000.0 };
+            let _ = writeln!(s, " {:>8} {:>9}", fmt_us(max), h.hist.len());
+        }
+        if let (Some(a), Some(b)) = (get(Transport::Iceoryx2, name), get(Transport::Sockets, name))
+        {
+            if name != CYCLE_PERIOD && !a.hist.is_empty() && !b.hist.is_empty() {
+                let _ = write!(s, "{:<40} {:<9}", "", "ratio");
+                for (q, _, _) in PERCENTILES {
+                    let _ = write!(
+                        s,
+                        " {:>8.2}",
+                        quantile_us(&a.hist, q) / quantile_us(&b.hist, q).max(1e-9)
+                    );
+                }
+                let _ = writeln!(s, " {:>8.2}", a.hist.max() as f64 / (b.hist.max() as f64).max(1.0));
+            }
+        }
+    }
+    if let Some(h) = get(Transport::Iceoryx2, HOP_NAMES[4]) {
+        let _ = write!(s, "{:<40} {:<9}", "bus: egress publish -> drive sim", "iceoryx2");
+        for (q, _, _) in PERCENTILES {
+            let _ = write!(s, " {:>8}", fmt_us(quantile_us(&h.hist, q)));
+        }
+        let max = if h.hist.is_empty() { 0.0 } else { h.hist.max() as f64 / 1000.0 };
+        let _ = writeln!(s, " {:>8} {:>9}", fmt_us(max), h.hist.len());
+    }
+    let _ = writeln!(s);
+    for (t, m) in results {
+        let set = &m.merged;
+        let period = set.get(CYCLE_PERIOD).map(|h| &h.hist);
+        let jitter = period
+            .filter(|h| !h.is_empty())
+            .map(|h| {
+                let nominal = cfg.cycle_ns() as f64;
+                let lo = (nominal - h.min() as f64).max(0.0);
+                let hi = (h.max() as f64 - nominal).max(0.0);
+                format!(
+                    "period jitter -{:.1}/+{:.1} µs (p99.99 {:.1} µs)",
+                    lo / 1000.0,
+                    hi / 1000.0,
+                    quantile_us(h, 0.9999) - nominal / 1000.0
+                )
+            })
+            .unwrap_or_default();
+        let _ = writeln!(
+            s,
+            "{:<9} cycles {} (master {}), deadline misses {}, lost {}, egress steps without a command {}; {jitter}",
+            t.name(),
+            counter(set, "cycles"),
+            counter(set, "master.cycles"),
+            counter(set, "deadline_misses"),
+            counter(set, "lost"),
+            counter(set, "egress.idle_steps"),
+        );
+    }
+    let _ = writeln!(s);
+    let _ = writeln!(
+        s,
+        "{:<9} {:<14} {:>7} {:>12} {:>12} {:>12}",
+        "CPU", "process", "% CPU", "µs/cycle", "vol ctx/s", "invol ctx/s"
+    );
+    for (t, m) in results {
+        let mut rows = cpu_table(&m.merged, hz);
+        let order = |r: &str| match r {
+            "master" => 0,
+            "teleop" => 1,
+            "slave-ik" => 2,
+            "tendon" => 3,
+            "can-egress" => 4,
+            "watchdog" => 5,
+            _ => 6,
+        };
+        rows.sort_by(|a, b| (order(&a.0), &a.0).cmp(&(order(&b.0), &b.0)));
+        let total: f64 = rows.iter().map(|r| r.1).sum();
+        for (role, pct, per_cycle, vol, invol) in rows {
+            let _ = writeln!(
+                s,
+                "{:<9} {role:<14} {pct:>7.1} {per_cycle:>12.1} {vol:>12.0} {invol:>12.0}",
+                t.name()
+            );
+        }
+        let _ = writeln!(s, "{:<9} {:<14} {total:>7.1}", t.name(), "total");
+    }
+    let _ = writeln!(
+        s,
+        "\nCaveat: on a shared VM, tails above about 1 ms are the host (steal), not the transport."
+    );
+    s
+}
+
+/// Runs `microhand bench`. Returns the exit code.
+pub fn run(args: &BenchArgs) -> anyhow::Result<i32> {
+    let (mut cfg, notes) = bench_config(args)?;
+    if !(args.duration.is_finite() && args.duration > 0.0) || args.segments == 0 {
+        bail!("--duration must be > 0 s and --segments > 0");
+    }
+    let prefix = args
+        .prefix
+        .clone()
+        .unwrap_or_else(|| format!("bench{}", std::process::id()));
+    cfg.pipeline.service_prefix = prefix.clone();
+    cfg.validate()?;
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| std::env::temp_dir().join(format!("microhand-bench-{prefix}")));
+    std::fs::create_dir_all(&out).with_context(|| format!("output dir {}", out.display()))?;
+    std::fs::write(out.join("config.toml"), toml::to_string(&cfg)?)?;
+    let transports: Vec<Transport> = match args.transports {
+        Transports::Both => vec![Transport::Iceoryx2, Transport::Sockets],
+        Transports::Iceoryx2 => vec![Transport::Iceoryx2],
+        Transports::Sockets => vec![Transport::Sockets],
+    };
+    let seg_s = args.duration / f64::from(args.segments);
+    let term = crate::shell::termination_flag()?;
+    let mut results: Vec<(Transport, Measured, Vec<HistogramSet>)> = transports
+        .iter()
+        .map(|t| (*t, Measured::default(), Vec::new()))
+        .collect();
+    for i in 0..args.segments {
+        for (t, m, sets) in results.iter_mut() {
+            let (set, host) = segment(&cfg, *t, i, seg_s, &out, &term)?;
+            sets.push(set);
+            m.host.add(host);
+            m.segments += 1;
+            m.seconds += seg_s;
+        }
+    }
+    let mut done: Vec<(Transport, Measured)> = Vec::new();
+    for (t, mut m, sets) in results {
+        m.merged = merge(&sets)?;
+        m.merged.write_report(&out.join(t.name()))?;
+        done.push((t, m));
+    }
+    let hz = 1e6 / f64::from(cfg.pipeline.cycle_period_us);
+    // The plot.
+    let e2e: Vec<(String, &microhand_latency::Histogram)> = done
+        .iter()
+        .filter_map(|(t, m)| m.merged.get(END_TO_END).map(|h| (t.name().to_string(), &h.hist)))
+        .collect();
+    let series: Vec<Series<'_>> = e2e
+        .iter()
+        .map(|(l, h)| Series { label: l, hist: h })
+        .collect();
+    let svg = percentile_plot(
+        &format!("MicroHand end-to-end latency (acquisition -> last CAN frame), {hz:.0} Hz"),
+        &series,
+    );
+    std::fs::write(out.join("e2e.svg"), svg)?;
+    // The JSON.
+    let p = &cfg.pipeline;
+    let mut doc = serde_json::Map::new();
+    for (t, m) in &done {
+        doc.insert(t.name().into(), transport_json(m, hz));
+    }
+    if let (Some((_, a)), Some((_, b))) = (
+        done.iter().find(|(t, _)| *t == Transport::Iceoryx2),
+        done.iter().find(|(t, _)| *t == Transport::Sockets),
+    ) {
+        let mut ratio = serde_json::Map::new();
+        for (name, _) in REPORTED {
+            if let (Some(x), Some(y)) = (a.merged.get(name), b.merged.get(name)) {
+                if x.hist.is_empty() || y.hist.is_empty() || name == CYCLE_PERIOD {
+                    continue;
+                }
+                let mut r = serde_json::Map::new();
+                for (q, key, _) in PERCENTILES {
+                    r.insert(key.into(), json!(quantile_us(&x.hist, q) / quantile_us(&y.hist, q).max(1e-9)));
+                }
+                r.insert("max_us".into(), json!(x.hist.max() as f64 / (y.hist.max() as f64).max(1.0)));
+                ratio.insert(name.into(), Value::Object(r));
+            }
+        }
+        doc.insert("ratio_iceoryx2_over_sockets".into(), Value::Object(ratio));
+    }
+    doc.insert(
+        "settings".into(),
+        json!({
+            "rate_hz": hz,
+            "cycle_period_us": p.cycle_period_us,
+            "segments_per_transport": args.segments,
+            "segment_s": seg_s,
+            "realtime_priority": p.realtime_priority,
+            "lock_memory": p.lock_memory,
+            "chain_cpus": p.chain_cpus,
+            "support_cpus": p.support_cpus,
+            "wait_strategy": p.wait_strategy,
+            "poll_window_us": p.poll_window_us,
+            "poll_budget_us": p.poll_budget_us,
+            "buses": cfg.can.bus.len(),
+            "notes": notes,
+        }),
+    );
+    let doc = Value::Object(doc);
+    let text = serde_json::to_string_pretty(&doc)?;
+    std::fs::write(out.join("bench.json"), &text)?;
+    if let Some(j) = &args.json {
+        std::fs::write(j, &text).with_context(|| format!("--json {}", j.display()))?;
+    }
+    let report = table(&cfg, &notes, &done);
+    std::fs::write(out.join("report.txt"), &report)?;
+    print!("{report}");
+    println!("files: {}", out.display());
+    Ok(0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn set_key_sets_known_keys_only() {
+        let mut t: toml::Table = toml::from_str("[pipeline]\na = 1\nb = \"x\"\n").unwrap_or_default();
+        assert!(set_key(&mut t, "pipeline.a", "[1, 2]").is_ok());
+        assert!(set_key(&mut t, "pipeline.b", "event").is_ok());
+        assert!(set_key(&mut t, "pipeline.c", "1").is_err());
+        assert!(set_key(&mut t, "nosuch.a", "1").is_err());
+        assert_eq!(t["pipeline"]["a"].as_array().map(Vec::len), Some(2));
+        assert_eq!(t["pipeline"]["b"].as_str(), Some("event"));
+    }
+
+    #[test]
+    fn rate_and_bus_load() {
+        let args = |rate: f64, set: &[&str]| BenchArgs {
+            duration: 1.0,
+            rate: Some(rate),
+            config: None,
+            set: set.iter().map(|s| (*s).to_string()).collect(),
+            json: None,
+            out: None,
+            segments: 1,
+            transports: Transports::Both,
+            prefix: None,
+        };
+        let (cfg, _) = bench_config(&args(1000.0, &["pipeline.wait_strategy=event"])).unwrap_or_else(|e| {
+            unreachable!("{e:#}")
+        });
+        assert_eq!(cfg.pipeline.cycle_period_us, 1000);
+        assert_eq!(cfg.pipeline.wait_strategy, microhand_types::config::WaitStrategy::Event);
+        // Two drives per bus at 2 kHz need 103 % of a 1 Mbit/s bus: refused, with the numbers.
+        let e = bench_config(&args(2000.0, &[])).err().map(|e| format!("{e:#}")).unwrap_or_default();
+        assert!(e.contains("bus_load_budget"), "{e}");
+    }
+}

@@ -1,0 +1,464 @@
+//! `microhand chaos --trials N`: fault injection on a running pipeline.
+//!
+//! For every process role in turn, and for SIGKILL and SIGSTOP, it waits until the slave is
+//! moving under teleoperation, waits a random moment, then kills (or freezes) the process and
+//! measures, from the pipeline's own samples (all `CLOCK_MONOTONIC`):
+//! * detection: the first watchdog state that withdraws the permit, after the kill (for the
+//!   watchdog itself: the first egress cycle that quick-stops for lack of a fresh permit);
+//! * quick stop: the first egress cycle that put quick stop (controlword 0x02) on the bus (for
+//!   the CAN egress itself, which cannot: the first EMCY of a drive that faulted on SYNC loss).
+//!
+//! A frozen process is then killed (a hung stage is treated as dead) and the launcher restarts
+//! it; chaos waits until every stage produces again, resets the e-stop as an operator would,
+//! engages with the console clutch, and checks that the first motion stays within the joint
+//! velocity limits. It prints a table per role: trials, detection and quick-stop times
+//! (min / median / max) and failures.
+
+use anyhow::{Context, bail};
+use microhand_types::config::{Config, RestartPolicy};
+use microhand_types::ipc::{self, Inlet, Outlet};
+use microhand_types::sample::{
+    ARMS, CanBatch, FeedbackSample, JointSample, ProcessStatus, SafetySample, UserCommand,
+    command, flags,
+};
+use microhand_types::time::{monotonic_ns, realtime_ns};
+use serde::Serialize;
+use std::time::Duration;
+
+/// `microhand chaos` arguments.
+#[derive(clap::Args, Debug, Clone)]
+pub struct ChaosArgs {
+    /// Configuration file of the running pipeline.
+    #[arg(long)]
+    pub config: Option<std::path::PathBuf>,
+    /// Service prefix of the running pipeline.
+    #[arg(long)]
+    pub prefix: Option<String>,
+    /// Trials per role and signal.
+    #[arg(long, default_value_t = 3)]
+    pub trials: u32,
+    /// Roles to attack (default: every role the supervisor restarts).
+    #[arg(long, value_delimiter = ',')]
+    pub roles: Vec<String>,
+    /// Signals: kill, stop (default both).
+    #[arg(long, value_delimiter = ',', default_values_t = vec!["kill".to_string(), "stop".to_string()])]
+    pub signals: Vec<String>,
+    /// Write every trial as JSON to this file.
+    #[arg(long)]
+    pub json: Option<std::path::PathBuf>,
+    /// Seed of the random kill moments.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+/// One trial's outcome.
+#[derive(Debug, Clone, Serialize)]
+pub struct Trial {
+    /// Attacked role.
+    pub role: String,
+    /// `kill` or `stop`.
+    pub signal: String,
+    /// Process id attacked.
+    pub pid: u32,
+    /// Kill time, `CLOCK_MONOTONIC` ns.
+    pub kill_mono_ns: u64,
+    /// Kill time, wall clock µs (to match the CAN log).
+    pub kill_wall_us: u64,
+    /// Fault detected after, ms.
+    pub detect_ms: Option<f64>,
+    /// Quick stop (or drive fault) on the bus after, ms.
+    pub quick_stop_ms: Option<f64>,
+    /// Whether quick stop was measured by the drives' EMCY (egress killed) instead.
+    pub by_drive_fault: bool,
+    /// Recovery (restart, reset, engagement) succeeded.
+    pub recovered: bool,
+    /// Largest first-second joint step after re-engagement relative to its limit (<= 1 is ok).
+    pub first_motion_ratio: Option<f64>,
+    /// Wall time (µs) when motion resumed after the re-engagement.
+    pub resumed_wall_us: Option<u64>,
+    /// What went wrong, if anything.
+    pub failure: Option<String>,
+}
+
+struct Observer {
+    safety: Inlet<SafetySample>,
+    feedback: Inlet<FeedbackSample>,
+    joints: Inlet<JointSample>,
+    commands: Outlet<UserCommand>,
+    buses: Vec<Inlet<CanBatch>>,
+    last_safety: Option<SafetySample>,
+    last_feedback: Option<FeedbackSample>,
+    last_joints: Option<JointSample>,
+    cmd_seq: u64,
+    source: u32,
+    node: iceoryx2::prelude::Node<ipc::Svc>,
+    prefix: String,
+}
+
+/// Events seen while draining.
+#[derive(Default)]
+struct Seen {
+    permit_withdrawn_ns: Option<u64>,
+    quick_stop_ns: Option<u64>,
+    emcy_ns: Option<u64>,
+}
+
+impl Observer {
+    fn new(cfg: &Config) -> anyhow::Result<Self> {
+        let prefix = cfg.pipeline.service_prefix.clone();
+        let node = ipc::node(&prefix, &format!("chaos-{}", std::process::id()))?;
+        let mut buses = Vec::new();
+        for b in 0..cfg.can.bus.len() {
+            buses.push(Inlet::open(
+                &node,
+                &prefix,
+                &ipc::bus_spec("bus"),
+                Some(&ipc::bus_rx_name(b)),
+            )?);
+        }
+        Ok(Self {
+            safety: Inlet::open(&node, &prefix, &ipc::SAFETY, None)?,
+            feedback: Inlet::open(&node, &prefix, &ipc::FEEDBACK, None)?,
+            joints: Inlet::open(&node, &prefix, &ipc::JOINTS, None)?,
+            commands: Outlet::open(&node, &prefix, &ipc::COMMAND, None)?,
+            buses,
+            last_safety: None,
+            last_feedback: None,
+            last_joints: None,
+            cmd_seq: realtime_ns(),
+            source: 90,
+            node,
+            prefix,
+        })
+    }
+
+    /// Drains every input; records the first events after `since_ns`.
+    fn drain(&mut self, since_ns: u64, seen: &mut Seen, joints: Option<&mut Vec<JointSample>>) {
+        while let Ok(Some(s)) = self.safety.receive() {
+            if s.t_ns >= since_ns && s.motion_permitted == 0 && seen.permit_withdrawn_ns.is_none() {
+                seen.permit_withdrawn_ns = Some(s.t_ns);
+            }
+            self.last_safety = Some(s);
+        }
+        while let Ok(Some(f)) = self.feedback.receive() {
+            let t = f.header.t_stage_ns[microhand_types::sample::stage::EGRESS];
+            if f.quick_stop == 1 && t >= since_ns && seen.quick_stop_ns.is_none() {
+                seen.quick_stop_ns = Some(t);
+            }
+            self.last_feedback = Some(f);
+        }
+        let mut js = joints;
+        while let Ok(Some(j)) = self.joints.receive() {
+            if let Some(v) = js.as_deref_mut() {
+                v.push(j);
+            }
+            self.last_joints = Some(j);
+        }
+        let now = monotonic_ns();
+        for b in &self.buses {
+            while let Ok(Some(batch)) = b.receive() {
+                let n = (batch.count as usize).min(batch.frames.len());
+                let emcy = batch.frames[..n]
+                    .iter()
+                    .any(|f| (0x081..=0x0FF).contains(&f.id) && f.len == 8 && f.data[..2] != [0, 0]);
+                if emcy && now >= since_ns && seen.emcy_ns.is_none() {
+                    seen.emcy_ns = Some(now);
+                }
+            }
+        }
+    }
+
+    fn send(&mut self, kind: u32, value: f64) -> anyhow::Result<()> {
+        self.cmd_seq += 1;
+        self.commands.send(UserCommand {
+            seq: self.cmd_seq,
+            t_ns: monotonic_ns(),
+            value,
+            kind,
+            source: self.source,
+        })?;
+        Ok(())
+    }
+
+    fn pid_of(&self, role: &str) -> Option<(u32, u64)> {
+        let spec = ipc::TopicSpec {
+            name: "status",
+            max_publishers: 1,
+            max_subscribers: 4,
+            history: 1,
+            buffer: 2,
+        };
+        let inlet =
+            Inlet::<ProcessStatus>::open(&self.node, &self.prefix, &spec, Some(&ipc::status_name(role))).ok()?;
+        for _ in 0..50 {
+            if let Ok((Some(s), _)) = inlet.latest() {
+                return Some((s.pid, s.t_ns));
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        None
+    }
+
+    fn moving(&self) -> bool {
+        let permitted = self.last_safety.is_some_and(|s| s.motion_permitted == 1);
+        let moving = self.last_feedback.is_some_and(|f| f.moving == 1);
+        let engaged = self
+            .last_joints
+            .is_some_and(|j| (0..ARMS).any(|a| j.arms[a].flags & flags::ENGAGED != 0));
+        permitted && moving && engaged
+    }
+
+    /// Waits until the slave moves under teleoperation; resets and engages as an operator would.
+    fn wait_moving(&mut self, timeout: Duration) -> anyhow::Result<()> {
+        let end = monotonic_ns() + timeout.as_nanos() as u64;
+        let mut seen = Seen::default();
+        let mut last_action = 0u64;
+        while monotonic_ns() < end {
+            self.drain(u64::MAX, &mut seen, None);
+            if self.moving() {
+                return Ok(());
+            }
+            let now = monotonic_ns();
+            if now > last_action + 300_000_000 {
+                last_action = now;
+                let latched = self.last_safety.is_some_and(|s| s.estop_latched == 1);
+                if latched {
+                    self.send(command::RESET, 0.0)?;
+                } else if self.last_safety.is_some_and(|s| s.motion_permitted == 1) {
+                    // Engage: press and release the console clutch.
+                    self.send(command::CLUTCH, 1.0)?;
+                    std::thread::sleep(Duration::from_millis(30));
+                    self.send(command::CLUTCH, 0.0)?;
+                }
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        bail!("the slave did not move under teleoperation within {timeout:?}")
+    }
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    if v.is_empty() {
+        f64::NAN
+    } else {
+        v[v.len() / 2]
+    }
+}
+
+/// Joint step limits per cycle (theta1, theta2, theta3 [m], theta4..6).
+fn limits(cfg: &Config) -> [f64; 6] {
+    let dt = f64::from(cfg.pipeline.cycle_period_us) * 1e-6;
+    let v = cfg.slave_ik.rotary_velocity_limit_rad_s;
+    [
+        v[0] * dt,
+        v[1] * dt,
+        cfg.slave_ik.insertion_velocity_limit_m_s * dt,
+        v[2] * dt,
+        v[3] * dt,
+        v[4] * dt,
+    ]
+}
+
+fn step_ratio(js: &[JointSample], lim: &[f64; 6]) -> f64 {
+    let mut worst: f64 = 0.0;
+    for w in js.windows(2) {
+        if w[1].header.seq != w[0].header.seq + 1 {
+            continue;
+        }
+        for a in 0..ARMS {
+            if w[0].arms[a].flags & flags::VALID == 0 || w[1].arms[a].flags & flags::VALID == 0 {
+                continue;
+            }
+            for j in 0..6 {
+                worst = worst.max((w[1].arms[a].q[j] - w[0].arms[a].q[j]).abs() / lim[j]);
+            }
+        }
+    }
+    worst
+}
+
+/// Runs the trials against the running pipeline of `cfg`; returns every trial.
+pub fn run_trials(args: &ChaosArgs, cfg: &Config, log: &mut dyn std::io::Write) -> anyhow::Result<Vec<Trial>> {
+    let mut obs = Observer::new(cfg)?;
+    let roles: Vec<String> = if args.roles.is_empty() {
+        crate::console::roles(cfg)
+            .into_iter()
+            .filter(|r| cfg.supervision.policy(r) == RestartPolicy::OnFailure)
+            .collect()
+    } else {
+        args.roles.clone()
+    };
+    let lim = limits(cfg);
+    let mut rng = args.seed.max(1);
+    let mut next_rand = move || {
+        // xorshift64*: reproducible random kill moments.
+        rng ^= rng >> 12;
+        rng ^= rng << 25;
+        rng ^= rng >> 27;
+        rng.wrapping_mul(0x2545_F491_4F6C_DD1D)
+    };
+    let mut trials = Vec::new();
+    obs.wait_moving(Duration::from_secs(20))
+        .context("before the first trial")?;
+    for role in &roles {
+        for signal in &args.signals {
+            let sig = match signal.as_str() {
+                "kill" => libc::SIGKILL,
+                "stop" => libc::SIGSTOP,
+                other => bail!("unknown signal {other:?}: kill or stop"),
+            };
+            for _ in 0..args.trials {
+                let mut t = Trial {
+                    role: role.clone(),
+                    signal: signal.clone(),
+                    pid: 0,
+                    kill_mono_ns: 0,
+                    kill_wall_us: 0,
+                    detect_ms: None,
+                    quick_stop_ms: None,
+                    by_drive_fault: false,
+                    recovered: false,
+                    first_motion_ratio: None,
+                    resumed_wall_us: None,
+                    failure: None,
+                };
+                if let Err(e) = obs.wait_moving(Duration::from_secs(20)) {
+                    t.failure = Some(format!("{e:#}"));
+                    trials.push(t);
+                    continue;
+                }
+                // A random moment within the next 400 ms, while moving.
+                let delay = Duration::from_micros(next_rand() % 400_000);
+                let mut seen = Seen::default();
+                let until = monotonic_ns() + delay.as_nanos() as u64;
+                while monotonic_ns() < until {
+                    obs.drain(u64::MAX, &mut seen, None);
+                    std::thread::sleep(Duration::from_micros(500));
+                }
+                let Some((pid, _)) = obs.pid_of(role) else {
+                    t.failure = Some("no status from the process".into());
+                    trials.push(t);
+                    continue;
+                };
+                t.pid = pid;
+                obs.drain(u64::MAX, &mut seen, None);
+                let mut seen = Seen::default();
+                t.kill_wall_us = realtime_ns() / 1000;
+                t.kill_mono_ns = monotonic_ns();
+                // SAFETY: kill(2) with a pid read from the process's own status report.
+                unsafe {
+                    libc::kill(pid as i32, sig);
+                }
+                let end = t.kill_mono_ns + 200_000_000;
+                while monotonic_ns() < end {
+                    obs.drain(t.kill_mono_ns, &mut seen, None);
+                    std::thread::sleep(Duration::from_micros(200));
+                }
+                let k = t.kill_mono_ns as f64;
+                if role == "watchdog" {
+                    t.detect_ms = seen.quick_stop_ns.map(|n| (n as f64 - k) / 1e6);
+                    t.quick_stop_ms = t.detect_ms;
+                } else if role == "can-egress" {
+                    t.detect_ms = seen.permit_withdrawn_ns.map(|n| (n as f64 - k) / 1e6);
+                    t.quick_stop_ms = seen.emcy_ns.map(|n| (n as f64 - k) / 1e6);
+                    t.by_drive_fault = true;
+                } else {
+                    t.detect_ms = seen.permit_withdrawn_ns.map(|n| (n as f64 - k) / 1e6);
+                    t.quick_stop_ms = seen.quick_stop_ns.map(|n| (n as f64 - k) / 1e6);
+                }
+                if sig == libc::SIGSTOP {
+                    // A hung process is treated as dead: kill it so the launcher restarts it.
+                    // SAFETY: as above.
+                    unsafe {
+                        libc::kill(pid as i32, libc::SIGKILL);
+                    }
+                }
+                // Recovery: a new process, then the operator resets and engages.
+                let end = monotonic_ns() + 10_000_000_000;
+                let mut restarted = false;
+                while monotonic_ns() < end {
+                    if obs.pid_of(role).is_some_and(|(p, _)| p != pid) {
+                        restarted = true;
+                        break;
+                    }
+                    std::thread::sleep(Duration::from_millis(20));
+                }
+                if !restarted {
+                    t.failure = Some("not restarted within 10 s".into());
+                    trials.push(t);
+                    continue;
+                }
+                let mut js = Vec::new();
+                match obs.wait_moving(Duration::from_secs(15)) {
+                    Ok(()) => {
+                        t.recovered = true;
+                        t.resumed_wall_us = Some(realtime_ns() / 1000);
+                        let end = monotonic_ns() + 1_000_000_000;
+                        let mut seen = Seen::default();
+                        while monotonic_ns() < end {
+                            obs.drain(u64::MAX, &mut seen, Some(&mut js));
+                            std::thread::sleep(Duration::from_millis(1));
+                        }
+                        t.first_motion_ratio = Some(step_ratio(&js, &lim));
+                    }
+                    Err(e) => t.failure = Some(format!("no recovery: {e:#}")),
+                }
+                let _ = writeln!(
+                    log,
+                    "{role:<11} {signal:<4} pid {pid:<7} detect {:>7} ms  quick stop {:>7} ms  recovered {}{}",
+                    t.detect_ms.map_or("-".into(), |v| format!("{v:.2}")),
+                    t.quick_stop_ms.map_or("-".into(), |v| format!("{v:.2}")),
+                    t.recovered,
+                    t.failure.as_ref().map_or(String::new(), |f| format!("  FAILED: {f}")),
+                );
+                trials.push(t);
+            }
+        }
+    }
+    Ok(trials)
+}
+
+/// Whether a trial met the requirements: detection within 5 ms, quick stop within 10 ms,
+/// recovery, and a first motion within the velocity limits.
+pub fn trial_ok(t: &Trial) -> bool {
+    t.failure.is_none()
+        && t.recovered
+        && t.detect_ms.is_some_and(|d| d <= 5.0)
+        && t.quick_stop_ms.is_some_and(|q| q <= 10.0)
+        && t.first_motion_ratio.is_some_and(|r| r <= 1.0 + 1e-6)
+}
+
+/// `microhand chaos`: runs the trials and prints the table. Returns true when all passed.
+pub fn run(args: &ChaosArgs, cfg: &Config, out: &mut dyn std::io::Write) -> anyhow::Result<bool> {
+    let trials = run_trials(args, cfg, out)?;
+    writeln!(
+        out,
+        "\n{:<11} {:>6} {:>26} {:>26} {:>8}",
+        "process", "trials", "detection ms min/med/max", "quick stop ms min/med/max", "failures"
+    )?;
+    let mut roles: Vec<&str> = trials.iter().map(|t| t.role.as_str()).collect();
+    roles.dedup();
+    let mut all_ok = true;
+    for role in roles {
+        let ts: Vec<&Trial> = trials.iter().filter(|t| t.role == role).collect();
+        let mut d: Vec<f64> = ts.iter().filter_map(|t| t.detect_ms).collect();
+        let mut q: Vec<f64> = ts.iter().filter_map(|t| t.quick_stop_ms).collect();
+        let fails = ts.iter().filter(|t| !trial_ok(t)).count();
+        all_ok &= fails == 0;
+        let fmt = |v: &mut Vec<f64>| {
+            if v.is_empty() {
+                "-".to_string()
+            } else {
+                let mn = v.iter().cloned().fold(f64::INFINITY, f64::min);
+                let mx = v.iter().cloned().fold(0.0, f64::max);
+                format!("{mn:.2} / {:.2} / {mx:.2}", median(v))
+            }
+        };
+        writeln!(out, "{role:<11} {:>6} {:>26} {:>26} {:>8}", ts.len(), fmt(&mut d), fmt(&mut q), fails)?;
+    }
+    if let Some(p) = &args.json {
+        std::fs::write(p, serde_json::to_string_pretty(&trials)?)?;
+    }
+    Ok(all_ok)
+}

@@ -1,0 +1,218 @@
+//! Fault injection with the real processes: for every restartable process in turn, SIGKILL and
+//! SIGSTOP at random moments while the slave moves (`microhand chaos`), asserting from the chaos
+//! report, the CAN log and the logs that every fault is detected within 5 ms, quick stop reaches
+//! the bus within 10 ms, no target sent after the fault comes from data older than it, the first
+//! motion after recovery stays within the velocity limits, and nothing is left in shared memory.
+//! Also: a dead drive controller (never restarted) stops the run safely; operator commands.
+
+use microhand_testkit::{Proc, TestEnv, pipeline_lock, run};
+use std::collections::HashMap;
+use std::process::Command;
+use std::time::Duration;
+
+const DEFAULT: &str = include_str!("../config/microhand-a.toml");
+
+fn up(t: &TestEnv, config: &std::path::Path, log: &std::path::Path) -> Proc {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_microhand"));
+    c.arg("up")
+        .arg("--config")
+        .arg(config)
+        .arg("--prefix")
+        .arg(&t.prefix)
+        .arg("--run-dir")
+        .arg(t.path("run"))
+        .arg("--can-log")
+        .arg(log)
+        .env("RUST_LOG", "info");
+    let mut p = Proc::spawn(c, None);
+    p.wait_for_stdout("microhand-ready", Duration::from_secs(90));
+    p
+}
+
+/// Per drive (iface, node): the (wall µs, controlword, target) of every RPDO in the log.
+fn rpdos(log: &str) -> HashMap<(String, u16), Vec<(u64, u16, i32)>> {
+    let mut m: HashMap<(String, u16), Vec<(u64, u16, i32)>> = HashMap::new();
+    for line in log.lines() {
+        let r = microhand_can::candump::parse_line(line).unwrap();
+        let id = r.frame.id();
+        if (0x201..=0x27F).contains(&id) {
+            let d = r.frame.data();
+            let cw = u16::from_le_bytes([d[0], d[1]]);
+            let target = i32::from_le_bytes([d[2], d[3], d[4], d[5]]);
+            m.entry((r.iface.to_string(), id - 0x200)).or_default().push((r.t_us, cw, target));
+        }
+    }
+    m
+}
+
+#[test]
+fn every_process_killed_or_frozen_is_detected_and_stopped_safely() {
+    let _g = pipeline_lock();
+    let t = TestEnv::new("chaos");
+    // Enough restarts for the trials (the default allows 3 per minute).
+    let config = t.write("config.toml", &DEFAULT.replace("max_restarts = 3 ", "max_restarts = 20 "));
+    let log = t.path("can.log");
+    let p = up(&t, &config, &log);
+    let report = t.path("chaos.json");
+    let mut c = Command::new(env!("CARGO_BIN_EXE_microhand"));
+    c.args(["chaos", "--trials", "2", "--seed", "7", "--config"])
+        .arg(&config)
+        .arg("--prefix")
+        .arg(&t.prefix)
+        .arg("--json")
+        .arg(&report);
+    let (st, out, err) = run(c, None, Duration::from_secs(600));
+    let mut p = p;
+    p.signal(libc::SIGTERM);
+    let up_status = p.wait(Duration::from_secs(30));
+    let logs = p.stderr();
+    let trials: Vec<serde_json::Value> =
+        serde_json::from_str(&std::fs::read_to_string(&report).unwrap_or_else(|e| {
+            panic!("no chaos report ({e}): {out}\n{err}\n--- up:\n{logs}")
+        }))
+        .unwrap();
+    println!("{out}");
+    assert!(up_status.success(), "microhand up failed:\n{logs}");
+    let roles = ["watchdog", "tendon", "slave-ik", "teleop", "can-egress", "master"];
+    for role in roles {
+        let n = trials.iter().filter(|x| x["role"] == role).count();
+        assert_eq!(n, 4, "{role}: {n} trials\n{out}");
+    }
+    for x in &trials {
+        let what = format!("{} {} (pid {})", x["role"], x["signal"], x["pid"]);
+        assert!(x["failure"].is_null(), "{what}: {}\n{out}\n--- up:\n{logs}", x["failure"]);
+        let d = x["detect_ms"].as_f64().unwrap_or_else(|| panic!("{what}: not detected\n{out}"));
+        let q = x["quick_stop_ms"].as_f64().unwrap_or_else(|| panic!("{what}: no quick stop\n{out}"));
+        assert!(d <= 5.0, "{what}: detected after {d} ms");
+        assert!(q <= 10.0, "{what}: quick stop after {q} ms");
+        let r = x["first_motion_ratio"].as_f64().unwrap();
+        assert!(r <= 1.0 + 1e-6, "{what}: first motion at {r} x the velocity limit");
+        assert!(x["recovered"].as_bool().unwrap());
+    }
+    assert!(st.success(), "chaos reported failures:\n{out}\n{err}");
+
+    // The CAN log: after each fault, until motion resumed, every RPDO either quick-stops the
+    // drive (0x02) or repeats the last target sent before the fault: nothing new was computed
+    // from data older than the fault and sent as motion.
+    let text = std::fs::read_to_string(&log).unwrap();
+    let frames = rpdos(&text);
+    assert!(!frames.is_empty());
+    let mut quick_stops = 0;
+    for x in &trials {
+        let kill = x["kill_wall_us"].as_u64().unwrap();
+        let resumed = x["resumed_wall_us"].as_u64().unwrap();
+        for (drive, v) in &frames {
+            let before = v.iter().rev().find(|(t, _, _)| *t < kill);
+            let Some(&(_, _, last_target)) = before else { continue };
+            for &(tt, cw, target) in v.iter().filter(|(tt, _, _)| *tt >= kill && *tt < resumed) {
+                if cw == 0x02 {
+                    quick_stops += 1;
+                    continue;
+                }
+                if cw == 0x0F {
+                    // Enabled again before motion resumed: holding where the drive is.
+                    let moved = (i64::from(target) - i64::from(last_target)).abs();
+                    assert!(
+                        moved == 0 || tt > kill + 20_000,
+                        "{} {}: drive {drive:?} got a new target {target} (was {last_target}) {} µs after the fault",
+                        x["role"], x["signal"], tt - kill
+                    );
+                }
+            }
+        }
+    }
+    assert!(quick_stops > 0, "no quick stop in the CAN log");
+    assert!(logs.contains("E-STOP latched"), "{logs}");
+    assert!(logs.contains("restarting it"), "{logs}");
+    t.assert_no_ipc_left();
+}
+
+#[test]
+fn a_dead_drive_controller_stops_the_run_safely() {
+    let _g = pipeline_lock();
+    let t = TestEnv::new("drivedead");
+    let config = t.write("config.toml", DEFAULT);
+    let log = t.path("can.log");
+    let mut p = up(&t, &config, &log);
+    std::thread::sleep(Duration::from_secs(3));
+    let pid = {
+        let node = microhand_types::ipc::node(&t.prefix, "test-probe").unwrap();
+        let spec = microhand_types::ipc::TopicSpec {
+            name: "status",
+            max_publishers: 1,
+            max_subscribers: 4,
+            history: 1,
+            buffer: 2,
+        };
+        let inlet = microhand_types::ipc::Inlet::<microhand_types::sample::ProcessStatus>::open(
+            &node,
+            &t.prefix,
+            &spec,
+            Some(&microhand_types::ipc::status_name("drive-sim-2")),
+        )
+        .unwrap();
+        let mut pid = 0;
+        for _ in 0..100 {
+            if let Ok((Some(s), _)) = inlet.latest() {
+                pid = s.pid;
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        pid
+    };
+    assert_ne!(pid, 0);
+    let kill_us = microhand_types::time::realtime_ns() / 1000;
+    // SAFETY: kill(2) on the drive simulator's pid.
+    unsafe {
+        libc::kill(pid as i32, libc::SIGKILL);
+    }
+    let st = p.wait(Duration::from_secs(30));
+    let logs = p.stderr();
+    assert!(!st.success(), "a dead drive controller must fail the run");
+    assert!(logs.contains("drive-sim-2 exited unexpectedly"), "{logs}");
+    // The egress quick-stopped every drive it still reaches within 10 ms of the loss.
+    let frames = rpdos(&std::fs::read_to_string(&log).unwrap());
+    let first_qs = frames
+        .values()
+        .flat_map(|v| v.iter())
+        .filter(|(tt, cw, _)| *tt >= kill_us && *cw == 0x02)
+        .map(|(tt, _, _)| *tt)
+        .min()
+        .unwrap_or_else(|| panic!("no quick stop after the drive died\n{logs}"));
+    assert!(first_qs - kill_us <= 10_000, "quick stop {} µs after the loss", first_qs - kill_us);
+    t.assert_no_ipc_left();
+}
+
+#[test]
+fn operator_estop_latches_until_reset_and_needs_engagement() {
+    let _g = pipeline_lock();
+    let t = TestEnv::new("estop");
+    let config = t.write("config.toml", DEFAULT);
+    let log = t.path("can.log");
+    let mut p = up(&t, &config, &log);
+    std::thread::sleep(Duration::from_secs(3));
+    let cmd = |words: &[&str]| {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_microhand"));
+        c.arg("cmd").arg("--prefix").arg(&t.prefix).args(words);
+        run(c, None, Duration::from_secs(20))
+    };
+    let (st, out, _) = cmd(&["estop"]);
+    assert!(st.success());
+    assert!(out.contains("estop_latched=1") && out.contains("motion_permitted=0"), "{out}");
+    // A clutch or a scale change cannot re-permit motion.
+    let (_, out, _) = cmd(&["clutch", "off"]);
+    assert!(out.contains("motion_permitted=0"), "{out}");
+    let (st, out, err) = cmd(&["scale", "7"]);
+    assert!(!st.success(), "an out-of-range scale is refused: {out}{err}");
+    let (_, out, _) = cmd(&["reset"]);
+    assert!(out.contains("estop_latched=0") && out.contains("motion_permitted=1"), "{out}");
+    std::thread::sleep(Duration::from_millis(500));
+    p.signal(libc::SIGTERM);
+    let st = p.wait(Duration::from_secs(30));
+    let logs = p.stderr();
+    assert!(st.success(), "{logs}");
+    assert!(logs.contains("operator command accepted: e-stop latched"), "{logs}");
+    assert!(logs.contains("reset: the operator must engage again"), "{logs}");
+    t.assert_no_ipc_left();
+}

@@ -69,5 +69,11 @@ fn a_short_bench_writes_its_report() {
     let doc = roxmltree::Document::parse(&svg).unwrap();
     assert_eq!(doc.root_element().tag_name().name(), "svg");
     assert_eq!(doc.descendants().filter(|n| n.has_tag_name("polyline")).count(), 2);
-    t.assert_no_ipc_left();
+    // Nothing left in shared memory by any iceoryx2 segment (prefix + "s<segment>").
+    for i in 0..2 {
+        let prefix = format!("{}s{i}", t.prefix);
+        let nodes = microhand_types::ipc::list_nodes(&prefix);
+        let services = microhand_types::ipc::list_services(&prefix);
+        assert!(nodes.is_empty() && services.is_empty(), "left behind: {nodes:?} {services:?}");
+    }
 }

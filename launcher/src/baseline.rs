@@ -263,6 +263,17 @@ fn teleop(cfg: &Config, dir: &Path, term: &AtomicBool, lat: &mut Latency) -> any
             c.bad += 1;
             continue;
         };
+        if !c.accept(m.header.seq) {
+            continue;
+        }
+        let (mut t, _) = teleop.step(&m, Some(&safety), monotonic_ns());
+        t.header = t.header.stamped(stage::TELEOP, monotonic_ns());
+        let _ = out.send(bytes_of::<TargetSample>(&t));
+        let h = &t.header;
+        lat.rec
+            .record_interval(hop, h.t_stage_ns[stage::MASTER], h.t_stage_ns[stage::TELEOP]);
+        // The drive feedback is taken after the output is sent (off the cycle's path; it
+        // serves the next cycle): the best a blocking design can do.
         if let Some(fb) = latest::<FeedbackSample>(&fb_in, &mut fb_buf) {
             if fb.drives.iter().all(|d| d.fresh == 1) {
                 for arm in 0..ARMS {
@@ -280,15 +291,6 @@ fn teleop(cfg: &Config, dir: &Path, term: &AtomicBool, lat: &mut Latency) -> any
                 }
             }
         }
-        if !c.accept(m.header.seq) {
-            continue;
-        }
-        let (mut t, _) = teleop.step(&m, Some(&safety), monotonic_ns());
-        t.header = t.header.stamped(stage::TELEOP, monotonic_ns());
-        let _ = out.send(bytes_of::<TargetSample>(&t));
-        let h = &t.header;
-        lat.rec
-            .record_interval(hop, h.t_stage_ns[stage::MASTER], h.t_stage_ns[stage::TELEOP]);
     }
     lat.finish(&[("gaps.teleop", c.gaps), ("bad.teleop", c.bad)]);
     let _ = std::fs::remove_file(socket_path(dir, "teleop.fb"));
@@ -315,6 +317,17 @@ fn slave_ik(cfg: &Config, dir: &Path, term: &AtomicBool, lat: &mut Latency) -> a
             c.bad += 1;
             continue;
         };
+        if !c.accept(t.header.seq) {
+            continue;
+        }
+        let mut j = stage_ik.step(&t, monotonic_ns());
+        j.header = j.header.stamped(stage::SLAVE_IK, monotonic_ns());
+        let _ = out.send(bytes_of::<JointSample>(&j));
+        let h = &j.header;
+        lat.rec
+            .record_interval(hop, h.t_stage_ns[stage::TELEOP], h.t_stage_ns[stage::SLAVE_IK]);
+        // The drive feedback is taken after the output is sent (off the cycle's path; it
+        // serves the next cycle): the best a blocking design can do.
         if let Some(fb) = latest::<FeedbackSample>(&fb_in, &mut fb_buf) {
             // Permitted throughout (no watchdog): seed once, as the iceoryx2 stage does.
             for arm in 0..ARMS {
@@ -332,15 +345,6 @@ fn slave_ik(cfg: &Config, dir: &Path, term: &AtomicBool, lat: &mut Latency) -> a
                 }
             }
         }
-        if !c.accept(t.header.seq) {
-            continue;
-        }
-        let mut j = stage_ik.step(&t, monotonic_ns());
-        j.header = j.header.stamped(stage::SLAVE_IK, monotonic_ns());
-        let _ = out.send(bytes_of::<JointSample>(&j));
-        let h = &j.header;
-        lat.rec
-            .record_interval(hop, h.t_stage_ns[stage::TELEOP], h.t_stage_ns[stage::SLAVE_IK]);
     }
     lat.finish(&[("gaps.slave-ik", c.gaps), ("bad.slave-ik", c.bad)]);
     let _ = std::fs::remove_file(socket_path(dir, "slave-ik.fb"));
@@ -396,6 +400,7 @@ fn egress(cfg: &Config, dir: &Path, term: &AtomicBool, lat: &mut Latency) -> any
     let (mut commands, mut deadline_misses, mut lost, mut idle_steps, mut bad) =
         (0u64, 0u64, 0u64, 0u64, 0u64);
     let mut last_cmd_seq = 0u64;
+    let mut idle_pending = 0u64;
     let mut buf = [0u8; 1024];
     let mut stopping_cycles = 0u32;
     ready(cfg, lat);
@@ -441,6 +446,8 @@ fn egress(cfg: &Config, dir: &Path, term: &AtomicBool, lat: &mut Latency) -> any
             Some(c) if stopping_cycles == 0 => {
                 let h = &fb.header;
                 commands += 1;
+                idle_steps += idle_pending;
+                idle_pending = 0;
                 if last_cmd_seq != 0 && c.header.seq > last_cmd_seq {
                     lost += c.header.seq - last_cmd_seq - 1;
                 }
@@ -453,7 +460,7 @@ fn egress(cfg: &Config, dir: &Path, term: &AtomicBool, lat: &mut Latency) -> any
                     deadline_misses += 1;
                 }
             }
-            None if stopping_cycles == 0 && commands > 0 => idle_steps += 1,
+            None if stopping_cycles == 0 && commands > 0 => idle_pending += 1,
             _ => {}
         }
         if stopping_cycles >= 3 {

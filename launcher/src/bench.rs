@@ -169,13 +169,74 @@ impl HostStat {
     }
 }
 
+/// CPU use of one process from `/proc/<pid>/schedstat` (ns on the CPU, ns waiting runnable)
+/// and `/proc/<pid>/status` (context switches): the main thread, which does all the work.
+#[derive(Debug, Clone, Copy, Default)]
+struct ProcCpu {
+    cpu_ns: u64,
+    runq_ns: u64,
+    voluntary: u64,
+    involuntary: u64,
+    wall_ns: u64,
+}
+
+impl ProcCpu {
+    fn read(pid: u32) -> Option<Self> {
+        let sched = std::fs::read_to_string(format!("/proc/{pid}/schedstat")).ok()?;
+        let mut f = sched.split_whitespace().map(|x| x.parse::<u64>().ok());
+        let cpu_ns = f.next()??;
+        let runq_ns = f.next()??;
+        let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+        let field = |k: &str| {
+            status
+                .lines()
+                .find_map(|l| l.strip_prefix(k))
+                .and_then(|v| v.trim().parse::<u64>().ok())
+                .unwrap_or(0)
+        };
+        Some(Self {
+            cpu_ns,
+            runq_ns,
+            voluntary: field("voluntary_ctxt_switches:"),
+            involuntary: field("nonvoluntary_ctxt_switches:"),
+            wall_ns: microhand_types::time::monotonic_ns(),
+        })
+    }
+
+    fn delta(self, before: Self) -> Self {
+        Self {
+            cpu_ns: self.cpu_ns.saturating_sub(before.cpu_ns),
+            runq_ns: self.runq_ns.saturating_sub(before.runq_ns),
+            voluntary: self.voluntary.saturating_sub(before.voluntary),
+            involuntary: self.involuntary.saturating_sub(before.involuntary),
+            wall_ns: self.wall_ns.saturating_sub(before.wall_ns),
+        }
+    }
+
+    fn add(&mut self, o: Self) {
+        self.cpu_ns += o.cpu_ns;
+        self.runq_ns += o.runq_ns;
+        self.voluntary += o.voluntary;
+        self.involuntary += o.involuntary;
+        self.wall_ns += o.wall_ns;
+    }
+}
+
 /// Everything measured for one transport.
 #[derive(Default)]
 struct Measured {
     merged: HistogramSet,
     host: HostStat,
+    cpu: BTreeMap<String, ProcCpu>,
     segments: u32,
     seconds: f64,
+}
+
+/// What one segment measured.
+struct SegmentResult {
+    merged: HistogramSet,
+    host: HostStat,
+    cpu: Vec<(String, ProcCpu)>,
 }
 
 /// Sets `key` (dotted) to the TOML `value` in `table`.
@@ -278,7 +339,7 @@ fn segment(
     seconds: f64,
     out: &Path,
     term: &AtomicBool,
-) -> anyhow::Result<(HistogramSet, HostStat)> {
+) -> anyhow::Result<SegmentResult> {
     let dir = out.join("segments").join(format!("{}-{index}", transport.name()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).with_context(|| format!("{}", dir.display()))?;
@@ -303,6 +364,8 @@ fn segment(
     let mut pipeline = Pipeline::start(&specs, &config_path, &latency_dir, term)
         .with_context(|| format!("{} segment {index}", transport.name()))?;
     let before = HostStat::read();
+    let pids = pipeline.pids();
+    let cpu_before: Vec<Option<ProcCpu>> = pids.iter().map(|(_, p)| ProcCpu::read(*p)).collect();
     let start = Instant::now();
     let mut failed = None;
     while start.elapsed().as_secs_f64() < seconds {
@@ -317,6 +380,11 @@ fn segment(
         }
     }
     let host = HostStat::read().delta(before);
+    let cpu: Vec<(String, ProcCpu)> = pids
+        .iter()
+        .zip(cpu_before)
+        .filter_map(|((role, pid), b)| Some((role.clone(), ProcCpu::read(*pid)?.delta(b?))))
+        .collect();
     let results = pipeline.stop();
     if transport == Transport::Iceoryx2 {
         ipc::remove_stale(&prefix);
@@ -334,7 +402,7 @@ fn segment(
     }
     let dumps = read_dumps(&latency_dir)?;
     let merged = merge(dumps.iter().map(|(_, s)| s))?;
-    Ok((merged, host))
+    Ok(SegmentResult { merged, host, cpu })
 }
 
 fn quantile_us(h: &microhand_latency::Histogram, q: f64) -> f64 {
@@ -361,34 +429,37 @@ fn hist_json(set: &HistogramSet, name: &str) -> Value {
     Value::Object(m)
 }
 
-/// Per-process CPU use from the counters `cpu_us.<role>` and `wall_us.<role>`: (role, % of one
-/// CPU, CPU µs per cycle, voluntary and involuntary context switches per second).
-fn cpu_table(set: &HistogramSet, cycles_per_s: f64) -> Vec<(String, f64, f64, f64, f64)> {
-    let mut out = Vec::new();
-    for (k, cpu) in &set.counters {
-        let Some(role) = k.strip_prefix("cpu_us.") else {
-            continue;
-        };
-        let wall = set.counters.get(&format!("wall_us.{role}")).copied().unwrap_or(0);
-        if wall == 0 {
-            continue;
-        }
-        let secs = wall as f64 / 1e6;
-        let c = |name: &str| {
-            set.counters
-                .get(&format!("{name}.{role}"))
-                .copied()
-                .unwrap_or(0) as f64
-                / secs
-        };
-        out.push((
-            role.to_string(),
-            100.0 * *cpu as f64 / wall as f64,
-            *cpu as f64 / secs / cycles_per_s,
-            c("ctx_voluntary"),
-            c("ctx_involuntary"),
-        ));
-    }
+/// Per-process CPU use over the measured windows: (role, % of one CPU, CPU µs per cycle,
+/// run-queue wait µs per cycle, voluntary and involuntary context switches per cycle), in
+/// pipeline order.
+fn cpu_table(m: &Measured, cycles_per_s: f64) -> Vec<(String, f64, f64, f64, f64, f64)> {
+    let order = |r: &str| match r {
+        "master" => 0,
+        "teleop" => 1,
+        "slave-ik" => 2,
+        "tendon" => 3,
+        "can-egress" => 4,
+        "watchdog" => 5,
+        _ => 6,
+    };
+    let mut out: Vec<_> = m
+        .cpu
+        .iter()
+        .filter(|(_, c)| c.wall_ns > 0)
+        .map(|(role, c)| {
+            let secs = c.wall_ns as f64 / 1e9;
+            let cycles = (secs * cycles_per_s).max(1.0);
+            (
+                role.clone(),
+                100.0 * c.cpu_ns as f64 / c.wall_ns as f64,
+                c.cpu_ns as f64 / 1000.0 / cycles,
+                c.runq_ns as f64 / 1000.0 / cycles,
+                c.voluntary as f64 / cycles,
+                c.involuntary as f64 / cycles,
+            )
+        })
+        .collect();
+    out.sort_by(|a, b| (order(&a.0), &a.0).cmp(&(order(&b.0), &b.0)));
     out
 }
 
@@ -404,10 +475,11 @@ fn transport_json(m: &Measured, cycles_per_s: f64) -> Value {
     }
     hops.insert(HOP_NAMES[4].into(), hist_json(set, HOP_NAMES[4]));
     let mut cpu = serde_json::Map::new();
-    for (role, pct, per_cycle, vol, invol) in cpu_table(set, cycles_per_s) {
+    for (role, pct, per_cycle, runq, vol, invol) in cpu_table(m, cycles_per_s) {
         cpu.insert(
             role,
-            json!({"cpu_pct": pct, "cpu_us_per_cycle": per_cycle, "ctx_voluntary_per_s": vol, "ctx_involuntary_per_s": invol}),
+            json!({"cpu_pct": pct, "cpu_us_per_cycle": per_cycle, "runqueue_wait_us_per_cycle": runq,
+                   "ctx_voluntary_per_cycle": vol, "ctx_involuntary_per_cycle": invol}),
         );
     }
     json!({
@@ -553,26 +625,16 @@ fn table(cfg: &Config, notes: &[String], results: &[(Transport, Measured)]) -> S
     let _ = writeln!(s);
     let _ = writeln!(
         s,
-        "{:<9} {:<14} {:>7} {:>12} {:>12} {:>12}",
-        "CPU", "process", "% CPU", "µs/cycle", "vol ctx/s", "invol ctx/s"
+        "{:<9} {:<14} {:>7} {:>10} {:>12} {:>10} {:>10}",
+        "CPU", "process", "% CPU", "µs/cycle", "runq µs/cyc", "vol/cyc", "invol/cyc"
     );
     for (t, m) in results {
-        let mut rows = cpu_table(&m.merged, hz);
-        let order = |r: &str| match r {
-            "master" => 0,
-            "teleop" => 1,
-            "slave-ik" => 2,
-            "tendon" => 3,
-            "can-egress" => 4,
-            "watchdog" => 5,
-            _ => 6,
-        };
-        rows.sort_by(|a, b| (order(&a.0), &a.0).cmp(&(order(&b.0), &b.0)));
+        let rows = cpu_table(m, hz);
         let total: f64 = rows.iter().map(|r| r.1).sum();
-        for (role, pct, per_cycle, vol, invol) in rows {
+        for (role, pct, per_cycle, runq, vol, invol) in rows {
             let _ = writeln!(
                 s,
-                "{:<9} {role:<14} {pct:>7.1} {per_cycle:>12.1} {vol:>12.0} {invol:>12.0}",
+                "{:<9} {role:<14} {pct:>7.1} {per_cycle:>10.1} {runq:>12.1} {vol:>10.2} {invol:>10.2}",
                 t.name()
             );
         }
@@ -616,9 +678,12 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<i32> {
         .collect();
     for i in 0..args.segments {
         for (t, m, sets) in results.iter_mut() {
-            let (set, host) = segment(&cfg, *t, i, seg_s, &out, &term)?;
-            sets.push(set);
-            m.host.add(host);
+            let r = segment(&cfg, *t, i, seg_s, &out, &term)?;
+            sets.push(r.merged);
+            m.host.add(r.host);
+            for (role, c) in r.cpu {
+                m.cpu.entry(role).or_default().add(c);
+            }
             m.segments += 1;
             m.seconds += seg_s;
         }

@@ -64,8 +64,11 @@ pub struct Trial {
     pub kill_mono_ns: u64,
     /// Kill time, wall clock µs (to match the CAN log).
     pub kill_wall_us: u64,
-    /// Fault detected after, ms.
+    /// Fault detected after, ms: the first safety reaction of any component (the egress's
+    /// quick stop on a stale command or permit, or the watchdog's permit withdrawal).
     pub detect_ms: Option<f64>,
+    /// The watchdog's own permit withdrawal after, ms (it latches the e-stop).
+    pub watchdog_ms: Option<f64>,
     /// Quick stop (or drive fault) on the bus after, ms.
     pub quick_stop_ms: Option<f64>,
     /// Whether quick stop was measured by the drives' EMCY (egress killed) instead.
@@ -316,6 +319,7 @@ pub fn run_trials(args: &ChaosArgs, cfg: &Config, log: &mut dyn std::io::Write) 
                     kill_mono_ns: 0,
                     kill_wall_us: 0,
                     detect_ms: None,
+                    watchdog_ms: None,
                     quick_stop_ms: None,
                     by_drive_fault: false,
                     recovered: false,
@@ -328,21 +332,34 @@ pub fn run_trials(args: &ChaosArgs, cfg: &Config, log: &mut dyn std::io::Write) 
                     trials.push(t);
                     continue;
                 }
-                // A random moment within the next 400 ms, while moving.
-                let delay = Duration::from_micros(next_rand() % 400_000);
-                let mut seen = Seen::default();
-                let until = monotonic_ns() + delay.as_nanos() as u64;
-                while monotonic_ns() < until {
-                    obs.drain(u64::MAX, &mut seen, None);
-                    std::thread::sleep(Duration::from_micros(500));
-                }
                 let Some((pid, _)) = obs.pid_of(role) else {
                     t.failure = Some("no status from the process".into());
                     trials.push(t);
                     continue;
                 };
+                // A random moment within the next 400 ms, while moving; the slave must still be
+                // moving at that moment, or the measurement would time an earlier stop.
+                let mut armed = false;
+                for _ in 0..10 {
+                    let delay = Duration::from_micros(next_rand() % 400_000);
+                    let mut seen = Seen::default();
+                    let until = monotonic_ns() + delay.as_nanos() as u64;
+                    while monotonic_ns() < until {
+                        obs.drain(u64::MAX, &mut seen, None);
+                        std::thread::sleep(Duration::from_micros(500));
+                    }
+                    if obs.moving() {
+                        armed = true;
+                        break;
+                    }
+                    let _ = obs.wait_moving(Duration::from_secs(10));
+                }
+                if !armed {
+                    t.failure = Some("the slave was not moving at the kill moment".into());
+                    trials.push(t);
+                    continue;
+                }
                 t.pid = pid;
-                obs.drain(u64::MAX, &mut seen, None);
                 let mut seen = Seen::default();
                 t.kill_wall_us = realtime_ns() / 1000;
                 t.kill_mono_ns = monotonic_ns();
@@ -364,8 +381,15 @@ pub fn run_trials(args: &ChaosArgs, cfg: &Config, log: &mut dyn std::io::Write) 
                     t.quick_stop_ms = seen.emcy_ns.map(|n| (n as f64 - k) / 1e6);
                     t.by_drive_fault = true;
                 } else {
-                    t.detect_ms = seen.permit_withdrawn_ns.map(|n| (n as f64 - k) / 1e6);
+                    t.watchdog_ms = seen.permit_withdrawn_ns.map(|n| (n as f64 - k) / 1e6);
                     t.quick_stop_ms = seen.quick_stop_ns.map(|n| (n as f64 - k) / 1e6);
+                    t.detect_ms = match (t.watchdog_ms, t.quick_stop_ms) {
+                        (Some(a), Some(b)) => Some(a.min(b)),
+                        (a, b) => a.or(b),
+                    };
+                }
+                if role == "can-egress" {
+                    t.watchdog_ms = t.detect_ms;
                 }
                 if sig == libc::SIGSTOP {
                     // A hung process is treated as dead: kill it so the launcher restarts it.
@@ -406,8 +430,9 @@ pub fn run_trials(args: &ChaosArgs, cfg: &Config, log: &mut dyn std::io::Write) 
                 }
                 let _ = writeln!(
                     log,
-                    "{role:<11} {signal:<4} pid {pid:<7} detect {:>7} ms  quick stop {:>7} ms  recovered {}{}",
+                    "{role:<11} {signal:<4} pid {pid:<7} detect {:>7} ms  watchdog {:>7} ms  quick stop {:>7} ms  recovered {}{}",
                     t.detect_ms.map_or("-".into(), |v| format!("{v:.2}")),
+                    t.watchdog_ms.map_or("-".into(), |v| format!("{v:.2}")),
                     t.quick_stop_ms.map_or("-".into(), |v| format!("{v:.2}")),
                     t.recovered,
                     t.failure.as_ref().map_or(String::new(), |f| format!("  FAILED: {f}")),

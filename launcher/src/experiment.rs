@@ -123,6 +123,8 @@ pub struct Analysis {
     pub rms_drive_following: [f64; 6],
     /// Paired cycles in which the egress was not moving the drives (hold or quick stop).
     pub not_moving: usize,
+    /// Longest run of consecutive paired cycles without motion (an e-stop shows here).
+    pub longest_stop: usize,
     /// Paired cycles whose feedback had a stale (not fresh) TPDO on one of the arm's drives.
     pub stale: usize,
     /// Largest motor speed seen, per drive of the arm, encoder counts/s (from consecutive
@@ -159,6 +161,8 @@ pub fn analyse(
     let t0 = desired.get(&seq0).map(|(j, _)| j.header.t_acquire_ns);
     let mut rows = Vec::with_capacity(feedback.len());
     let mut not_moving = 0;
+    let mut run = 0usize;
+    let mut longest_stop = 0usize;
     let mut stale = 0;
     let mut sum_sq = [0.0; 6];
     let mut lag_sq = [0.0; 6];
@@ -199,6 +203,10 @@ pub fn analyse(
         prev_counts = fresh.then_some((seq, counts));
         if fb.moving == 0 {
             not_moving += 1;
+            run += 1;
+            longest_stop = longest_stop.max(run);
+        } else {
+            run = 0;
         }
         if !fresh {
             stale += 1;
@@ -208,7 +216,7 @@ pub fn analyse(
             sum_sq[i] += e * e;
             max_abs[i] = max_abs[i].max(e.abs() * to_unit(i));
         }
-        if let Some((_, dp)) = desired.get(&(seq - 1)) {
+        if let Some((_, dp)) = seq.checked_sub(1).and_then(|p| desired.get(&p)) {
             for i in 0..6 {
                 let e = dp[i] - a[i];
                 lag_sq[i] += e * e;
@@ -233,6 +241,7 @@ pub fn analyse(
         max_abs,
         rms_drive_following: rms_of(&lag_sq, lag_n),
         not_moving,
+        longest_stop,
         stale,
         max_motor_speed_counts_s: max_speed,
         rows,
@@ -603,6 +612,7 @@ fn record(
     let engage_timeout = Duration::from_secs(60);
     let window_timeout = Duration::from_secs_f64(cycles as f64 * cycle_s * 2.0 + 10.0);
     let mut engaged_at = None;
+    let mut stopped = 0u64;
     loop {
         feedback.wait(Duration::from_millis(2));
         while let Some(j) = joints.receive()? {
@@ -623,8 +633,16 @@ fn record(
         while let Some(f) = feedback.receive()? {
             if seq0.is_some() {
                 rec.feedback.push(f);
+                stopped = if f.moving == 0 { stopped + 1 } else { 0 };
             }
             last_fb = Some(f.header.seq);
+        }
+        if stopped as f64 * cycle_s > 2.0 * MAX_STOP_S {
+            bail!(
+                "the drives stopped following {:.1} s after engagement and did not resume \
+                 (a latched e-stop?): no valid tracking measurement",
+                rec.feedback.len() as f64 * cycle_s
+            );
         }
         if let (Some(s0), Some(l)) = (seq0, last_fb)
             && l >= s0 + cycles
@@ -730,6 +748,30 @@ fn start_up(
     }
 }
 
+/// Longest stop of the drives a valid run may contain, s: a quick stop and re-enable after a late
+/// cycle takes a few tens of ms; a latched e-stop stops the drives for the rest of the run.
+pub const MAX_STOP_S: f64 = 0.2;
+/// Largest fraction of the window a valid run may spend with the drives not following.
+pub const MAX_NOT_MOVING: f64 = 0.05;
+
+/// Why the run does not measure tracking (the drives did not follow the command), or None.
+pub fn validity(a: &Analysis, cycle_s: f64) -> Option<String> {
+    let n = a.rows.len().max(1);
+    if a.longest_stop as f64 * cycle_s > MAX_STOP_S {
+        return Some(format!(
+            "the drives stopped following for {:.3} s in a row (e-stop or quick stop)",
+            a.longest_stop as f64 * cycle_s
+        ));
+    }
+    if a.not_moving as f64 > MAX_NOT_MOVING * n as f64 {
+        return Some(format!(
+            "the drives did not follow in {} of {n} cycles (quick stops)",
+            a.not_moving
+        ));
+    }
+    None
+}
+
 fn json_row(v: &[f64; 6]) -> serde_json::Value {
     let mut m = serde_json::Map::new();
     for (i, x) in v.iter().enumerate() {
@@ -757,6 +799,11 @@ pub fn tracking(args: &TrackingArgs, out: &mut dyn std::io::Write) -> anyhow::Re
     let cycles = (args.duration / cycle_s).round() as u64;
     let decoder = FeedbackDecoder::new(&cfg)?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("--out {}", args.out.display()))?;
+    // Never leave the result of an earlier run next to the files of a failed or invalid one.
+    let rms_path = args.out.join("rms.json");
+    if rms_path.exists() {
+        std::fs::remove_file(&rms_path)?;
+    }
     if !ipc::list_nodes(&prefix).is_empty() {
         let cleaned = ipc::remove_stale(&prefix);
         if ipc::list_nodes(&prefix).iter().any(|(_, alive)| *alive) {
@@ -782,10 +829,16 @@ pub fn tracking(args: &TrackingArgs, out: &mut dyn std::io::Write) -> anyhow::Re
     let recorded = record(&prefix, cycles, cycle_s, &mut child, &term);
     // The observer node is dropped inside `record`; now stop the pipeline and check it left nothing.
     let code = stop_child(&mut child);
-    let cleaned = ipc::remove_stale(&prefix);
+    // `microhand up` removes what its processes leave; anything still here is a leak (reported
+    // below as an error), cleaned so that the next run starts clean.
     let nodes = ipc::list_nodes(&prefix);
     let services = ipc::list_services(&prefix);
-    let rec = recorded?;
+    let cleaned = if nodes.is_empty() {
+        0
+    } else {
+        ipc::remove_stale(&prefix)
+    };
+    let rec = recorded.with_context(|| format!("see {}", log.display()))?;
     if code != Some(0) {
         bail!(
             "microhand up did not exit cleanly ({code:?}); see {}",
@@ -793,12 +846,9 @@ pub fn tracking(args: &TrackingArgs, out: &mut dyn std::io::Write) -> anyhow::Re
         );
     }
     if !nodes.is_empty() || !services.is_empty() {
-        bail!("iceoryx2 resources left behind: nodes {nodes:?}, services {services:?}");
-    }
-    if cleaned > 0 {
-        tracing::warn!(
-            cleaned,
-            "dead-node resources had to be removed after the run"
+        bail!(
+            "iceoryx2 resources left behind by the pipeline: nodes {nodes:?}, services \
+             {services:?} ({cleaned} dead nodes cleaned now)"
         );
     }
 
@@ -817,11 +867,11 @@ pub fn tracking(args: &TrackingArgs, out: &mut dyn std::io::Write) -> anyhow::Re
             cycles
         );
     }
+    let invalid = validity(&a, cycle_s);
     let rms = json_row(&a.rms);
-    std::fs::write(
-        args.out.join("rms.json"),
-        serde_json::to_string_pretty(&rms)? + "\n",
-    )?;
+    if invalid.is_none() {
+        std::fs::write(&rms_path, serde_json::to_string_pretty(&rms)? + "\n")?;
+    }
     std::fs::write(args.out.join("tracking.csv"), csv(&a.rows))?;
     let title = format!(
         "Tracking response, washer task, right arm: desired vs actual ({:.1} s after engagement)",
@@ -839,7 +889,10 @@ pub fn tracking(args: &TrackingArgs, out: &mut dyn std::io::Write) -> anyhow::Re
         "duration_s": args.duration,
         "window_cycles": cycles,
         "paired_cycles": a.rows.len(),
+        "valid": invalid.is_none(),
+        "invalid_because": invalid,
         "not_moving_cycles": a.not_moving,
+        "longest_stop_cycles": a.longest_stop,
         "stale_feedback_cycles": a.stale,
         "rms": rms,
         "paper_rms": json_row(&PAPER_RMS),
@@ -856,6 +909,12 @@ pub fn tracking(args: &TrackingArgs, out: &mut dyn std::io::Write) -> anyhow::Re
         serde_json::to_string_pretty(&summary)? + "\n",
     )?;
     write!(out, "{}", table(&a))?;
+    if let Some(why) = invalid {
+        bail!(
+            "the run is not a valid tracking measurement: {why} (see {}); no rms.json written",
+            log.display()
+        );
+    }
     writeln!(
         out,
         "wrote {}/{{rms.json, tracking.csv, tracking.svg, summary.json}}",

@@ -278,21 +278,44 @@ impl Waiter {
         inlet: &Inlet<T>,
         limit_ns: u64,
     ) -> bool {
+        self.wait_with(inlet, limit_ns, || {}).woke
+    }
+
+    /// [`Waiter::wait`], running `prepare` when the poll window opens and the sample is not there
+    /// yet: work that does not depend on the sample (draining side inputs) is then done before
+    /// it arrives instead of after. `prepare` runs at most once, and only in the poll window
+    /// ([`Wait::prepared`] says whether it ran; if not, the caller does that work itself).
+    pub fn wait_with<T: ZeroCopySend + Debug + Copy + 'static>(
+        &mut self,
+        inlet: &Inlet<T>,
+        limit_ns: u64,
+        prepare: impl FnOnce(),
+    ) -> Wait {
+        let mut prepared = false;
         if self.strategy == WaitStrategy::PollWindow {
             if let Some(next) = self.next_cycle_ns {
                 let start = next.saturating_sub(self.window_ns);
                 let stop = next.saturating_add(self.budget_ns).min(limit_ns);
-                let now = monotonic_ns();
+                let mut now = monotonic_ns();
                 if now < stop {
-                    if now < start && !inlet.has_samples() {
-                        // Sleep until the window opens; an early sample's notification ends
-                        // the sleep at once (a mispredicted phase costs nothing).
+                    // Sleep until the window opens; an early sample's notification ends the
+                    // sleep at once (a mispredicted phase costs nothing), a stale one (sent
+                    // after this stage had already polled its sample) only restarts it.
+                    while now < start && !inlet.has_samples() {
                         inlet.wait(core::time::Duration::from_nanos(start - now));
+                        now = monotonic_ns();
+                    }
+                    if !inlet.has_samples() {
+                        prepare();
+                        prepared = true;
                     }
                     loop {
                         if inlet.has_samples() {
                             self.polled += 1;
-                            return true;
+                            return Wait {
+                                woke: true,
+                                prepared,
+                            };
                         }
                         if monotonic_ns() >= stop {
                             break;
@@ -307,10 +330,25 @@ impl Waiter {
             }
         }
         let now = monotonic_ns();
-        if now >= limit_ns {
-            return inlet.has_samples();
+        let woke = if now >= limit_ns {
+            inlet.has_samples()
+        } else {
+            inlet.wait(core::time::Duration::from_nanos(limit_ns - now)) || inlet.has_samples()
+        };
+        Wait { woke, prepared }
+    }
+
+    /// After publishing a sample in the poll-window strategy: gives the CPU to the (polling)
+    /// consumer at once, before this process's own bookkeeping and the wake-up notification
+    /// (which only a consumer that fell back to the event wait needs). With the chain on one
+    /// CPU at one SCHED_FIFO priority, a hop is then one context switch. A no-op for `event`.
+    pub fn hand_over(&self) {
+        if self.strategy == WaitStrategy::PollWindow {
+            // SAFETY: sched_yield has no preconditions.
+            unsafe {
+                libc::sched_yield();
+            }
         }
-        inlet.wait(core::time::Duration::from_nanos(limit_ns - now)) || inlet.has_samples()
     }
 
     /// After the cycle's output is published: consumes the wake-ups the producer sent while this
@@ -320,6 +358,15 @@ impl Waiter {
             inlet.clear_events();
         }
     }
+}
+
+/// What [`Waiter::wait_with`] did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Wait {
+    /// A sample may be there (found by polling, or woken by its notification).
+    pub woke: bool,
+    /// The `prepare` closure ran.
+    pub prepared: bool,
 }
 
 /// Resource usage of this process, for the CPU time per process of `microhand bench`.

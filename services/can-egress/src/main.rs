@@ -90,6 +90,18 @@ impl SimBackend {
     }
 }
 
+/// Receives every bus's frames into `lists` (cleared first unless they already hold frames
+/// received since the last step, `pending`).
+fn drain_rx(backend: &mut dyn CanBackend, lists: &mut [FrameList], pending: &mut bool) {
+    for (b, list) in lists.iter_mut().enumerate() {
+        if !*pending {
+            list.clear();
+        }
+        let _ = backend.receive(b, list);
+    }
+    *pending = true;
+}
+
 /// The configured backend; there is no fallback from one to the other.
 enum Backend {
     Sim(SimBackend),
@@ -184,6 +196,9 @@ fn main() -> anyhow::Result<()> {
     let hop = lat.ids.hops[stage::EGRESS - 1];
     let (mut commands, mut deadline_misses, mut lost, mut idle_steps) = (0u64, 0u64, 0u64, 0u64);
     let mut last_cmd_seq = 0u64;
+    let mut idle_pending = 0u64;
+    // The rx lists hold frames received since the last step.
+    let mut rx_pending = false;
     shell::apply_realtime_as(&cfg, CpuClass::Chain);
     shell::announce_ready();
     lat.start();
@@ -195,7 +210,11 @@ fn main() -> anyhow::Result<()> {
         let deadline = last_step + period + period / 2;
         let now0 = monotonic_ns();
         if now0 < deadline && stopping_cycles == 0 {
-            waiter.wait(&motors, deadline);
+            // The drives' frames (TPDOs of the previous SYNC, EMCY) do not depend on the
+            // command: in the poll window they are taken before it arrives.
+            waiter.wait_with(&motors, deadline, || {
+                drain_rx(backend.as_dyn(), &mut rx_lists, &mut rx_pending)
+            });
         }
         let mut command: Option<MotorSample> = None;
         while let Ok(Some(m)) = motors.receive() {
@@ -229,9 +248,8 @@ fn main() -> anyhow::Result<()> {
                 age_cycles: u32::try_from(now.saturating_sub(rx) / period).unwrap_or(u32::MAX),
             })
         };
-        for (b, list) in rx_lists.iter_mut().enumerate() {
-            list.clear();
-            let _ = backend.as_dyn().receive(b, list);
+        if !rx_pending {
+            drain_rx(backend.as_dyn(), &mut rx_lists, &mut rx_pending);
         }
         let wall = realtime_ns();
         if let Some((tx, _)) = &log_tx {
@@ -251,6 +269,7 @@ fn main() -> anyhow::Result<()> {
             rx: &rx_lists,
         };
         let out = egress.step(&input, now);
+        rx_pending = false;
         let report = out.report;
         let mut fb = out.feedback;
         if let Backend::Sim(sim) = &mut backend {
@@ -283,6 +302,8 @@ fn main() -> anyhow::Result<()> {
             Some(c) if stopping_cycles == 0 => {
                 let h = &fb.header;
                 commands += 1;
+                idle_steps += idle_pending;
+                idle_pending = 0;
                 if last_cmd_seq != 0 && c.header.seq > last_cmd_seq {
                     lost += c.header.seq - last_cmd_seq - 1;
                 }
@@ -293,7 +314,8 @@ fn main() -> anyhow::Result<()> {
                     deadline_misses += 1;
                 }
             }
-            None if stopping_cycles == 0 && commands > 0 => idle_steps += 1,
+            // Counted once a command follows (the steps after the master stopped are not).
+            None if stopping_cycles == 0 && commands > 0 => idle_pending += 1,
             _ => {}
         }
         waiter.done(&motors);

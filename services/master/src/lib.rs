@@ -76,6 +76,13 @@ impl Acquisition {
         }
     }
 
+    /// Starts the sequence after `seq` (a restarted master continues above its predecessor's
+    /// numbers: the shell passes the cycle index since boot, so consumers never see a restart
+    /// as out-of-order samples).
+    pub fn start_sequence_after(&mut self, seq: u64) {
+        self.seq = seq;
+    }
+
     /// Inputs rejected since start.
     pub fn rejected(&self) -> u64 {
         self.rejected

@@ -3,7 +3,7 @@
 
 use anyhow::Context;
 use clap::Parser;
-use microhand::shell::{self, CpuClass, Latency, ServiceArgs, StatusReporter};
+use microhand::shell::{self, CpuClass, Latency, ServiceArgs, StatusReporter, Waiter};
 use microhand_master::{Acquisition, ArmInput, datagram, replay::Replay, synthetic::Script};
 use microhand_types::config::MasterSource;
 use microhand_types::ipc::{self, Outlet};
@@ -63,6 +63,8 @@ fn main() -> anyhow::Result<()> {
     let mut acq = Acquisition::new(&cfg);
     let period = cfg.cycle_ns();
     let t0 = monotonic_ns();
+    // Cycle index since boot: above any number a previous (killed) master published.
+    acq.start_sequence_after(t0 / period);
     let mut next = t0 + period;
     let mut buf = [0u8; 256];
     let mut last_err = [0u32; ARMS];
@@ -70,6 +72,8 @@ fn main() -> anyhow::Result<()> {
     let mut lat = Latency::new(&args.common, "master", &[WAKE_LATENESS])?;
     let wake_id = lat.id(WAKE_LATENESS)?;
     let (mut cycles, mut skips) = (0u64, 0u64);
+    // Poll window: the CPU goes to the polling teleop right after the publish.
+    let hand = Waiter::new(&cfg);
     shell::apply_realtime_as(&cfg, CpuClass::Chain);
     shell::announce_ready();
     lat.start();
@@ -131,9 +135,11 @@ fn main() -> anyhow::Result<()> {
         let mut sample = acq.step(&inputs, now);
         // t_stage_ns[MASTER] is the publish time (acquisition is t_acquire_ns).
         sample.header = sample.header.stamped(stage::MASTER, monotonic_ns());
-        if let Err(e) = outlet.send(sample) {
+        if let Err(e) = outlet.publish(sample) {
             tracing::error!(error = %e, "publish failed");
         }
+        hand.hand_over();
+        let _ = outlet.notify();
         cycles += 1;
         lat.rec.record_interval(
             lat.ids.acquire_to_master,

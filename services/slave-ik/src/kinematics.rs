@@ -165,7 +165,7 @@ impl SlaveKinematics {
         Vector3::new(self.b, 0.0, 0.0)
     }
 
-    /// Closed-form forward kinematics, appendix 2, with the erratum: the printed r_sij is the
+    /// Closed-form forward kinematics (eq. 10 evaluated: appendix 2), with the erratum: the printed r_sij is the
     /// entry R_s[j][i] (row j, column i), i.e. R_s = Rx(t1) Ry(t2) Rz(t4) Ry(t5) Rx(t6).
     ///
     /// `q`: theta1, theta2 (rad), theta3 (m), theta4..theta6 (rad); any finite values (limits are
@@ -695,6 +695,24 @@ mod tests {
         assert!(q[4].abs() < core::f64::consts::FRAC_PI_2);
         assert!(max_diff(&k.fk(&q), &g) < 1e-9);
         assert!(k.check_joints(&q).is_ok());
+    }
+
+    #[test]
+    fn huge_inputs_are_refused_without_nan() {
+        let (k, _) = setup();
+        for big in [1e300, -1e300, 1e200, f64::MAX] {
+            let g = Rigid {
+                r: Matrix3::identity(),
+                p: Vector3::new(big, big, big),
+            };
+            match k.ik(&g, &[big; 6]) {
+                Ok(q) => panic!("huge target solved: {q:?}"),
+                Err(IkError::OutsideLimits { value, .. }) => assert!(!value.is_nan()),
+                Err(IkError::NotOrthonormal { error }) => assert!(!error.is_nan()),
+                Err(IkError::TooCloseToRcm { distance_m, .. }) => assert!(!distance_m.is_nan()),
+                Err(_) => {}
+            }
+        }
     }
 
     #[test]

@@ -46,25 +46,13 @@ fn main() -> anyhow::Result<()> {
     shell::announce_ready();
     lat.start();
     while !shell::terminating(&term) {
-        waiter.wait(&targets, monotonic_ns() + timeout_ns);
-        if let Ok((Some(s), _)) = safety.latest() {
-            permitted = s.motion_permitted == 1;
-        }
-        if let Ok((Some(fb), _)) = feedback.latest() {
-            for arm in 0..ARMS {
-                if (!permitted || !stage.is_seeded(arm)) && fb.drives.iter().all(|d| d.fresh == 1) {
-                    let mut c = [0i32; DRIVES_PER_ARM];
-                    for (k, d) in fb.drives[arm * DRIVES_PER_ARM..(arm + 1) * DRIVES_PER_ARM]
-                        .iter()
-                        .enumerate()
-                    {
-                        c[k] = d.actual_counts;
-                    }
-                    if let Some((q, grip)) = decoder.joints(&c) {
-                        stage.seed(arm, q, grip);
-                    }
-                }
-            }
+        // The side inputs (safety, drive feedback for seeding) do not depend on the target:
+        // in the poll window they are taken before it arrives.
+        let w = waiter.wait_with(&targets, monotonic_ns() + timeout_ns, || {
+            side_inputs(&safety, &feedback, &decoder, &mut stage, &mut permitted)
+        });
+        if !w.prepared {
+            side_inputs(&safety, &feedback, &decoder, &mut stage, &mut permitted);
         }
         while let Ok(Some(t)) = targets.receive() {
             if t.header.seq <= last_seq {
@@ -81,9 +69,11 @@ fn main() -> anyhow::Result<()> {
             // Publish first (the logging below is off the cycle's path); t_stage_ns is the
             // publish time.
             out.header = out.header.stamped(stage::SLAVE_IK, monotonic_ns());
-            if let Err(e) = outlet.send(out) {
+            if let Err(e) = outlet.publish(out) {
                 tracing::error!(error = %e, "publish failed");
             }
+            waiter.hand_over();
+            let _ = outlet.notify();
             let h = &out.header;
             lat.rec.record_interval(hop, h.t_stage_ns[stage::TELEOP], h.t_stage_ns[stage::SLAVE_IK]);
             for arm in 0..ARMS {
@@ -110,4 +100,38 @@ fn main() -> anyhow::Result<()> {
     ]);
     tracing::info!(failures = stage.failures, limited = stage.limited, "slave IK stopped");
     Ok(())
+}
+
+/// Reads the safety state and the newest drive feedback, and seeds the stage from the measured
+/// joints where allowed.
+fn side_inputs(
+    safety: &Reader<SafetySample>,
+    feedback: &Reader<FeedbackSample>,
+    decoder: &FeedbackDecoder,
+    stage_ik: &mut IkStage,
+    permitted: &mut bool,
+) {
+    if let Ok((Some(s), _)) = safety.latest() {
+        *permitted = s.motion_permitted == 1;
+    }
+    if let Ok((Some(fb), _)) = feedback.latest() {
+        for arm in 0..ARMS {
+            // Seed from the measured joints only while the drives do not follow commands
+            // (start, e-stop, quick stop): never in the middle of a motion.
+            if (!stage_ik.is_seeded(arm) || (!*permitted && fb.moving == 0))
+                && fb.drives.iter().all(|d| d.fresh == 1)
+            {
+                let mut c = [0i32; DRIVES_PER_ARM];
+                for (k, d) in fb.drives[arm * DRIVES_PER_ARM..(arm + 1) * DRIVES_PER_ARM]
+                    .iter()
+                    .enumerate()
+                {
+                    c[k] = d.actual_counts;
+                }
+                if let Some((q, grip)) = decoder.joints(&c) {
+                    stage_ik.seed(arm, q, grip);
+                }
+            }
+        }
+    }
 }

@@ -22,7 +22,8 @@ const CONSISTENT_REL: f64 = 1e-9;
 /// rounding: such a case is taken as the tangent (one) solution.
 const TANGENT_REL: f64 = 1e-12;
 
-/// Up to two solutions of a subproblem, stored inline (no allocation).
+/// Up to two solutions of a subproblem (the wrist angles of eqs. 18-21), stored inline (no
+/// allocation); its methods are plain container accessors.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Solutions<T: Copy + Default> {
     items: [T; 2],
@@ -75,7 +76,8 @@ impl<T: Copy + Default> Solutions<T> {
     }
 }
 
-/// Wraps an angle into (-pi, pi], rad.
+/// Wraps an angle `theta` (rad, any finite value) into (-pi, pi], rad: the range of the
+/// subproblem angles of eqs. 17-21.
 pub fn wrap_angle(theta: f64) -> f64 {
     // Fast paths for the usual case (atan2 results and their sums), no floating-point modulo.
     if theta > -PI && theta <= PI {

@@ -49,23 +49,16 @@ fn main() -> anyhow::Result<()> {
     shell::announce_ready();
     lat.start();
     while !shell::terminating(&term) {
-        waiter.wait(&master, monotonic_ns() + timeout_ns);
+        // The drive feedback (slave pose) does not depend on the master sample: in the poll
+        // window it is taken before the sample arrives.
+        let w = waiter.wait_with(&master, monotonic_ns() + timeout_ns, || {
+            observe_feedback(&feedback, &decoder, &kin, &mut teleop)
+        });
+        if !w.prepared {
+            observe_feedback(&feedback, &decoder, &kin, &mut teleop);
+        }
         if let Ok((Some(s), _)) = safety.latest() {
             last_safety = Some(s);
-        }
-        if let Ok((Some(fb), _)) = feedback.latest() {
-            for arm in 0..ARMS {
-                let mut c = [0i32; DRIVES_PER_ARM];
-                for (k, d) in fb.drives[arm * DRIVES_PER_ARM..(arm + 1) * DRIVES_PER_ARM].iter().enumerate() {
-                    c[k] = d.actual_counts;
-                }
-                if fb.drives.iter().all(|d| d.fresh == 1) {
-                    if let Some((q, grip)) = decoder.joints(&c) {
-                        let g = kin.fk(&q);
-                        teleop.observe_slave(arm, &Pose::from_parts(&g.r, &g.p), grip);
-                    }
-                }
-            }
         }
         while let Ok(Some(m)) = master.receive() {
             if m.header.seq <= last_seq {
@@ -84,9 +77,11 @@ fn main() -> anyhow::Result<()> {
             // Publish first (the logging below is off the cycle's path); t_stage_ns is the
             // publish time.
             out.header = out.header.stamped(stage::TELEOP, monotonic_ns());
-            if let Err(e) = outlet.send(out) {
+            if let Err(e) = outlet.publish(out) {
                 tracing::error!(error = %e, "publish failed");
             }
+            waiter.hand_over();
+            let _ = outlet.notify();
             let h = &out.header;
             lat.rec.record_interval(hop, h.t_stage_ns[stage::MASTER], h.t_stage_ns[stage::TELEOP]);
             for arm in 0..ARMS {
@@ -121,4 +116,29 @@ fn main() -> anyhow::Result<()> {
     ]);
     tracing::info!("teleop stopped");
     Ok(())
+}
+
+/// The slave's measured pose from the newest drive feedback, for holding and engagement.
+fn observe_feedback(
+    feedback: &Reader<FeedbackSample>,
+    decoder: &FeedbackDecoder,
+    kin: &SlaveKinematics,
+    teleop: &mut Teleop,
+) {
+    let Ok((Some(fb), _)) = feedback.latest() else {
+        return;
+    };
+    if !fb.drives.iter().all(|d| d.fresh == 1) {
+        return;
+    }
+    for arm in 0..ARMS {
+        let mut c = [0i32; DRIVES_PER_ARM];
+        for (k, d) in fb.drives[arm * DRIVES_PER_ARM..(arm + 1) * DRIVES_PER_ARM].iter().enumerate() {
+            c[k] = d.actual_counts;
+        }
+        if let Some((q, grip)) = decoder.joints(&c) {
+            let g = kin.fk(&q);
+            teleop.observe_slave(arm, &Pose::from_parts(&g.r, &g.p), grip);
+        }
+    }
 }

@@ -55,9 +55,11 @@ fn main() -> anyhow::Result<()> {
             // Publish first (the logging below is off the cycle's path); t_stage_ns is the
             // publish time.
             out.header = out.header.stamped(stage::TENDON, monotonic_ns());
-            if let Err(e) = outlet.send(out) {
+            if let Err(e) = outlet.publish(out) {
                 tracing::error!(error = %e, "publish failed");
             }
+            waiter.hand_over();
+            let _ = outlet.notify();
             let h = &out.header;
             lat.rec.record_interval(hop, h.t_stage_ns[stage::SLAVE_IK], h.t_stage_ns[stage::TENDON]);
             for arm in 0..ARMS {

@@ -24,7 +24,8 @@ pub struct Transmission {
 }
 
 impl Transmission {
-    /// Ratios from the drive train (validated by `Config::validate`: counts per revolution,
+    /// Ratios from the drive train, for the RCM actuators theta1, d, l (eqs. 15-16) and the motor
+    /// angles of eq. 23 (validated by `Config::validate`: counts per revolution,
     /// gear ratios and screw leads finite and positive): counts/rad = cpr / 2 pi; theta1:
     /// `theta1_gear_ratio` motor rad per rad; d, l: 2 pi x gear ratio / lead motor rad per m.
     pub fn new(d: &DriveTrain) -> Self {
@@ -52,7 +53,8 @@ impl Transmission {
         ]
     }
 
-    /// Motor angles (rad) to encoder counts, rounded to the nearest count. A non-finite angle is
+    /// Motor angles (rad, the output of [`Self::motor_rad`]: eqs. 15-16 drives and eq. 23 motors)
+    /// to encoder counts, rounded to the nearest count. A non-finite angle is
     /// [`TendonError::NonFinite`], a count outside i32 [`TendonError::CountsOutOfRange`].
     /// Per-cycle.
     pub fn to_counts(&self, motor_rad: &[f64; 7]) -> Result<[i32; 7], TendonError> {
@@ -71,8 +73,8 @@ impl Transmission {
         Ok(out)
     }
 
-    /// Encoder counts of the seven drives back to ((theta1 rad, d m, l m), motor angles
-    /// theta_m1..theta_m4 rad). Always finite. Per-cycle.
+    /// Encoder counts of the seven drives (any i32) back to ((theta1 rad, d m, l m) of eqs. 15-16,
+    /// motor angles theta_m1..theta_m4 rad of eq. 23). Always finite. Per-cycle.
     pub fn from_counts(&self, counts: &[i32; 7]) -> ([f64; 3], [f64; 4]) {
         let rad = counts.map(|c| f64::from(c) / self.counts_per_rad);
         (
@@ -85,7 +87,7 @@ impl Transmission {
         )
     }
 
-    /// Size of one encoder count in motor radians.
+    /// Size of one encoder count in motor radians (the resolution of eq. 23's theta_m).
     pub fn rad_per_count(&self) -> f64 {
         1.0 / self.counts_per_rad
     }

@@ -75,6 +75,16 @@ fn main() -> anyhow::Result<()> {
     let mut silent = [0u32; microhand_types::sample::DRIVES];
     let mut enabled_once = false;
     shell::apply_realtime(&cfg);
+    // The safety monitor outranks the pipeline it watches: a busy stage never delays detection.
+    if cfg.pipeline.realtime_priority > 0 {
+        let param = libc::sched_param {
+            sched_priority: (cfg.pipeline.realtime_priority + 10).min(98) as libc::c_int,
+        };
+        // SAFETY: sched_setscheduler on this process with a valid sched_param.
+        unsafe {
+            libc::sched_setscheduler(0, libc::SCHED_FIFO, &param);
+        }
+    }
     shell::announce_ready();
     while !shell::terminating(&term) {
         sleep_until_ns(next);

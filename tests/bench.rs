@@ -1,6 +1,9 @@
 //! `microhand bench` runs and writes well-formed files. Not a timed test: the figures depend on
 //! the machine; only the structure is checked (hgrm parse, JSON keys, SVG is XML).
 
+// Integration tests report failures by panicking.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+
 use microhand_testkit::{Proc, TestEnv, pipeline_lock};
 use std::process::Command;
 use std::time::Duration;
@@ -23,8 +26,18 @@ fn a_short_bench_writes_its_report() {
     let mut p = Proc::spawn(c, None);
     p.assert_success(Duration::from_secs(180));
     let stdout = p.stdout();
-    for want in ["p99.99", "iceoryx2", "sockets", "ratio", "deadline misses", "% CPU"] {
-        assert!(stdout.contains(want), "{want:?} missing in the report:\n{stdout}");
+    for want in [
+        "p99.99",
+        "iceoryx2",
+        "sockets",
+        "ratio",
+        "deadline misses",
+        "% CPU",
+    ] {
+        assert!(
+            stdout.contains(want),
+            "{want:?} missing in the report:\n{stdout}"
+        );
     }
 
     // JSON: both transports with the required keys.
@@ -33,16 +46,24 @@ fn a_short_bench_writes_its_report() {
     for transport in ["iceoryx2", "sockets"] {
         let t = &v[transport];
         for k in ["p50_us", "p99_us", "p9999_us", "max_us"] {
-            let x = t["e2e"][k].as_f64().unwrap_or_else(|| panic!("{transport}.e2e.{k} in {text}"));
+            let x = t["e2e"][k]
+                .as_f64()
+                .unwrap_or_else(|| panic!("{transport}.e2e.{k} in {text}"));
             assert!(x > 0.0 && x < 10_000_000.0, "{transport}.e2e.{k} = {x}");
         }
         for k in ["deadline_misses", "lost", "cycles"] {
             assert!(t[k].is_u64(), "{transport}.{k} in {text}");
         }
-        assert!(t["cycles"].as_u64().unwrap() > 500, "{transport}: too few cycles in {text}");
+        assert!(
+            t["cycles"].as_u64().unwrap() > 500,
+            "{transport}: too few cycles in {text}"
+        );
         assert!(t["e2e"]["p50_us"].as_f64() <= t["e2e"]["p99_us"].as_f64());
     }
-    assert_eq!(std::fs::read_to_string(out.join("bench.json")).unwrap(), text);
+    assert_eq!(
+        std::fs::read_to_string(out.join("bench.json")).unwrap(),
+        text
+    );
 
     // .hgrm files parse, for both transports, and agree with the summary.
     for transport in ["iceoryx2", "sockets"] {
@@ -58,9 +79,13 @@ fn a_short_bench_writes_its_report() {
         let period = std::fs::read_to_string(dir.join("master.cycle_period.hgrm")).unwrap();
         assert!(microhand_latency::hgrm::parse(&period).unwrap().total_count > 500);
         let summary: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+            serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap())
+                .unwrap();
         let hists = summary["histograms"].as_array().unwrap();
-        let e2e_summary = hists.iter().find(|h| h["name"] == "e2e.acquire_to_egress").unwrap();
+        let e2e_summary = hists
+            .iter()
+            .find(|h| h["name"] == "e2e.acquire_to_egress")
+            .unwrap();
         assert_eq!(e2e_summary["count"].as_u64(), Some(parsed.total_count));
     }
 
@@ -68,12 +93,20 @@ fn a_short_bench_writes_its_report() {
     let svg = std::fs::read_to_string(out.join("e2e.svg")).unwrap();
     let doc = roxmltree::Document::parse(&svg).unwrap();
     assert_eq!(doc.root_element().tag_name().name(), "svg");
-    assert_eq!(doc.descendants().filter(|n| n.has_tag_name("polyline")).count(), 2);
+    assert_eq!(
+        doc.descendants()
+            .filter(|n| n.has_tag_name("polyline"))
+            .count(),
+        2
+    );
     // Nothing left in shared memory by any iceoryx2 segment (prefix + "s<segment>").
     for i in 0..2 {
         let prefix = format!("{}s{i}", t.prefix);
         let nodes = microhand_types::ipc::list_nodes(&prefix);
         let services = microhand_types::ipc::list_services(&prefix);
-        assert!(nodes.is_empty() && services.is_empty(), "left behind: {nodes:?} {services:?}");
+        assert!(
+            nodes.is_empty() && services.is_empty(),
+            "left behind: {nodes:?} {services:?}"
+        );
     }
 }

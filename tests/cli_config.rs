@@ -1,5 +1,8 @@
 //! `microhand config show` and `microhand config check` through the built binary.
 
+// Integration tests report failures by panicking.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+
 use microhand_testkit::{TestEnv, run};
 use std::process::Command;
 use std::time::Duration;
@@ -41,10 +44,22 @@ fn check_accepts_the_default_and_names_what_is_wrong() {
     assert!(out.contains("ok"));
 
     let cases = [
-        ("unknown.toml", DEFAULT.replace("l5_m = 0.010", "l5_m = 0.010\nl6_m = 0.02"), "l6_m"),
+        (
+            "unknown.toml",
+            DEFAULT.replace("l5_m = 0.010", "l5_m = 0.010\nl6_m = 0.02"),
+            "l6_m",
+        ),
         ("missing.toml", DEFAULT.replace("a_m = 0.06", ""), "a_m"),
-        ("type.toml", DEFAULT.replace("l4_m = 0.12", "l4_m = \"long\""), "l4_m"),
-        ("negative.toml", DEFAULT.replace("l4_m = 0.12", "l4_m = -0.12"), "slave.l4_m"),
+        (
+            "type.toml",
+            DEFAULT.replace("l4_m = 0.12", "l4_m = \"long\""),
+            "l4_m",
+        ),
+        (
+            "negative.toml",
+            DEFAULT.replace("l4_m = 0.12", "l4_m = -0.12"),
+            "slave.l4_m",
+        ),
         (
             "minmax.toml",
             DEFAULT.replace("grip_max_rad = 1.3963", "grip_max_rad = -1.0"),
@@ -52,11 +67,15 @@ fn check_accepts_the_default_and_names_what_is_wrong() {
         ),
         (
             "busload.toml",
-            DEFAULT.replace(
-                "drives = [\"left.theta1\", \"left.d\"]",
-                "drives = [\"left.theta1\", \"left.d\", \"left.l\"]",
-            )
-            .replace("drives = [\"left.l\", \"left.m1\"]", "drives = [\"left.m1\"]"),
+            DEFAULT
+                .replace(
+                    "drives = [\"left.theta1\", \"left.d\"]",
+                    "drives = [\"left.theta1\", \"left.d\", \"left.l\"]",
+                )
+                .replace(
+                    "drives = [\"left.l\", \"left.m1\"]",
+                    "drives = [\"left.m1\"]",
+                ),
             "74.5",
         ),
     ];

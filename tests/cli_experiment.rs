@@ -38,7 +38,11 @@ fn tracking_experiment_beats_table_1_and_leaves_nothing_behind() {
         "--out",
     ])
     .arg(&out)
-    .env("RUST_LOG", "info");
+    .env("RUST_LOG", "info")
+    // cargo built every service binary of the package for this test; without CARGO, `up` never
+    // starts a nested `cargo build` (whose feature set differs from the test's: it would rebuild
+    // the world and miss the start-up timeout).
+    .env_remove("CARGO");
     let mut p = Proc::spawn(c, None);
     p.assert_success(Duration::from_secs(240));
     let stdout = p.stdout();

@@ -1,6 +1,9 @@
 //! `microhand kinematics <tool>` through the built binary: one test per tool (JSON Lines on
 //! stdin, one JSON line per input line on stdout), and a bad line followed by a good one.
 
+// Integration tests report failures by panicking.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+
 use microhand_testkit::{TestEnv, json_lines, run};
 use serde_json::{Value, json};
 use std::process::Command;

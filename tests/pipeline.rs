@@ -2,6 +2,9 @@
 //! CI machine has two cores). Each test observes the run through its own iceoryx2 subscriber on
 //! the test's private service prefix, and checks that nothing is left in shared memory.
 
+// Integration tests report failures by panicking.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+
 use microhand_testkit::{Proc, TestEnv, pipeline_lock};
 use microhand_types::config::Config;
 use microhand_types::ipc::{self, Inlet};
@@ -12,15 +15,29 @@ use std::collections::HashMap;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
+/// The default config with watchdog deadlines wide enough that a stall of this shared VM (up to
+/// tens of ms, see shared/design/iceoryx2-notes.md) does not latch an e-stop in the middle of a
+/// behaviour test; the fault tests use the default deadlines.
+fn tolerant_config(t: &TestEnv) -> std::path::PathBuf {
+    let text = include_str!("../config/microhand-a.toml")
+        .replace("stage_timeout_us = 3000 ", "stage_timeout_us = 50000 ")
+        .replace("permit_max_age_cycles = 2 ", "permit_max_age_cycles = 50 ");
+    t.write("tolerant.toml", &text)
+}
+
 fn up(t: &TestEnv, extra: &[&str]) -> Proc {
+    let cfg = tolerant_config(t);
     let mut c = Command::new(env!("CARGO_BIN_EXE_microhand"));
     c.arg("up")
+        .arg("--config")
+        .arg(&cfg)
         .arg("--prefix")
         .arg(&t.prefix)
         .arg("--run-dir")
         .arg(t.path("run"))
         .args(extra)
-        .env("RUST_LOG", "info");
+        .env("RUST_LOG", "info")
+        .env("MICROHAND_NO_BUILD", "1");
     let mut p = Proc::spawn(c, None);
     p.wait_for_stdout("microhand-ready", Duration::from_secs(90));
     p
@@ -28,7 +45,12 @@ fn up(t: &TestEnv, extra: &[&str]) -> Proc {
 
 fn cmd(t: &TestEnv, words: &[&str]) -> String {
     let mut c = Command::new(env!("CARGO_BIN_EXE_microhand"));
-    c.arg("cmd").arg("--prefix").arg(&t.prefix).args(words);
+    c.arg("cmd")
+        .arg("--config")
+        .arg(tolerant_config(t))
+        .arg("--prefix")
+        .arg(&t.prefix)
+        .args(words);
     let (st, out, err) = microhand_testkit::run(c, None, Duration::from_secs(20));
     assert!(st.success(), "cmd {words:?}: {out}{err}");
     out
@@ -134,9 +156,20 @@ fn synthetic_washer_task_is_followed_without_jumps() {
     let cfg = Config::default_description().unwrap();
 
     // 1. The pipeline ran and engaged.
-    assert!(tr.targets.len() > 10_000, "only {} target samples", tr.targets.len());
-    let engaged = tr.targets.iter().filter(|s| s.arms[1].flags & flags::ENGAGED != 0).count();
-    assert!(engaged > 5_000, "right arm engaged only {engaged} cycles\n{logs}");
+    assert!(
+        tr.targets.len() > 10_000,
+        "only {} target samples",
+        tr.targets.len()
+    );
+    let engaged = tr
+        .targets
+        .iter()
+        .filter(|s| s.arms[1].flags & flags::ENGAGED != 0)
+        .count();
+    assert!(
+        engaged > 5_000,
+        "right arm engaged only {engaged} cycles\n{logs}"
+    );
     assert!(logs.contains("engaged"), "{logs}");
     assert!(logs.contains("motion scale changed"), "{logs}");
     assert!(tr.targets.last().unwrap().motion_scale == 0.3);
@@ -146,18 +179,37 @@ fn synthetic_washer_task_is_followed_without_jumps() {
     let steps = max_joint_steps(&tr.joints);
     for arm in 0..ARMS {
         for j in 0..6 {
-            assert!(steps[arm][j] <= lim[j] * 1.0001, "arm {arm} joint {j}: step {} > {}", steps[arm][j], lim[j]);
+            assert!(
+                steps[arm][j] <= lim[j] * 1.0001,
+                "arm {arm} joint {j}: step {} > {}",
+                steps[arm][j],
+                lim[j]
+            );
         }
     }
 
     // 3. Tracking: measured pose vs the target of the same cycle.
     let decoder = microhand_tendon::stage::FeedbackDecoder::new(&cfg).unwrap();
     let kin = microhand_slave_ik::kinematics::SlaveKinematics::new(&cfg.slave, &cfg.limits);
-    let by_seq: HashMap<u64, &TargetSample> = tr.targets.iter().map(|s| (s.header.seq, s)).collect();
+    let by_seq: HashMap<u64, &TargetSample> =
+        tr.targets.iter().map(|s| (s.header.seq, s)).collect();
     let mut worst_mm: f64 = 0.0;
     let mut compared = 0;
-    for fb in tr.feedback.iter().filter(|f| f.moving == 1) {
-        let Some(target) = by_seq.get(&fb.header.seq) else { continue };
+    // Compare only in steady following: moving, and no quick stop in the previous 300 cycles
+    // (after a quick stop the drives re-enable at their actual position and catch up).
+    let mut since_stop = 0usize;
+    for fb in tr.feedback.iter() {
+        since_stop = if fb.quick_stop == 1 || fb.moving == 0 {
+            0
+        } else {
+            since_stop + 1
+        };
+        if since_stop < 300 {
+            continue;
+        }
+        let Some(target) = by_seq.get(&fb.header.seq) else {
+            continue;
+        };
         let a = &target.arms[1];
         if a.flags & flags::ENGAGED == 0 {
             continue;
@@ -204,9 +256,17 @@ fn synthetic_washer_task_is_followed_without_jumps() {
         if !(0x201..=0x27F).contains(&id) {
             continue;
         }
-        let bus = cfg.can.bus.iter().position(|b| b.interface == rec.iface).unwrap();
+        let bus = cfg
+            .can
+            .bus
+            .iter()
+            .position(|b| b.interface == rec.iface)
+            .unwrap();
         let node = (id - 0x200) as u8;
-        let drive = slots.iter().position(|s| s.bus == bus && s.node_id == node).unwrap();
+        let drive = slots
+            .iter()
+            .position(|s| s.bus == bus && s.node_id == node)
+            .unwrap();
         let sig = dbc.decode(id, rec.frame.data()).unwrap();
         let target = sig.iter().find(|(n, _)| *n == "TargetPosition").unwrap().1 as i32;
         let cw = sig.iter().find(|(n, _)| *n == "Controlword").unwrap().1 as u16;
@@ -220,10 +280,16 @@ fn synthetic_washer_task_is_followed_without_jumps() {
             held += 1;
         }
     }
-    assert!(seen_targets > 10_000, "only {seen_targets} RPDOs with enable-operation in the log");
+    assert!(
+        seen_targets > 10_000,
+        "only {seen_targets} RPDOs with enable-operation in the log"
+    );
     // Every moving target in the log came from the tendon allocation; the few others are the
     // hold-at-actual targets sent while enabling, before the first command.
-    assert!(matched as f64 >= 0.97 * seen_targets as f64, "{matched} of {seen_targets} matched ({held} others)");
+    assert!(
+        matched as f64 >= 0.97 * seen_targets as f64,
+        "{matched} of {seen_targets} matched ({held} others)"
+    );
 
     t.assert_no_ipc_left();
 }

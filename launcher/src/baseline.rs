@@ -116,8 +116,12 @@ fn bind(dir: &Path, name: &str, timeout: Duration) -> anyhow::Result<UnixDatagra
 fn connect(dir: &Path, name: &str) -> anyhow::Result<UnixDatagram> {
     let path = socket_path(dir, name);
     let s = UnixDatagram::unbound()?;
-    s.connect(&path)
-        .with_context(|| format!("connect {} (start the downstream stage first)", path.display()))?;
+    s.connect(&path).with_context(|| {
+        format!(
+            "connect {} (start the downstream stage first)",
+            path.display()
+        )
+    })?;
     s.set_nonblocking(true)?;
     Ok(s)
 }
@@ -170,7 +174,12 @@ fn main() -> anyhow::Result<()> {
     let cfg = args.common.load()?;
     let term = shell::termination_flag()?;
     std::fs::create_dir_all(&args.socket_dir)?;
-    let mut lat = Latency::new(&args.common, role.name(), &[WAKE_LATENESS])?;
+    let extra: &[&str] = match role {
+        Role::Master => &[WAKE_LATENESS],
+        Role::CanEgress => &[EGRESS_STEP],
+        _ => &[],
+    };
+    let mut lat = Latency::new(&args.common, role.name(), extra)?;
     let r = match role {
         Role::Master => master(&cfg, &args.socket_dir, &term, &mut lat),
         Role::Teleop => teleop(&cfg, &args.socket_dir, &term, &mut lat),
@@ -185,6 +194,8 @@ fn main() -> anyhow::Result<()> {
 
 /// Histogram of the master's wake-up lateness (as in the iceoryx2 master).
 const WAKE_LATENESS: &str = "master.wake_lateness";
+/// Histogram of the egress step's compute time (as in the iceoryx2 egress).
+const EGRESS_STEP: &str = "egress.step";
 /// Receive timeout of the stages (only bounds how late SIGTERM is seen when idle).
 const IDLE_TIMEOUT: Duration = Duration::from_millis(100);
 
@@ -270,8 +281,11 @@ fn teleop(cfg: &Config, dir: &Path, term: &AtomicBool, lat: &mut Latency) -> any
         t.header = t.header.stamped(stage::TELEOP, monotonic_ns());
         let _ = out.send(bytes_of::<TargetSample>(&t));
         let h = &t.header;
-        lat.rec
-            .record_interval(hop, h.t_stage_ns[stage::MASTER], h.t_stage_ns[stage::TELEOP]);
+        lat.rec.record_interval(
+            hop,
+            h.t_stage_ns[stage::MASTER],
+            h.t_stage_ns[stage::TELEOP],
+        );
         // The drive feedback is taken after the output is sent (off the cycle's path; it
         // serves the next cycle): the best a blocking design can do.
         if let Some(fb) = latest::<FeedbackSample>(&fb_in, &mut fb_buf) {
@@ -324,8 +338,11 @@ fn slave_ik(cfg: &Config, dir: &Path, term: &AtomicBool, lat: &mut Latency) -> a
         j.header = j.header.stamped(stage::SLAVE_IK, monotonic_ns());
         let _ = out.send(bytes_of::<JointSample>(&j));
         let h = &j.header;
-        lat.rec
-            .record_interval(hop, h.t_stage_ns[stage::TELEOP], h.t_stage_ns[stage::SLAVE_IK]);
+        lat.rec.record_interval(
+            hop,
+            h.t_stage_ns[stage::TELEOP],
+            h.t_stage_ns[stage::SLAVE_IK],
+        );
         // The drive feedback is taken after the output is sent (off the cycle's path; it
         // serves the next cycle): the best a blocking design can do.
         if let Some(fb) = latest::<FeedbackSample>(&fb_in, &mut fb_buf) {
@@ -374,8 +391,11 @@ fn tendon(cfg: &Config, dir: &Path, term: &AtomicBool, lat: &mut Latency) -> any
         m.header = m.header.stamped(stage::TENDON, monotonic_ns());
         let _ = out.send(bytes_of::<MotorSample>(&m));
         let h = &m.header;
-        lat.rec
-            .record_interval(hop, h.t_stage_ns[stage::SLAVE_IK], h.t_stage_ns[stage::TENDON]);
+        lat.rec.record_interval(
+            hop,
+            h.t_stage_ns[stage::SLAVE_IK],
+            h.t_stage_ns[stage::TENDON],
+        );
     }
     lat.finish(&[("gaps.tendon", c.gaps), ("bad.tendon", c.bad)]);
     Ok(())
@@ -385,10 +405,17 @@ fn egress(cfg: &Config, dir: &Path, term: &AtomicBool, lat: &mut Latency) -> any
     let period = cfg.cycle_ns();
     // Blocking recv for the command, at most 1.5 cycles (SO_RCVTIMEO: the kernel rounds it up
     // to its tick; only matters when a command is missing, which a clean run never has).
-    let input = bind(dir, Role::CanEgress.name(), Duration::from_nanos(period + period / 2))?;
+    let input = bind(
+        dir,
+        Role::CanEgress.name(),
+        Duration::from_nanos(period + period / 2),
+    )?;
     let fb_out = UnixDatagram::unbound()?;
     fb_out.set_nonblocking(true)?;
-    let fb_paths = [socket_path(dir, "teleop.fb"), socket_path(dir, "slave-ik.fb")];
+    let fb_paths = [
+        socket_path(dir, "teleop.fb"),
+        socket_path(dir, "slave-ik.fb"),
+    ];
     let mut egress = Egress::new(cfg)?;
     let buses = cfg.can.bus.len();
     let mut sims = Vec::with_capacity(buses);
@@ -397,6 +424,7 @@ fn egress(cfg: &Config, dir: &Path, term: &AtomicBool, lat: &mut Latency) -> any
     }
     let mut rx_lists: Vec<FrameList> = (0..buses).map(|_| FrameList::new()).collect();
     let hop = lat.ids.hops[stage::EGRESS - 1];
+    let step_id = lat.id(EGRESS_STEP)?;
     let (mut commands, mut deadline_misses, mut lost, mut idle_steps, mut bad) =
         (0u64, 0u64, 0u64, 0u64, 0u64);
     let mut last_cmd_seq = 0u64;
@@ -433,6 +461,7 @@ fn egress(cfg: &Config, dir: &Path, term: &AtomicBool, lat: &mut Latency) -> any
         let out = egress.step(&input_step, now);
         // The frames of every bus are "written": here, handed to the in-process drives below.
         let t_sent = monotonic_ns();
+        lat.rec.record_interval(step_id, now, t_sent);
         let mut fb = out.feedback;
         fb.header = fb.header.stamped(stage::EGRESS, t_sent);
         for p in &fb_paths {

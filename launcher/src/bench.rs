@@ -99,13 +99,15 @@ impl Transport {
 }
 
 /// The histograms reported, in table order: (name, label).
-const REPORTED: [(&str, &str); 7] = [
+const REPORTED: [(&str, &str); 9] = [
     (END_TO_END, "end to end (acquire -> last CAN frame)"),
     (ACQUIRE_TO_MASTER, "master: acquire -> publish"),
     (HOP_NAMES[0], "hop master -> teleop"),
     (HOP_NAMES[1], "hop teleop -> slave IK"),
     (HOP_NAMES[2], "hop slave IK -> tendon"),
     (HOP_NAMES[3], "hop tendon -> egress (frames written)"),
+    ("egress.step", "  of which egress step (compute)"),
+    ("egress.tx", "  of which egress CAN write (all buses)"),
     (CYCLE_PERIOD, "master cycle period"),
 ];
 
@@ -280,11 +282,16 @@ fn bench_config(args: &BenchArgs) -> anyhow::Result<(Config, Vec<String>)> {
         }
         let us = (1e6 / hz).round();
         if !(125.0..=10_000.0).contains(&us) {
-            bail!("--rate {hz} Hz gives a {us} µs cycle; pipeline.cycle_period_us must be 125..=10000");
+            bail!(
+                "--rate {hz} Hz gives a {us} µs cycle; pipeline.cycle_period_us must be 125..=10000"
+            );
         }
         cfg.pipeline.cycle_period_us = us as u32;
         if (1e6 / us - hz).abs() > 1e-6 * hz {
-            notes.push(format!("--rate {hz} Hz: cycle {us} µs = {:.3} Hz", 1e6 / us));
+            notes.push(format!(
+                "--rate {hz} Hz: cycle {us} µs = {:.3} Hz",
+                1e6 / us
+            ));
         }
         if cfg.watchdog.period_us > cfg.pipeline.cycle_period_us {
             notes.push(format!(
@@ -295,12 +302,16 @@ fn bench_config(args: &BenchArgs) -> anyhow::Result<(Config, Vec<String>)> {
         }
         let half = cfg.pipeline.cycle_period_us / 2;
         if cfg.pipeline.poll_window_us > half {
-            notes.push(format!("pipeline.poll_window_us lowered to half a cycle, {half} µs"));
+            notes.push(format!(
+                "pipeline.poll_window_us lowered to half a cycle, {half} µs"
+            ));
             cfg.pipeline.poll_window_us = half;
         }
         if cfg.pipeline.poll_budget_us > cfg.pipeline.cycle_period_us {
             cfg.pipeline.poll_budget_us = cfg.pipeline.cycle_period_us;
-            notes.push(format!("pipeline.poll_budget_us lowered to one cycle, {us} µs"));
+            notes.push(format!(
+                "pipeline.poll_budget_us lowered to one cycle, {us} µs"
+            ));
         }
     }
     cfg.master_acquisition.source = MasterSource::Synthetic;
@@ -340,7 +351,9 @@ fn segment(
     out: &Path,
     term: &AtomicBool,
 ) -> anyhow::Result<SegmentResult> {
-    let dir = out.join("segments").join(format!("{}-{index}", transport.name()));
+    let dir = out
+        .join("segments")
+        .join(format!("{}-{index}", transport.name()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).with_context(|| format!("{}", dir.display()))?;
     let latency_dir = dir.join("latency");
@@ -360,7 +373,12 @@ fn segment(
             socket_specs(&sock)
         }
     };
-    tracing::info!(transport = transport.name(), segment = index, seconds, "segment starting");
+    tracing::info!(
+        transport = transport.name(),
+        segment = index,
+        seconds,
+        "segment starting"
+    );
     let mut pipeline = Pipeline::start(&specs, &config_path, &latency_dir, term)
         .with_context(|| format!("{} segment {index}", transport.name()))?;
     let before = HostStat::read();
@@ -398,7 +416,11 @@ fn segment(
         .map(|(r, c)| format!("{r} ({c:?})"))
         .collect();
     if !bad.is_empty() {
-        bail!("{} segment {index}: processes did not exit cleanly: {}", transport.name(), bad.join(", "));
+        bail!(
+            "{} segment {index}: processes did not exit cleanly: {}",
+            transport.name(),
+            bad.join(", ")
+        );
     }
     let dumps = read_dumps(&latency_dir)?;
     let merged = merge(dumps.iter().map(|(_, s)| s))?;
@@ -470,7 +492,7 @@ fn counter(set: &HistogramSet, k: &str) -> u64 {
 fn transport_json(m: &Measured, cycles_per_s: f64) -> Value {
     let set = &m.merged;
     let mut hops = serde_json::Map::new();
-    for (name, _) in REPORTED.iter().skip(1).take(5) {
+    for (name, _) in REPORTED.iter().skip(1).take(7) {
         hops.insert((*name).into(), hist_json(set, name));
     }
     hops.insert(HOP_NAMES[4].into(), hist_json(set, HOP_NAMES[4]));
@@ -516,7 +538,11 @@ fn table(cfg: &Config, notes: &[String], results: &[(Transport, Measured)]) -> S
     let p = &cfg.pipeline;
     let hz = 1e6 / f64::from(p.cycle_period_us);
     let mut s = String::new();
-    let _ = writeln!(s, "MicroHand bench: {hz:.0} Hz (cycle {} µs)", p.cycle_period_us);
+    let _ = writeln!(
+        s,
+        "MicroHand bench: {hz:.0} Hz (cycle {} µs)",
+        p.cycle_period_us
+    );
     for (t, m) in results {
         let _ = writeln!(
             s,
@@ -567,12 +593,21 @@ fn table(cfg: &Config, notes: &[String], results: &[(Transport, Measured)]) -> S
             for (q, _, _) in PERCENTILES {
                 let _ = write!(s, " {:>8}", fmt_us(quantile_us(&h.hist, q)));
             }
-            let max = if h.hist.is_empty() { 0.0 } else { h.hist.max() as f64 / 1000.0 };
+            let max = if h.hist.is_empty() {
+                0.0
+            } else {
+                h.hist.max() as f64 / 1000.0
+            };
             let _ = writeln!(s, " {:>8} {:>9}", fmt_us(max), h.hist.len());
         }
-        if let (Some(a), Some(b)) = (get(Transport::Iceoryx2, name), get(Transport::Sockets, name))
+        if let (Some(a), Some(b)) = (
+            get(Transport::Iceoryx2, name),
+            get(Transport::Sockets, name),
+        ) && name != CYCLE_PERIOD
+            && !a.hist.is_empty()
+            && !b.hist.is_empty()
         {
-            if name != CYCLE_PERIOD && !a.hist.is_empty() && !b.hist.is_empty() {
+            {
                 let _ = write!(s, "{:<40} {:<9}", "", "ratio");
                 for (q, _, _) in PERCENTILES {
                     let _ = write!(
@@ -581,16 +616,28 @@ fn table(cfg: &Config, notes: &[String], results: &[(Transport, Measured)]) -> S
                         quantile_us(&a.hist, q) / quantile_us(&b.hist, q).max(1e-9)
                     );
                 }
-                let _ = writeln!(s, " {:>8.2}", a.hist.max() as f64 / (b.hist.max() as f64).max(1.0));
+                let _ = writeln!(
+                    s,
+                    " {:>8.2}",
+                    a.hist.max() as f64 / (b.hist.max() as f64).max(1.0)
+                );
             }
         }
     }
     if let Some(h) = get(Transport::Iceoryx2, HOP_NAMES[4]) {
-        let _ = write!(s, "{:<40} {:<9}", "bus: egress publish -> drive sim", "iceoryx2");
+        let _ = write!(
+            s,
+            "{:<40} {:<9}",
+            "bus: egress publish -> drive sim", "iceoryx2"
+        );
         for (q, _, _) in PERCENTILES {
             let _ = write!(s, " {:>8}", fmt_us(quantile_us(&h.hist, q)));
         }
-        let max = if h.hist.is_empty() { 0.0 } else { h.hist.max() as f64 / 1000.0 };
+        let max = if h.hist.is_empty() {
+            0.0
+        } else {
+            h.hist.max() as f64 / 1000.0
+        };
         let _ = writeln!(s, " {:>8} {:>9}", fmt_us(max), h.hist.len());
     }
     let _ = writeln!(s);
@@ -698,7 +745,11 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<i32> {
     // The plot.
     let e2e: Vec<(String, &microhand_latency::Histogram)> = done
         .iter()
-        .filter_map(|(t, m)| m.merged.get(END_TO_END).map(|h| (t.name().to_string(), &h.hist)))
+        .filter_map(|(t, m)| {
+            m.merged
+                .get(END_TO_END)
+                .map(|h| (t.name().to_string(), &h.hist))
+        })
         .collect();
     let series: Vec<Series<'_>> = e2e
         .iter()
@@ -727,9 +778,15 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<i32> {
                 }
                 let mut r = serde_json::Map::new();
                 for (q, key, _) in PERCENTILES {
-                    r.insert(key.into(), json!(quantile_us(&x.hist, q) / quantile_us(&y.hist, q).max(1e-9)));
+                    r.insert(
+                        key.into(),
+                        json!(quantile_us(&x.hist, q) / quantile_us(&y.hist, q).max(1e-9)),
+                    );
                 }
-                r.insert("max_us".into(), json!(x.hist.max() as f64 / (y.hist.max() as f64).max(1.0)));
+                r.insert(
+                    "max_us".into(),
+                    json!(x.hist.max() as f64 / (y.hist.max() as f64).max(1.0)),
+                );
                 ratio.insert(name.into(), Value::Object(r));
             }
         }
@@ -772,7 +829,8 @@ mod tests {
 
     #[test]
     fn set_key_sets_known_keys_only() {
-        let mut t: toml::Table = toml::from_str("[pipeline]\na = 1\nb = \"x\"\n").unwrap_or_default();
+        let mut t: toml::Table =
+            toml::from_str("[pipeline]\na = 1\nb = \"x\"\n").unwrap_or_default();
         assert!(set_key(&mut t, "pipeline.a", "[1, 2]").is_ok());
         assert!(set_key(&mut t, "pipeline.b", "event").is_ok());
         assert!(set_key(&mut t, "pipeline.c", "1").is_err());
@@ -794,13 +852,18 @@ mod tests {
             transports: Transports::Both,
             prefix: None,
         };
-        let (cfg, _) = bench_config(&args(1000.0, &["pipeline.wait_strategy=event"])).unwrap_or_else(|e| {
-            unreachable!("{e:#}")
-        });
+        let (cfg, _) = bench_config(&args(1000.0, &["pipeline.wait_strategy=event"]))
+            .unwrap_or_else(|e| unreachable!("{e:#}"));
         assert_eq!(cfg.pipeline.cycle_period_us, 1000);
-        assert_eq!(cfg.pipeline.wait_strategy, microhand_types::config::WaitStrategy::Event);
+        assert_eq!(
+            cfg.pipeline.wait_strategy,
+            microhand_types::config::WaitStrategy::Event
+        );
         // Two drives per bus at 2 kHz need 103 % of a 1 Mbit/s bus: refused, with the numbers.
-        let e = bench_config(&args(2000.0, &[])).err().map(|e| format!("{e:#}")).unwrap_or_default();
+        let e = bench_config(&args(2000.0, &[]))
+            .err()
+            .map(|e| format!("{e:#}"))
+            .unwrap_or_default();
         assert!(e.contains("bus_load_budget"), "{e}");
     }
 }

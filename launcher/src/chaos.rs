@@ -18,8 +18,8 @@ use anyhow::{Context, bail};
 use microhand_types::config::{Config, RestartPolicy};
 use microhand_types::ipc::{self, Inlet, Outlet};
 use microhand_types::sample::{
-    ARMS, CanBatch, FeedbackSample, JointSample, ProcessStatus, SafetySample, UserCommand,
-    command, flags,
+    ARMS, CanBatch, FeedbackSample, JointSample, ProcessStatus, SafetySample, UserCommand, command,
+    flags,
 };
 use microhand_types::time::{monotonic_ns, realtime_ns};
 use serde::Serialize;
@@ -161,9 +161,9 @@ impl Observer {
         for b in &self.buses {
             while let Ok(Some(batch)) = b.receive() {
                 let n = (batch.count as usize).min(batch.frames.len());
-                let emcy = batch.frames[..n]
-                    .iter()
-                    .any(|f| (0x081..=0x0FF).contains(&f.id) && f.len == 8 && f.data[..2] != [0, 0]);
+                let emcy = batch.frames[..n].iter().any(|f| {
+                    (0x081..=0x0FF).contains(&f.id) && f.len == 8 && f.data[..2] != [0, 0]
+                });
                 if emcy && now >= since_ns && seen.emcy_ns.is_none() {
                     seen.emcy_ns = Some(now);
                 }
@@ -191,8 +191,13 @@ impl Observer {
             history: 1,
             buffer: 2,
         };
-        let inlet =
-            Inlet::<ProcessStatus>::open(&self.node, &self.prefix, &spec, Some(&ipc::status_name(role))).ok()?;
+        let inlet = Inlet::<ProcessStatus>::open(
+            &self.node,
+            &self.prefix,
+            &spec,
+            Some(&ipc::status_name(role)),
+        )
+        .ok()?;
         for _ in 0..50 {
             if let Ok((Some(s), _)) = inlet.latest() {
                 return Some((s.pid, s.t_ns));
@@ -282,7 +287,11 @@ fn step_ratio(js: &[JointSample], lim: &[f64; 6]) -> f64 {
 }
 
 /// Runs the trials against the running pipeline of `cfg`; returns every trial.
-pub fn run_trials(args: &ChaosArgs, cfg: &Config, log: &mut dyn std::io::Write) -> anyhow::Result<Vec<Trial>> {
+pub fn run_trials(
+    args: &ChaosArgs,
+    cfg: &Config,
+    log: &mut dyn std::io::Write,
+) -> anyhow::Result<Vec<Trial>> {
     let mut obs = Observer::new(cfg)?;
     let roles: Vec<String> = if args.roles.is_empty() {
         crate::console::roles(cfg)
@@ -435,7 +444,9 @@ pub fn run_trials(args: &ChaosArgs, cfg: &Config, log: &mut dyn std::io::Write) 
                     t.watchdog_ms.map_or("-".into(), |v| format!("{v:.2}")),
                     t.quick_stop_ms.map_or("-".into(), |v| format!("{v:.2}")),
                     t.recovered,
-                    t.failure.as_ref().map_or(String::new(), |f| format!("  FAILED: {f}")),
+                    t.failure
+                        .as_ref()
+                        .map_or(String::new(), |f| format!("  FAILED: {f}")),
                 );
                 trials.push(t);
             }
@@ -480,7 +491,14 @@ pub fn run(args: &ChaosArgs, cfg: &Config, out: &mut dyn std::io::Write) -> anyh
                 format!("{mn:.2} / {:.2} / {mx:.2}", median(v))
             }
         };
-        writeln!(out, "{role:<11} {:>6} {:>26} {:>26} {:>8}", ts.len(), fmt(&mut d), fmt(&mut q), fails)?;
+        writeln!(
+            out,
+            "{role:<11} {:>6} {:>26} {:>26} {:>8}",
+            ts.len(),
+            fmt(&mut d),
+            fmt(&mut q),
+            fails
+        )?;
     }
     if let Some(p) = &args.json {
         std::fs::write(p, serde_json::to_string_pretty(&trials)?)?;

@@ -21,7 +21,11 @@ pub fn status(cfg: &Config, out: &mut dyn std::io::Write) -> anyhow::Result<bool
     let nodes = ipc::list_nodes(prefix);
     let node = ipc::node(prefix, &format!("status-{}", std::process::id()))?;
     let now = monotonic_ns();
-    writeln!(out, "{:<12} {:<6} {:>8} {:>10} {:>12} {:>8}", "process", "state", "pid", "cycles", "last output", "errors")?;
+    writeln!(
+        out,
+        "{:<12} {:<6} {:>8} {:>10} {:>12} {:>8}",
+        "process", "state", "pid", "cycles", "last output", "errors"
+    )?;
     let mut all_alive = true;
     for role in roles(cfg) {
         let name = format!("{prefix}.{role}");
@@ -33,7 +37,8 @@ pub fn status(cfg: &Config, out: &mut dyn std::io::Write) -> anyhow::Result<bool
             history: 1,
             buffer: 2,
         };
-        let inlet = Inlet::<ProcessStatus>::open(&node, prefix, &spec, Some(&ipc::status_name(&role)))?;
+        let inlet =
+            Inlet::<ProcessStatus>::open(&node, prefix, &spec, Some(&ipc::status_name(&role)))?;
         let mut st = None;
         for _ in 0..20 {
             if let Ok((Some(s), _)) = inlet.latest() {
@@ -57,7 +62,11 @@ pub fn status(cfg: &Config, out: &mut dyn std::io::Write) -> anyhow::Result<bool
                 now.saturating_sub(s.t_last_output_ns) as f64 / 1e6,
                 s.errors
             )?,
-            None => writeln!(out, "{role:<12} {state:<6} {:>8} {:>10} {:>12} {:>8}", "-", "-", "-", "-")?,
+            None => writeln!(
+                out,
+                "{role:<12} {state:<6} {:>8} {:>10} {:>12} {:>8}",
+                "-", "-", "-", "-"
+            )?,
         }
     }
     Ok(all_alive)
@@ -72,7 +81,9 @@ pub fn parse_command(words: &[String]) -> anyhow::Result<(u32, f64)> {
         ["clutch", "on"] => (command::CLUTCH, 1.0),
         ["clutch", "off"] => (command::CLUTCH, 0.0),
         ["scale", k] => {
-            let v: f64 = k.parse().with_context(|| format!("scale {k:?} is not a number"))?;
+            let v: f64 = k
+                .parse()
+                .with_context(|| format!("scale {k:?} is not a number"))?;
             if !v.is_finite() || v <= 0.0 {
                 bail!("scale must be a finite number > 0");
             }
@@ -85,7 +96,12 @@ pub fn parse_command(words: &[String]) -> anyhow::Result<(u32, f64)> {
 }
 
 /// Sends an operator command to the watchdog and reports the safety state that follows.
-pub fn cmd(cfg: &Config, words: &[String], source: u32, out: &mut dyn std::io::Write) -> anyhow::Result<bool> {
+pub fn cmd(
+    cfg: &Config,
+    words: &[String],
+    source: u32,
+    out: &mut dyn std::io::Write,
+) -> anyhow::Result<bool> {
     let (kind, value) = parse_command(words)?;
     if kind == command::SCALE {
         let r = cfg.teleop.motion_scale_range;
@@ -122,7 +138,10 @@ pub fn cmd(cfg: &Config, words: &[String], source: u32, out: &mut dyn std::io::W
     }
     match last {
         None => {
-            writeln!(out, "no watchdog answered on prefix {prefix:?}: is the pipeline running?")?;
+            writeln!(
+                out,
+                "no watchdog answered on prefix {prefix:?}: is the pipeline running?"
+            )?;
             Ok(false)
         }
         Some(s) => {
@@ -134,7 +153,11 @@ pub fn cmd(cfg: &Config, words: &[String], source: u32, out: &mut dyn std::io::W
                 s.motion_permitted,
                 s.estop_latched,
                 reasons,
-                if s.mode == mode::HOLD { "hold" } else { "teleop" },
+                if s.mode == mode::HOLD {
+                    "hold"
+                } else {
+                    "teleop"
+                },
                 s.console_clutch,
                 s.motion_scale,
                 s.generation

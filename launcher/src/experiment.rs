@@ -502,7 +502,7 @@ pub fn svg(title: &str, rows: &[Row], rms: &[f64; 6]) -> String {
                 push(r);
             }
             if let Some(last) = rows.last()
-                && (rows.len() - 1) % stride != 0
+                && !(rows.len() - 1).is_multiple_of(stride)
             {
                 push(last);
             }
@@ -552,11 +552,15 @@ pub fn table(a: &Analysis) -> String {
     s
 }
 
-fn signal(child: &Child, sig: i32) {
+/// Sends `sig` to the child's process group: `microhand up` itself and whatever it started in its
+/// own group (a `cargo build` of the service binaries); the pipeline processes have their own
+/// groups and are stopped by `up` in its ordered shutdown.
+fn signal_group(child: &Child, sig: i32) {
     if let Ok(pid) = i32::try_from(child.id()) {
-        // SAFETY: kill(2) on our own child; no memory involved.
+        // SAFETY: kill(2) on the process group of our own child (created with process_group(0),
+        // so its id is the child's pid); no memory involved.
         unsafe {
-            libc::kill(pid, sig);
+            libc::kill(-pid, sig);
         }
     }
 }
@@ -565,9 +569,10 @@ fn signal(child: &Child, sig: i32) {
 /// Returns the exit code (None when killed or signalled).
 fn stop_child(child: &mut Child) -> Option<i32> {
     if let Ok(Some(st)) = child.try_wait() {
+        signal_group(child, libc::SIGTERM);
         return st.code();
     }
-    signal(child, libc::SIGTERM);
+    signal_group(child, libc::SIGTERM);
     let deadline = Instant::now() + Duration::from_secs(30);
     loop {
         match child.try_wait() {
@@ -575,7 +580,7 @@ fn stop_child(child: &mut Child) -> Option<i32> {
             Ok(None) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(20)),
             _ => {
                 tracing::warn!("microhand up did not stop on SIGTERM within 30 s, killing it");
-                let _ = child.kill();
+                signal_group(child, libc::SIGKILL);
                 return child.wait().ok().and_then(|s| s.code());
             }
         }
@@ -838,7 +843,7 @@ pub fn tracking(args: &TrackingArgs, out: &mut dyn std::io::Write) -> anyhow::Re
     } else {
         ipc::remove_stale(&prefix)
     };
-    let rec = recorded.with_context(|| format!("see {}", log.display()))?;
+    let rec = recorded.map_err(|e| anyhow::anyhow!("{e:#} (see {})", log.display()))?;
     if code != Some(0) {
         bail!(
             "microhand up did not exit cleanly ({code:?}); see {}",
@@ -1028,6 +1033,34 @@ mod tests {
         for i in 0..6 {
             assert!(a.rms[i] < 0.02, "{i}: {:?}", a.rms);
         }
+    }
+
+    #[test]
+    fn a_run_whose_drives_stopped_is_not_a_measurement() {
+        let cfg = cfg();
+        let dec = FeedbackDecoder::new(&cfg).unwrap();
+        let joints: Vec<JointSample> = (0..2000).map(|k| joint(&cfg, k, &q_at(k))).collect();
+        let moving = |k: u64| {
+            let mut f = feedback_for(&cfg, k, &q_at(0), 0.2);
+            f.moving = u8::from(k < 1000);
+            f
+        };
+        let fbs: Vec<FeedbackSample> = (0..2000).map(moving).collect();
+        let a = analyse(&joints, &fbs, &dec, 0, 2000, 1e-3);
+        assert_eq!((a.not_moving, a.longest_stop), (1000, 1000));
+        let why = validity(&a, 1e-3).unwrap();
+        assert!(why.contains("1.000 s in a row"), "{why}");
+        // Short quick stops are part of the run, up to a budget.
+        let fbs: Vec<FeedbackSample> = (0..2000)
+            .map(|k| {
+                let mut f = feedback_for(&cfg, k, &q_at(k), 0.2);
+                f.moving = u8::from(k % 100 >= 3);
+                f
+            })
+            .collect();
+        let a = analyse(&joints, &fbs, &dec, 0, 2000, 1e-3);
+        assert_eq!((a.not_moving, a.longest_stop), (60, 3));
+        assert_eq!(validity(&a, 1e-3), None);
     }
 
     #[test]

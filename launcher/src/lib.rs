@@ -5,8 +5,8 @@
 //! * [`console`]: `microhand status` and `microhand cmd`;
 //! * [`kinematics_cli`], [`stability_cli`]: the offline tools.
 
-pub mod chaos;
 pub mod bench;
+pub mod chaos;
 pub mod console;
 pub mod experiment;
 pub mod kinematics_cli;

@@ -6,13 +6,18 @@ use microhand_types::config::Config;
 use std::path::PathBuf;
 
 #[derive(Parser, Debug)]
-#[command(name = "microhand", version, about = "MicroHand A master-slave surgical robot control stack")]
+#[command(
+    name = "microhand",
+    version,
+    about = "MicroHand A master-slave surgical robot control stack"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
 }
 
 #[derive(Subcommand, Debug)]
+#[allow(clippy::enum_variant_names)] // `microhand cmd` is the operator's word for it
 enum Cmd {
     /// Start the whole pipeline (default: built-in config, synthetic master, simulated drives).
     Up(supervisor::UpArgs),
@@ -114,7 +119,11 @@ fn run(cli: Cli) -> anyhow::Result<u8> {
         Cmd::Up(args) => Ok(u8::try_from(supervisor::up(&args)?).unwrap_or(1)),
         Cmd::Status { config, prefix } => {
             let cfg = load(&config, &prefix)?;
-            Ok(if console::status(&cfg, &mut stdout.lock())? { 0 } else { 1 })
+            Ok(if console::status(&cfg, &mut stdout.lock())? {
+                0
+            } else {
+                1
+            })
         }
         Cmd::Cmd {
             config,
@@ -123,11 +132,19 @@ fn run(cli: Cli) -> anyhow::Result<u8> {
             words,
         } => {
             let cfg = load(&config, &prefix)?;
-            Ok(if console::cmd(&cfg, &words, source, &mut stdout.lock())? { 0 } else { 1 })
+            Ok(if console::cmd(&cfg, &words, source, &mut stdout.lock())? {
+                0
+            } else {
+                1
+            })
         }
         Cmd::Chaos(args) => {
             let cfg = load(&args.config, &args.prefix)?;
-            Ok(if microhand::chaos::run(&args, &cfg, &mut stdout.lock())? { 0 } else { 1 })
+            Ok(if microhand::chaos::run(&args, &cfg, &mut stdout.lock())? {
+                0
+            } else {
+                1
+            })
         }
         Cmd::Experiment { what } => match what {
             microhand::experiment::ExperimentCmd::Tracking(args) => {

@@ -170,7 +170,11 @@ const STATUS_PERIOD_NS: u64 = 100_000_000;
 
 impl StatusReporter {
     /// Opens `status/<role>`.
-    pub fn new(node: &iceoryx2::prelude::Node<Svc>, prefix: &str, role: &str) -> anyhow::Result<Self> {
+    pub fn new(
+        node: &iceoryx2::prelude::Node<Svc>,
+        prefix: &str,
+        role: &str,
+    ) -> anyhow::Result<Self> {
         let name = ipc::status_name(role);
         let spec = ipc::TopicSpec {
             name: "status",
@@ -207,12 +211,17 @@ impl StatusReporter {
     }
 }
 
+/// Upward drift of a stage's lag estimate per sample, ns (so 1 µs per 40 cycles).
+const LAG_DRIFT_NS: u64 = 25;
+
 /// How a downstream stage waits for its input: `pipeline.wait_strategy` (see its documentation in
 /// `config/microhand-a.toml`).
 ///
 /// Poll window: the master paces the pipeline on absolute deadlines, so the next sample's
 /// acquisition is predictable: the lower envelope of the acquisition times seen (the master's
-/// wake-up is late, never early) plus one period. The stage sleeps (`ppoll` on its event, so an
+/// wake-up is late, never early) plus one period; its arrival here is that plus this stage's
+/// lag behind the acquisition (the lower envelope of the lags seen, so that the stages of one
+/// chain open their windows one after the other instead of all polling at once). The stage sleeps (`ppoll` on its event, so an
 /// early sample still wakes it) until `poll_window_us` before that, then polls the subscriber's shared-memory queue, yielding
 /// the CPU between polls (`sched_yield`: the producer, at the same SCHED_FIFO priority on the
 /// same CPU, runs as soon as it is runnable), until the sample is there or `poll_budget_us` past
@@ -227,6 +236,7 @@ pub struct Waiter {
     window_ns: u64,
     budget_ns: u64,
     next_cycle_ns: Option<u64>,
+    lag_ns: Option<u64>,
     /// Waits that found the sample by polling.
     pub polled: u64,
     /// Waits whose poll budget ran out (then waited on the event).
@@ -242,6 +252,7 @@ impl Waiter {
             window_ns: u64::from(cfg.pipeline.poll_window_us) * 1000,
             budget_ns: u64::from(cfg.pipeline.poll_budget_us) * 1000,
             next_cycle_ns: None,
+            lag_ns: None,
             polled: 0,
             fallbacks: 0,
         }
@@ -259,6 +270,13 @@ impl Waiter {
         if t == 0 {
             return;
         }
+        // This stage's lag behind the acquisition: the lower envelope of what it saw, rising
+        // slowly so that it follows a chain that became slower.
+        let lag = monotonic_ns().saturating_sub(t).min(self.period_ns / 2);
+        self.lag_ns = Some(match self.lag_ns {
+            Some(l) => (l + LAG_DRIFT_NS).min(lag),
+            None => lag,
+        });
         let tolerance = self.period_ns / 4;
         let scheduled = match self.next_cycle_ns {
             // On the predicted grid, woken late: keep the grid.
@@ -292,8 +310,12 @@ impl Waiter {
         prepare: impl FnOnce(),
     ) -> Wait {
         let mut prepared = false;
-        if self.strategy == WaitStrategy::PollWindow {
-            if let Some(next) = self.next_cycle_ns {
+        if self.strategy == WaitStrategy::PollWindow
+            && let Some(cycle) = self.next_cycle_ns
+        {
+            {
+                // The predicted arrival: the next cycle plus this stage's lag.
+                let next = cycle + self.lag_ns.unwrap_or(0);
                 let start = next.saturating_sub(self.window_ns);
                 let stop = next.saturating_add(self.budget_ns).min(limit_ns);
                 let mut now = monotonic_ns();
@@ -454,15 +476,26 @@ impl Latency {
         let Some(dir) = &self.dir else {
             return;
         };
-        let mut map: BTreeMap<String, u64> =
-            counters.iter().map(|(k, v)| ((*k).to_string(), *v)).collect();
+        let mut map: BTreeMap<String, u64> = counters
+            .iter()
+            .map(|(k, v)| ((*k).to_string(), *v))
+            .collect();
         if let Some(s) = self.start {
             let e = Usage::now();
             let r = &self.role;
             map.insert(format!("cpu_us.{r}"), e.cpu_us.saturating_sub(s.cpu_us));
-            map.insert(format!("wall_us.{r}"), e.wall_ns.saturating_sub(s.wall_ns) / 1000);
-            map.insert(format!("ctx_voluntary.{r}"), e.voluntary.saturating_sub(s.voluntary));
-            map.insert(format!("ctx_involuntary.{r}"), e.involuntary.saturating_sub(s.involuntary));
+            map.insert(
+                format!("wall_us.{r}"),
+                e.wall_ns.saturating_sub(s.wall_ns) / 1000,
+            );
+            map.insert(
+                format!("ctx_voluntary.{r}"),
+                e.voluntary.saturating_sub(s.voluntary),
+            );
+            map.insert(
+                format!("ctx_involuntary.{r}"),
+                e.involuntary.saturating_sub(s.involuntary),
+            );
         }
         match self.rec.write_exit_dir(dir, &self.role, &map) {
             Ok(p) => tracing::debug!(path = %p.display(), "latency histograms written"),

@@ -125,9 +125,13 @@ pub fn effective_config(args: &UpArgs) -> anyhow::Result<Config> {
             cfg.master_acquisition.source = MasterSource::Udp;
             cfg.master_acquisition.udp_bind = a.clone();
         }
-        other => bail!("--source takes `synthetic [SCRIPT]`, `replay FILE` or `udp ADDR`, not {other:?}"),
+        other => {
+            bail!("--source takes `synthetic [SCRIPT]`, `replay FILE` or `udp ADDR`, not {other:?}")
+        }
     }
-    if microhand_master::synthetic::Script::by_name(&cfg.master_acquisition.synthetic_script).is_none() {
+    if microhand_master::synthetic::Script::by_name(&cfg.master_acquisition.synthetic_script)
+        .is_none()
+    {
         bail!(
             "config key `master_acquisition.synthetic_script`: unknown script {:?} (known: {:?})",
             cfg.master_acquisition.synthetic_script,
@@ -148,25 +152,40 @@ fn ensure_binaries(bin_dir: &Path, specs: &[ProcSpec]) -> anyhow::Result<()> {
     let me = std::env::current_exe()?;
     let my_time = std::fs::metadata(&me).and_then(|m| m.modified()).ok();
     let stale = specs.iter().any(|s| {
-        let t = std::fs::metadata(bin_dir.join(s.bin)).and_then(|m| m.modified()).ok();
+        let t = std::fs::metadata(bin_dir.join(s.bin))
+            .and_then(|m| m.modified())
+            .ok();
         match (t, my_time) {
             (None, _) => true,
             (Some(t), Some(mine)) => t < mine,
             (Some(_), None) => false,
         }
     });
-    if !stale {
+    // Tests and scripted runs that built everything themselves set MICROHAND_NO_BUILD.
+    if !stale || std::env::var_os("MICROHAND_NO_BUILD").is_some() {
         return Ok(());
     }
-    let (Ok(cargo), Ok(manifest_dir)) = (std::env::var("CARGO"), std::env::var("CARGO_MANIFEST_DIR")) else {
-        let missing: Vec<&str> = specs.iter().map(|s| s.bin).filter(|b| !bin_dir.join(b).exists()).collect();
+    let (Ok(cargo), Ok(manifest_dir)) =
+        (std::env::var("CARGO"), std::env::var("CARGO_MANIFEST_DIR"))
+    else {
+        let missing: Vec<&str> = specs
+            .iter()
+            .map(|s| s.bin)
+            .filter(|b| !bin_dir.join(b).exists())
+            .collect();
         if missing.is_empty() {
             return Ok(());
         }
-        bail!("missing service binaries {missing:?} in {}: build them with `cargo build --release`", bin_dir.display());
+        bail!(
+            "missing service binaries {missing:?} in {}: build them with `cargo build --release`",
+            bin_dir.display()
+        );
     };
     let release = bin_dir.file_name().is_some_and(|n| n == "release");
-    tracing::info!("building the service binaries (cargo build --bins{})", if release { " --release" } else { "" });
+    tracing::info!(
+        "building the service binaries (cargo build --bins{})",
+        if release { " --release" } else { "" }
+    );
     let mut c = Command::new(cargo);
     c.args(["build", "--bins", "--manifest-path"])
         .arg(Path::new(&manifest_dir).join("Cargo.toml"));
@@ -201,7 +220,11 @@ fn spawn(
         .arg("--latency-dir")
         .arg(latency_dir)
         .args(&spec.args)
-        .args(if restarted { &["--restarted"][..] } else { &[][..] })
+        .args(if restarted {
+            &["--restarted"][..]
+        } else {
+            &[][..]
+        })
         .stdin(Stdio::null())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped());
@@ -216,9 +239,12 @@ fn spawn(
             });
         }
     }
-    let mut child = cmd
-        .spawn()
-        .with_context(|| format!("cannot start {} (build it with `cargo build --release`)", path.display()))?;
+    let mut child = cmd.spawn().with_context(|| {
+        format!(
+            "cannot start {} (build it with `cargo build --release`)",
+            path.display()
+        )
+    })?;
     let role = spec.role.clone();
     if let Some(out) = child.stdout.take() {
         let tx = ready_tx.clone();
@@ -276,7 +302,9 @@ fn stop_all(running: &mut [Running]) -> Vec<(String, Option<i32>)> {
         let code = loop {
             match r.child.try_wait() {
                 Ok(Some(st)) => break st.code(),
-                Ok(None) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(5)),
+                Ok(None) if Instant::now() < deadline => {
+                    std::thread::sleep(Duration::from_millis(5))
+                }
                 _ => {
                     tracing::warn!(role = %r.spec.role, "did not stop on SIGTERM, killing");
                     let _ = r.child.kill();
@@ -308,7 +336,10 @@ pub fn up(args: &UpArgs) -> anyhow::Result<i32> {
     std::fs::write(&config_path, toml::to_string(&cfg)?)?;
     let cleaned = ipc::remove_stale(&prefix);
     if cleaned > 0 {
-        tracing::info!(cleaned, "removed resources of dead processes of an earlier run");
+        tracing::info!(
+            cleaned,
+            "removed resources of dead processes of an earlier run"
+        );
     }
     let bin_dir = std::env::current_exe()?
         .parent()
@@ -370,7 +401,10 @@ pub fn up(args: &UpArgs) -> anyhow::Result<i32> {
                 tracing::info!("termination requested, stopping");
                 break;
             }
-            if args.duration.is_some_and(|d| start.elapsed().as_secs_f64() >= d) {
+            if args
+                .duration
+                .is_some_and(|d| start.elapsed().as_secs_f64() >= d)
+            {
                 tracing::info!("duration reached, stopping");
                 break;
             }
@@ -397,7 +431,14 @@ pub fn up(args: &UpArgs) -> anyhow::Result<i32> {
                         "process died: restarting it (motion stays stopped until the operator resets and engages)"
                     );
                     ipc::remove_stale(&prefix);
-                    match spawn(&r.spec, &bin_dir, &config_path, &latency_dir, &ready_tx, true) {
+                    match spawn(
+                        &r.spec,
+                        &bin_dir,
+                        &config_path,
+                        &latency_dir,
+                        &ready_tx,
+                        true,
+                    ) {
                         Ok(c) => {
                             r.child = c;
                             r.restarts.push(Instant::now());
@@ -458,7 +499,9 @@ impl Pipeline {
         std::fs::create_dir_all(latency_dir)
             .with_context(|| format!("latency dir {}", latency_dir.display()))?;
         let (ready_tx, ready_rx) = mpsc::channel::<String>();
-        let mut p = Self { running: Vec::new() };
+        let mut p = Self {
+            running: Vec::new(),
+        };
         for spec in specs {
             let child = match spawn(spec, &bin_dir, config_path, latency_dir, &ready_tx, false) {
                 Ok(c) => c,
@@ -474,15 +517,15 @@ impl Pipeline {
             });
             let deadline = Instant::now() + Duration::from_secs(15);
             let failure = loop {
-                if let Ok(role) = ready_rx.recv_timeout(Duration::from_millis(10)) {
-                    if role == spec.role {
-                        break None;
-                    }
+                if let Ok(role) = ready_rx.recv_timeout(Duration::from_millis(10))
+                    && role == spec.role
+                {
+                    break None;
                 }
-                if let Some(r) = p.running.last_mut() {
-                    if let Ok(Some(st)) = r.child.try_wait() {
-                        break Some(format!("{} exited during start-up ({st})", spec.role));
-                    }
+                if let Some(r) = p.running.last_mut()
+                    && let Ok(Some(st)) = r.child.try_wait()
+                {
+                    break Some(format!("{} exited during start-up ({st})", spec.role));
                 }
                 if Instant::now() > deadline {
                     break Some(format!("{} did not become ready within 15 s", spec.role));

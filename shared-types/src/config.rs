@@ -487,7 +487,9 @@ impl Config {
                 let idx = drive_index(name).ok_or_else(|| {
                     invalid(
                         &key,
-                        format!("unknown drive {name:?}: expected <left|right>.<theta1|d|l|m1|m2|m3|m4>"),
+                        format!(
+                            "unknown drive {name:?}: expected <left|right>.<theta1|d|l|m1|m2|m3|m4>"
+                        ),
                     )
                 })?;
                 if slots[idx].is_some() {
@@ -522,7 +524,12 @@ impl Config {
         positive("master.l1_m", m.l1_m)?;
         positive("master.l2_m", m.l2_m)?;
         non_negative("master.l3_m", m.l3_m)?;
-        ranges("master.q_min_rad", "master.q_max_rad", &m.q_min_rad, &m.q_max_rad)?;
+        ranges(
+            "master.q_min_rad",
+            "master.q_max_rad",
+            &m.q_min_rad,
+            &m.q_max_rad,
+        )?;
         range_pair("master.grip_range_rad", m.grip_range_rad)?;
 
         let s = &self.slave;
@@ -600,7 +607,10 @@ impl Config {
 
         let p = &self.pipeline;
         if !(125..=10_000).contains(&p.cycle_period_us) {
-            return Err(invalid("pipeline.cycle_period_us", "must be 125..=10000 µs"));
+            return Err(invalid(
+                "pipeline.cycle_period_us",
+                "must be 125..=10000 µs",
+            ));
         }
         if p.service_prefix.is_empty()
             || p.service_prefix.len() > 48
@@ -616,7 +626,10 @@ impl Config {
         }
 
         if p.realtime_priority > 98 {
-            return Err(invalid("pipeline.realtime_priority", "must be 0 (off) or 1..=98"));
+            return Err(invalid(
+                "pipeline.realtime_priority",
+                "must be 0 (off) or 1..=98",
+            ));
         }
         if p.poll_window_us == 0 || p.poll_window_us > p.cycle_period_us / 2 {
             return Err(invalid(
@@ -630,13 +643,19 @@ impl Config {
                 "must be at most pipeline.cycle_period_us",
             ));
         }
-        for (key, cpus) in [("pipeline.chain_cpus", &p.chain_cpus), ("pipeline.support_cpus", &p.support_cpus)] {
+        for (key, cpus) in [
+            ("pipeline.chain_cpus", &p.chain_cpus),
+            ("pipeline.support_cpus", &p.support_cpus),
+        ] {
             for (i, c) in cpus.iter().enumerate() {
                 if *c >= 1024 {
                     return Err(invalid(format!("{key}[{i}]"), "CPU numbers are 0..1024"));
                 }
                 if cpus[..i].contains(c) {
-                    return Err(invalid(format!("{key}[{i}]"), format!("CPU {c} is listed twice")));
+                    return Err(invalid(
+                        format!("{key}[{i}]"),
+                        format!("CPU {c} is listed twice"),
+                    ));
                 }
             }
         }
@@ -648,9 +667,7 @@ impl Config {
                 "source = \"replay\" needs a file",
             ));
         }
-        if ma.source == MasterSource::Udp
-            && ma.udp_bind.parse::<std::net::SocketAddr>().is_err()
-        {
+        if ma.source == MasterSource::Udp && ma.udp_bind.parse::<std::net::SocketAddr>().is_err() {
             return Err(invalid(
                 "master_acquisition.udp_bind",
                 format!("{:?} is not an address:port", ma.udp_bind),
@@ -755,7 +772,10 @@ impl Config {
 
         let ds = &self.drive_sim;
         positive("drive_sim.inertia_kg_m2", ds.inertia_kg_m2)?;
-        non_negative("drive_sim.viscous_friction_n_m_s", ds.viscous_friction_n_m_s)?;
+        non_negative(
+            "drive_sim.viscous_friction_n_m_s",
+            ds.viscous_friction_n_m_s,
+        )?;
         non_negative("drive_sim.coulomb_friction_n_m", ds.coulomb_friction_n_m)?;
         positive("drive_sim.torque_limit_n_m", ds.torque_limit_n_m)?;
         positive("drive_sim.kp_n_m_rad", ds.kp_n_m_rad)?;
@@ -775,12 +795,24 @@ impl Config {
         non_negative("stability.master_damping_n_s_m", st.master_damping_n_s_m)?;
         positive("stability.slave_mass_kg", st.slave_mass_kg)?;
         non_negative("stability.slave_damping_n_s_m", st.slave_damping_n_s_m)?;
-        positive("stability.controller_stiffness_n_m", st.controller_stiffness_n_m)?;
+        positive(
+            "stability.controller_stiffness_n_m",
+            st.controller_stiffness_n_m,
+        )?;
         non_negative("stability.force_scale", st.force_scale)?;
-        non_negative("stability.delay_master_to_slave_s", st.delay_master_to_slave_s)?;
-        non_negative("stability.delay_slave_to_master_s", st.delay_slave_to_master_s)?;
+        non_negative(
+            "stability.delay_master_to_slave_s",
+            st.delay_master_to_slave_s,
+        )?;
+        non_negative(
+            "stability.delay_slave_to_master_s",
+            st.delay_slave_to_master_s,
+        )?;
 
-        positive("supervision.restart_window_s", self.supervision.restart_window_s)?;
+        positive(
+            "supervision.restart_window_s",
+            self.supervision.restart_window_s,
+        )?;
 
         let w = &self.watchdog;
         if w.period_us == 0 || w.period_us > p.cycle_period_us {
@@ -923,7 +955,10 @@ mod tests {
             section(t, "slave").insert("l6_m".into(), 0.1.into());
         })
         .unwrap_err();
-        assert!(matches!(&e, ConfigError::Parse { message, .. } if message.contains("l6_m")), "{e}");
+        assert!(
+            matches!(&e, ConfigError::Parse { message, .. } if message.contains("l6_m")),
+            "{e}"
+        );
     }
 
     #[test]
@@ -932,7 +967,10 @@ mod tests {
             section(t, "slave").remove("l4_m");
         })
         .unwrap_err();
-        assert!(matches!(&e, ConfigError::Parse { message, .. } if message.contains("l4_m")), "{e}");
+        assert!(
+            matches!(&e, ConfigError::Parse { message, .. } if message.contains("l4_m")),
+            "{e}"
+        );
     }
 
     #[test]
@@ -941,7 +979,10 @@ mod tests {
             section(t, "slave").insert("l4_m".into(), "long".into());
         })
         .unwrap_err();
-        assert!(matches!(&e, ConfigError::Parse { message, .. } if message.contains("l4_m")), "{e}");
+        assert!(
+            matches!(&e, ConfigError::Parse { message, .. } if message.contains("l4_m")),
+            "{e}"
+        );
     }
 
     fn invalid_key(e: ConfigError) -> String {
@@ -994,15 +1035,50 @@ mod tests {
     #[test]
     fn pipeline_and_service_values_are_checked() {
         let cases: [(&str, &str, toml::Value, &str); 9] = [
-            ("pipeline", "cycle_period_us", 50.into(), "pipeline.cycle_period_us"),
-            ("pipeline", "service_prefix", "a/b".into(), "pipeline.service_prefix"),
+            (
+                "pipeline",
+                "cycle_period_us",
+                50.into(),
+                "pipeline.cycle_period_us",
+            ),
+            (
+                "pipeline",
+                "service_prefix",
+                "a/b".into(),
+                "pipeline.service_prefix",
+            ),
             ("teleop", "motion_scale", 7.0.into(), "teleop.motion_scale"),
-            ("teleop", "tremor_filter_cutoff_hz", 600.0.into(), "teleop.tremor_filter_cutoff_hz"),
+            (
+                "teleop",
+                "tremor_filter_cutoff_hz",
+                600.0.into(),
+                "teleop.tremor_filter_cutoff_hz",
+            ),
             ("can", "bus_load_budget", 1.5.into(), "can.bus_load_budget"),
-            ("can", "bitrate_bit_s", 2_000_000.into(), "can.bitrate_bit_s"),
-            ("drive_sim", "sync_timeout_cycles", 1.into(), "drive_sim.sync_timeout_cycles"),
-            ("watchdog", "stage_timeout_us", 500.into(), "watchdog.stage_timeout_us"),
-            ("slave_ik", "insertion_velocity_limit_m_s", (-1.0).into(), "slave_ik.insertion_velocity_limit_m_s"),
+            (
+                "can",
+                "bitrate_bit_s",
+                2_000_000.into(),
+                "can.bitrate_bit_s",
+            ),
+            (
+                "drive_sim",
+                "sync_timeout_cycles",
+                1.into(),
+                "drive_sim.sync_timeout_cycles",
+            ),
+            (
+                "watchdog",
+                "stage_timeout_us",
+                500.into(),
+                "watchdog.stage_timeout_us",
+            ),
+            (
+                "slave_ik",
+                "insertion_velocity_limit_m_s",
+                (-1.0).into(),
+                "slave_ik.insertion_velocity_limit_m_s",
+            ),
         ];
         for (sec, key, val, want) in cases {
             let e = with(|t| {
@@ -1028,7 +1104,10 @@ mod tests {
             let c = section(t, "can");
             let buses = c.get_mut("bus").unwrap().as_array_mut().unwrap();
             let b0 = buses[0].as_table_mut().unwrap();
-            b0.insert("drives".into(), toml::Value::Array(vec!["left.theta7".into()]));
+            b0.insert(
+                "drives".into(),
+                toml::Value::Array(vec!["left.theta7".into()]),
+            );
         })
         .unwrap_err();
         assert_eq!(invalid_key(e), "can.bus[0].drives[0]");

@@ -35,8 +35,9 @@ pub mod stage {
     /// Drive simulator / feedback time.
     pub const FEEDBACK: usize = 5;
     /// Human-readable names, same order.
-    pub const NAMES: [&str; super::STAGES] =
-        ["master", "teleop", "slave_ik", "tendon", "egress", "feedback"];
+    pub const NAMES: [&str; super::STAGES] = [
+        "master", "teleop", "slave_ik", "tendon", "egress", "feedback",
+    ];
 }
 
 /// Common header of every pipeline sample.

@@ -84,7 +84,12 @@ pub fn rpy(rpy: [f64; 3]) -> Matrix3<f64> {
 pub fn rotation_angle(r: &Matrix3<f64>) -> f64 {
     let c = ((r.trace() - 1.0) * 0.5).clamp(-1.0, 1.0);
     let s = 0.5
-        * Vector3::new(r[(2, 1)] - r[(1, 2)], r[(0, 2)] - r[(2, 0)], r[(1, 0)] - r[(0, 1)]).norm();
+        * Vector3::new(
+            r[(2, 1)] - r[(1, 2)],
+            r[(0, 2)] - r[(2, 0)],
+            r[(1, 0)] - r[(0, 1)],
+        )
+        .norm();
     s.atan2(c)
 }
 

@@ -22,9 +22,7 @@ use microhand_can::master::Phase;
 use microhand_can::{CanFrame, Egress, EgressInput, FrameList, Permit};
 use microhand_types::config::CanBackend as BackendKind;
 use microhand_types::ipc::{self, Inlet, Outlet, Reader};
-use microhand_types::sample::{
-    CanBatch, FeedbackSample, Header, MotorSample, SafetySample, stage,
-};
+use microhand_types::sample::{CanBatch, FeedbackSample, Header, MotorSample, SafetySample, stage};
 use microhand_types::time::{monotonic_ns, realtime_ns};
 use std::io::Write;
 use std::path::PathBuf;
@@ -147,8 +145,18 @@ fn main() -> anyhow::Result<()> {
             let mut rx = Vec::new();
             for b in 0..buses {
                 let (tn, rn) = (ipc::bus_tx_name(b), ipc::bus_rx_name(b));
-                tx.push(Outlet::open(&node, &prefix, &ipc::bus_spec("bus"), Some(&tn))?);
-                rx.push(Inlet::open(&node, &prefix, &ipc::bus_spec("bus"), Some(&rn))?);
+                tx.push(Outlet::open(
+                    &node,
+                    &prefix,
+                    &ipc::bus_spec("bus"),
+                    Some(&tn),
+                )?);
+                rx.push(Inlet::open(
+                    &node,
+                    &prefix,
+                    &ipc::bus_spec("bus"),
+                    Some(&rn),
+                )?);
             }
             Backend::Sim(SimBackend {
                 tx,
@@ -158,7 +166,8 @@ fn main() -> anyhow::Result<()> {
             })
         }
         BackendKind::Socketcan => Backend::Socket(
-            SocketCanBackend::from_config(&cfg).context("SocketCAN backend (no fallback to sim)")?,
+            SocketCanBackend::from_config(&cfg)
+                .context("SocketCAN backend (no fallback to sim)")?,
         ),
     };
     let ifaces: Vec<String> = cfg.can.bus.iter().map(|b| b.interface.clone()).collect();
@@ -171,7 +180,10 @@ fn main() -> anyhow::Result<()> {
             let handle = std::thread::spawn(move || {
                 let mut w = std::io::BufWriter::new(file);
                 for l in rx {
-                    let iface = names.get(usize::from(l.bus)).map(String::as_str).unwrap_or("?");
+                    let iface = names
+                        .get(usize::from(l.bus))
+                        .map(String::as_str)
+                        .unwrap_or("?");
                     let _ = microhand_can::candump::write_line(&mut w, l.wall_ns, iface, &l.frame);
                 }
                 let _ = w.flush();
@@ -192,7 +204,10 @@ fn main() -> anyhow::Result<()> {
     let mut last_generation: Option<u32> = None;
     let mut last_fault_mask = 0u16;
     let mut waiter = Waiter::new(&cfg);
-    let mut lat = Latency::new(&args.common, "can-egress", &[])?;
+    // Besides its hop and the end to end: the step's compute time and the time to hand every
+    // bus's frames to the backend.
+    let mut lat = Latency::new(&args.common, "can-egress", &["egress.step", "egress.tx"])?;
+    let (step_id, tx_id) = (lat.id("egress.step")?, lat.id("egress.tx")?);
     let hop = lat.ids.hops[stage::EGRESS - 1];
     let (mut commands, mut deadline_misses, mut lost, mut idle_steps) = (0u64, 0u64, 0u64, 0u64);
     let mut last_cmd_seq = 0u64;
@@ -230,7 +245,10 @@ fn main() -> anyhow::Result<()> {
         if let Ok((Some(s), _)) = safety.latest() {
             if last_generation.is_some_and(|g| g != s.generation) {
                 // The operator reset the e-stop: clear latched drive faults (0x80 edge).
-                tracing::warn!(generation = s.generation, "operator reset: fault reset to the drives");
+                tracing::warn!(
+                    generation = s.generation,
+                    "operator reset: fault reset to the drives"
+                );
                 egress.fault_reset();
             }
             last_generation = Some(s.generation);
@@ -255,7 +273,14 @@ fn main() -> anyhow::Result<()> {
         if let Some((tx, _)) = &log_tx {
             for (b, list) in rx_lists.iter().enumerate() {
                 for f in list.iter() {
-                    if tx.try_send(Logged { wall_ns: wall, bus: b as u8, frame: *f }).is_err() {
+                    if tx
+                        .try_send(Logged {
+                            wall_ns: wall,
+                            bus: b as u8,
+                            frame: *f,
+                        })
+                        .is_err()
+                    {
                         log_dropped += 1;
                     }
                 }
@@ -269,6 +294,7 @@ fn main() -> anyhow::Result<()> {
             rx: &rx_lists,
         };
         let out = egress.step(&input, now);
+        let t_stepped = monotonic_ns();
         rx_pending = false;
         let report = out.report;
         let mut fb = out.feedback;
@@ -285,11 +311,20 @@ fn main() -> anyhow::Result<()> {
         if let Backend::Sim(sim) = &backend {
             sim.notify_all();
         }
+        lat.rec.record_interval(step_id, now, t_stepped);
+        lat.rec.record_interval(tx_id, t_stepped, t_sent);
         let wall_sent = realtime_ns();
         if let Some((tx, _)) = &log_tx {
             for b in 0..buses {
                 for f in out.tx(b) {
-                    if tx.try_send(Logged { wall_ns: wall_sent, bus: b as u8, frame: *f }).is_err() {
+                    if tx
+                        .try_send(Logged {
+                            wall_ns: wall_sent,
+                            bus: b as u8,
+                            frame: *f,
+                        })
+                        .is_err()
+                    {
                         log_dropped += 1;
                     }
                 }
@@ -308,8 +343,10 @@ fn main() -> anyhow::Result<()> {
                     lost += c.header.seq - last_cmd_seq - 1;
                 }
                 last_cmd_seq = last_cmd_seq.max(c.header.seq);
-                lat.rec.record_interval(hop, h.t_stage_ns[stage::TENDON], t_sent);
-                lat.rec.record_interval(lat.ids.end_to_end, h.t_acquire_ns, t_sent);
+                lat.rec
+                    .record_interval(hop, h.t_stage_ns[stage::TENDON], t_sent);
+                lat.rec
+                    .record_interval(lat.ids.end_to_end, h.t_acquire_ns, t_sent);
                 if t_sent.saturating_sub(h.t_acquire_ns) > period {
                     deadline_misses += 1;
                 }
@@ -340,7 +377,10 @@ fn main() -> anyhow::Result<()> {
         }
         if report.fault_mask != last_fault_mask {
             if report.fault_mask != 0 {
-                tracing::error!(fault_mask = report.fault_mask, "drive fault (latched until the operator's reset)");
+                tracing::error!(
+                    fault_mask = report.fault_mask,
+                    "drive fault (latched until the operator's reset)"
+                );
             } else {
                 tracing::info!("drive faults cleared");
             }
@@ -354,7 +394,10 @@ fn main() -> anyhow::Result<()> {
         if report.decode_errors > 0 {
             tracing::warn!(count = report.decode_errors, first = ?report.first_decode_error, "malformed frames ignored");
         }
-        status.cycle(now, egress.counters().seq_rejected + egress.counters().decode_errors);
+        status.cycle(
+            now,
+            egress.counters().seq_rejected + egress.counters().decode_errors,
+        );
         if stopping_cycles >= 3 {
             break;
         }

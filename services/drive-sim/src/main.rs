@@ -32,8 +32,18 @@ fn main() -> anyhow::Result<()> {
     let mut bus = Bus::from_config(&cfg, args.bus, &[])?;
     let prefix = cfg.pipeline.service_prefix.clone();
     let node = ipc::node(&prefix, &role)?;
-    let rx = Inlet::<CanBatch>::open(&node, &prefix, &ipc::bus_spec("bus"), Some(&ipc::bus_tx_name(args.bus)))?;
-    let tx = Outlet::<CanBatch>::open(&node, &prefix, &ipc::bus_spec("bus"), Some(&ipc::bus_rx_name(args.bus)))?;
+    let rx = Inlet::<CanBatch>::open(
+        &node,
+        &prefix,
+        &ipc::bus_spec("bus"),
+        Some(&ipc::bus_tx_name(args.bus)),
+    )?;
+    let tx = Outlet::<CanBatch>::open(
+        &node,
+        &prefix,
+        &ipc::bus_spec("bus"),
+        Some(&ipc::bus_rx_name(args.bus)),
+    )?;
     let mut status = StatusReporter::new(&node, &prefix, &role)?;
     let period = Duration::from_nanos(cfg.cycle_ns());
     let mut out = FrameList::new();
@@ -74,9 +84,16 @@ fn main() -> anyhow::Result<()> {
                 let _ = tx.send(out.to_batch(header, args.bus as u32));
             }
         }
-        let timeouts: u64 = bus.drives().iter().map(|d| d.counters().sync_timeouts).sum();
+        let timeouts: u64 = bus
+            .drives()
+            .iter()
+            .map(|d| d.counters().sync_timeouts)
+            .sum();
         if timeouts > faults_seen {
-            tracing::error!(bus = args.bus, "SYNC lost: drives faulted (latched until fault reset), EMCY 0x8130 sent");
+            tracing::error!(
+                bus = args.bus,
+                "SYNC lost: drives faulted (latched until fault reset), EMCY 0x8130 sent"
+            );
             faults_seen = timeouts;
         }
         status.cycle(monotonic_ns(), rejected);

@@ -249,7 +249,10 @@ mod tests {
         let mut s = SequenceCheck::default();
         let mut d = sample();
         s.accept(&d).unwrap();
-        assert!(matches!(s.accept(&d), Err(DatagramError::OutOfOrder { .. })));
+        assert!(matches!(
+            s.accept(&d),
+            Err(DatagramError::OutOfOrder { .. })
+        ));
         d.seq = 40;
         assert!(s.accept(&d).is_err());
         d.seq = 45;

@@ -42,7 +42,9 @@ fn main() -> anyhow::Result<()> {
             Script::by_name(&ma.synthetic_script)
                 .with_context(|| format!("unknown synthetic script {:?}", ma.synthetic_script))?,
         ),
-        MasterSource::Replay => Source::Replay(Replay::load(std::path::Path::new(&ma.replay_file))?),
+        MasterSource::Replay => {
+            Source::Replay(Replay::load(std::path::Path::new(&ma.replay_file))?)
+        }
         MasterSource::Udp => {
             let socket = std::net::UdpSocket::bind(&ma.udp_bind)
                 .with_context(|| format!("bind {}", ma.udp_bind))?;
@@ -150,7 +152,12 @@ fn main() -> anyhow::Result<()> {
             let e = sample.arms[arm].error;
             if e != last_err[arm] {
                 if e != 0 {
-                    tracing::warn!(arm, code = e, what = microhand_master::describe(e), "master input rejected: arm holds");
+                    tracing::warn!(
+                        arm,
+                        code = e,
+                        what = microhand_master::describe(e),
+                        "master input rejected: arm holds"
+                    );
                 } else {
                     tracing::info!(arm, "master input valid again");
                 }

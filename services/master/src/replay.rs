@@ -119,10 +119,13 @@ impl Replay {
                 continue;
             }
             let row = if json {
-                let r: JsonRow = serde_json::from_str(l).map_err(|e| line_err(line, e.to_string()))?;
+                let r: JsonRow =
+                    serde_json::from_str(l).map_err(|e| line_err(line, e.to_string()))?;
                 let arm = match &r.arm {
                     serde_json::Value::String(s) => parse_arm(s),
-                    serde_json::Value::Number(n) => n.as_u64().and_then(|v| parse_arm(&v.to_string())),
+                    serde_json::Value::Number(n) => {
+                        n.as_u64().and_then(|v| parse_arm(&v.to_string()))
+                    }
                     _ => None,
                 }
                 .ok_or_else(|| line_err(line, "arm must be left, right, 0 or 1"))?;
@@ -141,10 +144,15 @@ impl Replay {
                     return Err(line_err(line, format!("{} fields, expected 10", f.len())));
                 }
                 let num = |k: usize| -> Result<f64, ReplayError> {
-                    f[k].parse::<f64>()
-                        .map_err(|_| line_err(line, format!("field {} ({:?}) is not a number", k + 1, f[k])))
+                    f[k].parse::<f64>().map_err(|_| {
+                        line_err(
+                            line,
+                            format!("field {} ({:?}) is not a number", k + 1, f[k]),
+                        )
+                    })
                 };
-                let arm = parse_arm(f[1]).ok_or_else(|| line_err(line, "arm must be left, right, 0 or 1"))?;
+                let arm = parse_arm(f[1])
+                    .ok_or_else(|| line_err(line, "arm must be left, right, 0 or 1"))?;
                 let mut q = [0.0; 6];
                 for (j, qj) in q.iter_mut().enumerate() {
                     *qj = num(2 + j)?;
@@ -152,7 +160,12 @@ impl Replay {
                 let clutch = match f[9] {
                     "1" | "true" => true,
                     "0" | "false" => false,
-                    other => return Err(line_err(line, format!("clutch {other:?} must be 0, 1, true or false"))),
+                    other => {
+                        return Err(line_err(
+                            line,
+                            format!("clutch {other:?} must be 0, 1, true or false"),
+                        ));
+                    }
                 };
                 Row {
                     t_s: num(0)?,
@@ -167,17 +180,21 @@ impl Replay {
             if !(row.t_s.is_finite() && row.t_s >= 0.0) {
                 return Err(line_err(line, "t_s must be a finite time >= 0"));
             }
-            if row.reading.q_rad.iter().any(|v| !v.is_finite()) || !row.reading.grip_rad.is_finite() {
-                return Err(line_err(line, "joint or grip value is not finite (NaN or infinity)"));
+            if row.reading.q_rad.iter().any(|v| !v.is_finite()) || !row.reading.grip_rad.is_finite()
+            {
+                return Err(line_err(
+                    line,
+                    "joint or grip value is not finite (NaN or infinity)",
+                ));
             }
-            if let Some(prev) = rows[row.arm].last() {
-                if row.t_s < prev.t_s {
-                    return Err(ReplayError::OutOfOrder {
-                        line,
-                        t_s: row.t_s,
-                        prev_s: prev.t_s,
-                    });
-                }
+            if let Some(prev) = rows[row.arm].last()
+                && row.t_s < prev.t_s
+            {
+                return Err(ReplayError::OutOfOrder {
+                    line,
+                    t_s: row.t_s,
+                    prev_s: prev.t_s,
+                });
             }
             rows[row.arm].push(row);
         }
@@ -192,7 +209,8 @@ impl Replay {
 
     /// Reads and parses a file.
     pub fn load(path: &std::path::Path) -> Result<Self, ReplayError> {
-        let text = std::fs::read_to_string(path).map_err(|e| ReplayError::Io(format!("{}: {e}", path.display())))?;
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| ReplayError::Io(format!("{}: {e}", path.display())))?;
         Self::parse(&text)
     }
 
@@ -243,7 +261,8 @@ mod tests {
 
     #[test]
     fn playback_holds_rows_and_ends_stale() {
-        let csv = format!("{CSV_HEADER}\n0.0,right,0,0,0,0,0,0,0.1,1\n0.5,right,0.1,0,0,0,0,0,0.2,0\n");
+        let csv =
+            format!("{CSV_HEADER}\n0.0,right,0,0,0,0,0,0,0.1,1\n0.5,right,0.1,0,0,0,0,0,0.2,0\n");
         let mut r = Replay::parse(&csv).unwrap();
         assert_eq!(r.reading(0, 0.1), None, "left never recorded");
         assert!(r.reading(1, 0.2).unwrap().clutch);
@@ -255,14 +274,38 @@ mod tests {
     fn malformed_files_are_refused_with_the_line() {
         let bad = [
             ("t,arm\n", "header"),
-            (&format!("{CSV_HEADER}\n0.0,right,0,0,0,0,0\n") as &str, "line 2"),
-            (&format!("{CSV_HEADER}\n0.0,middle,0,0,0,0,0,0,0,0\n"), "line 2"),
-            (&format!("{CSV_HEADER}\n0.0,right,NaN,0,0,0,0,0,0,0\n"), "not finite"),
-            (&format!("{CSV_HEADER}\n0.0,right,x,0,0,0,0,0,0,0\n"), "not a number"),
-            (&format!("{CSV_HEADER}\n1.0,right,0,0,0,0,0,0,0,0\n0.5,right,0,0,0,0,0,0,0,0\n"), "before the previous"),
-            (&format!("{CSV_HEADER}\n0.0,right,0,0,0,0,0,0,0,maybe\n"), "clutch"),
-            (r#"{"t_s": 0.0, "arm": "right", "q_rad": [0,0,0], "grip_rad": 0.1, "clutch": true}"#, "line 1"),
-            (r#"{"t_s": 0.0, "arm": "right", "q_rad": [0,0,0,0,0,0], "grip_rad": 0.1, "clutch": true, "extra": 1}"#, "extra"),
+            (
+                &format!("{CSV_HEADER}\n0.0,right,0,0,0,0,0\n") as &str,
+                "line 2",
+            ),
+            (
+                &format!("{CSV_HEADER}\n0.0,middle,0,0,0,0,0,0,0,0\n"),
+                "line 2",
+            ),
+            (
+                &format!("{CSV_HEADER}\n0.0,right,NaN,0,0,0,0,0,0,0\n"),
+                "not finite",
+            ),
+            (
+                &format!("{CSV_HEADER}\n0.0,right,x,0,0,0,0,0,0,0\n"),
+                "not a number",
+            ),
+            (
+                &format!("{CSV_HEADER}\n1.0,right,0,0,0,0,0,0,0,0\n0.5,right,0,0,0,0,0,0,0,0\n"),
+                "before the previous",
+            ),
+            (
+                &format!("{CSV_HEADER}\n0.0,right,0,0,0,0,0,0,0,maybe\n"),
+                "clutch",
+            ),
+            (
+                r#"{"t_s": 0.0, "arm": "right", "q_rad": [0,0,0], "grip_rad": 0.1, "clutch": true}"#,
+                "line 1",
+            ),
+            (
+                r#"{"t_s": 0.0, "arm": "right", "q_rad": [0,0,0,0,0,0], "grip_rad": 0.1, "clutch": true, "extra": 1}"#,
+                "extra",
+            ),
             ("", "no readings"),
         ];
         for (text, want) in bad {

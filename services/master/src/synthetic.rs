@@ -227,7 +227,10 @@ mod tests {
                     kin.check(&r.q_rad, r.grip_rad).unwrap();
                     for j in 0..6 {
                         // 1 ms steps: a hand moves well under 3 rad/s.
-                        assert!((r.q_rad[j] - prev.q_rad[j]).abs() < 0.003, "{name} arm {arm} t {i}");
+                        assert!(
+                            (r.q_rad[j] - prev.q_rad[j]).abs() < 0.003,
+                            "{name} arm {arm} t {i}"
+                        );
                     }
                     prev = r;
                 }

@@ -379,9 +379,11 @@ impl SlaveKinematics {
         }
         // Eq. 14: r4 / |r4| = Rx(t1) Ry(t2) z = (s2, -s1 c2, c1 c2), c2 >= 0.
         let s = r4 / dist;
+        // |s| = 1: no overflow, a plain square root (hypot is slower).
+        let c2 = (s.y * s.y + s.z * s.z).sqrt();
         let mut arm = [
             self.wrap_into(0, (-s.y).atan2(s.z), near[0]),
-            self.wrap_into(1, s.x.atan2(s.y.hypot(s.z)), near[1]),
+            self.wrap_into(1, s.x.atan2(c2), near[1]),
             dist - self.l4,
             0.0,
             0.0,
@@ -397,7 +399,6 @@ impl SlaveKinematics {
         let (x, y, z) = (Vector3::x(), Vector3::y(), Vector3::z());
         let pw = Vector3::new(self.b, 0.0, self.l4);
         let p6 = Vector3::new(self.b, 0.0, self.l4 + self.l5);
-        let c2 = s.y.hypot(s.z);
         let (s1, c1) = if c2 > 0.0 {
             (-s.y / c2, s.z / c2)
         } else {

@@ -75,13 +75,25 @@ fn main() -> anyhow::Result<()> {
             waiter.hand_over();
             let _ = outlet.notify();
             let h = &out.header;
-            lat.rec.record_interval(hop, h.t_stage_ns[stage::TELEOP], h.t_stage_ns[stage::SLAVE_IK]);
+            lat.rec.record_interval(
+                hop,
+                h.t_stage_ns[stage::TELEOP],
+                h.t_stage_ns[stage::SLAVE_IK],
+            );
             for arm in 0..ARMS {
                 let a = &out.arms[arm];
-                let e = if a.flags & flags::INPUT_REJECTED != 0 { a.error.max(1) } else { 0 };
+                let e = if a.flags & flags::INPUT_REJECTED != 0 {
+                    a.error.max(1)
+                } else {
+                    0
+                };
                 if e != last_err[arm] {
                     if e != 0 {
-                        tracing::warn!(arm, code = a.error, "IK refused the target: holding the last good command");
+                        tracing::warn!(
+                            arm,
+                            code = a.error,
+                            "IK refused the target: holding the last good command"
+                        );
                     } else {
                         tracing::info!(arm, "IK solving again");
                     }
@@ -98,7 +110,11 @@ fn main() -> anyhow::Result<()> {
         ("polled.slave-ik", waiter.polled),
         ("poll_fallbacks.slave-ik", waiter.fallbacks),
     ]);
-    tracing::info!(failures = stage.failures, limited = stage.limited, "slave IK stopped");
+    tracing::info!(
+        failures = stage.failures,
+        limited = stage.limited,
+        "slave IK stopped"
+    );
     Ok(())
 }
 

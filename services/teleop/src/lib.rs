@@ -407,7 +407,13 @@ impl Teleop {
                     | extra
                     | if engaged { flags::ENGAGED } else { 0 }
                     | if clutch && valid { flags::CLUTCH } else { 0 },
-                error: if valid { 0 } else if m.error != 0 { m.error } else { TeleopError::NonFinite.code() },
+                error: if valid {
+                    0
+                } else if m.error != 0 {
+                    m.error
+                } else {
+                    TeleopError::NonFinite.code()
+                },
             };
         }
         out.header = out.header.stamped(stage::TELEOP, now_ns);

@@ -63,7 +63,11 @@ fn main() -> anyhow::Result<()> {
         while let Ok(Some(m)) = master.receive() {
             if m.header.seq <= last_seq {
                 errors += 1;
-                tracing::warn!(seq = m.header.seq, last_seq, "out-of-order master sample dropped");
+                tracing::warn!(
+                    seq = m.header.seq,
+                    last_seq,
+                    "out-of-order master sample dropped"
+                );
                 continue;
             }
             if last_seq != 0 {
@@ -83,7 +87,11 @@ fn main() -> anyhow::Result<()> {
             waiter.hand_over();
             let _ = outlet.notify();
             let h = &out.header;
-            lat.rec.record_interval(hop, h.t_stage_ns[stage::MASTER], h.t_stage_ns[stage::TELEOP]);
+            lat.rec.record_interval(
+                hop,
+                h.t_stage_ns[stage::MASTER],
+                h.t_stage_ns[stage::TELEOP],
+            );
             for arm in 0..ARMS {
                 if ev.engaged[arm] {
                     tracing::info!(arm, "engaged");
@@ -133,7 +141,10 @@ fn observe_feedback(
     }
     for arm in 0..ARMS {
         let mut c = [0i32; DRIVES_PER_ARM];
-        for (k, d) in fb.drives[arm * DRIVES_PER_ARM..(arm + 1) * DRIVES_PER_ARM].iter().enumerate() {
+        for (k, d) in fb.drives[arm * DRIVES_PER_ARM..(arm + 1) * DRIVES_PER_ARM]
+            .iter()
+            .enumerate()
+        {
             c[k] = d.actual_counts;
         }
         if let Some((q, grip)) = decoder.joints(&c) {

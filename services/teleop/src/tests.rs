@@ -31,7 +31,14 @@ fn slave_home() -> Pose {
 }
 
 /// Runs `n` cycles with a fixed master pose.
-fn run(t: &mut Teleop, seq: &mut u64, n: usize, p: [f64; 3], clutch: bool, s: &SafetySample) -> TargetSample {
+fn run(
+    t: &mut Teleop,
+    seq: &mut u64,
+    n: usize,
+    p: [f64; 3],
+    clutch: bool,
+    s: &SafetySample,
+) -> TargetSample {
     let mut last = None;
     for _ in 0..n {
         *seq += 1;
@@ -50,7 +57,11 @@ fn no_filter() -> Config {
 #[test]
 fn nothing_is_published_before_the_slave_pose_is_known() {
     let mut t = Teleop::new(&cfg()).unwrap();
-    let (out, _) = t.step(&master(1, [0.0; 3], Matrix3::identity(), false), Some(&safety(true, 0)), 1);
+    let (out, _) = t.step(
+        &master(1, [0.0; 3], Matrix3::identity(), false),
+        Some(&safety(true, 0)),
+        1,
+    );
     assert_eq!(out.arms[0].flags & flags::VALID, 0);
 }
 
@@ -87,7 +98,10 @@ fn increments_are_scaled_and_rotated_into_the_slave_frame() {
     let out = run(&mut t, &mut seq, 1, [0.21, -0.25, 0.0], false, &s);
     let d = out.arms[1].pose.position() - slave_home().position();
     // R_ES^-1 maps a master +x motion (seen on the monitor) to slave -y.
-    assert!((d - Vector3::new(0.0, -kp * 0.01, 0.0)).norm() < 1e-12, "{d:?}");
+    assert!(
+        (d - Vector3::new(0.0, -kp * 0.01, 0.0)).norm() < 1e-12,
+        "{d:?}"
+    );
 }
 
 #[test]
@@ -120,15 +134,25 @@ fn scale_change_affects_only_later_increments() {
     let before = run(&mut t, &mut seq, 1, [0.2, -0.25, 0.0], false, &s);
     s.motion_scale = 0.25;
     let same = run(&mut t, &mut seq, 1, [0.2, -0.25, 0.0], false, &s);
-    assert_eq!(same.arms[1].pose, before.arms[1].pose, "a scale change alone moves nothing");
+    assert_eq!(
+        same.arms[1].pose, before.arms[1].pose,
+        "a scale change alone moves nothing"
+    );
     assert_eq!(t.motion_scale(), 0.25);
     let after = run(&mut t, &mut seq, 1, [0.204, -0.25, 0.0], false, &s);
     let d = after.arms[1].pose.position() - before.arms[1].pose.position();
     assert!((d.x - 0.25 * 0.004).abs() < 1e-12);
     // Out of range: refused, scale kept.
     s.motion_scale = 5.0;
-    let (_, ev) = t.step(&master(seq + 1, [0.204, -0.25, 0.0], Matrix3::identity(), false), Some(&s), 0);
-    assert_eq!(ev.scale_change, Some((5.0, Err(TeleopErrorKind::OutOfRange))));
+    let (_, ev) = t.step(
+        &master(seq + 1, [0.204, -0.25, 0.0], Matrix3::identity(), false),
+        Some(&s),
+        0,
+    );
+    assert_eq!(
+        ev.scale_change,
+        Some((5.0, Err(TeleopErrorKind::OutOfRange)))
+    );
     assert_eq!(t.motion_scale(), 0.25);
 }
 
@@ -157,14 +181,28 @@ fn invalid_master_data_or_lost_permit_holds_until_the_operator_engages_again() {
     // Permit lost: holding; permit back: still holding.
     run(&mut t, &mut seq, 2, [0.25, -0.25, 0.0], true, &s);
     run(&mut t, &mut seq, 1, [0.25, -0.25, 0.0], false, &s);
-    let off = run(&mut t, &mut seq, 3, [0.26, -0.25, 0.0], false, &safety(false, 0));
+    let off = run(
+        &mut t,
+        &mut seq,
+        3,
+        [0.26, -0.25, 0.0],
+        false,
+        &safety(false, 0),
+    );
     assert_eq!(off.arms[1].flags & flags::ENGAGED, 0);
     let back = run(&mut t, &mut seq, 3, [0.27, -0.25, 0.0], false, &s);
     assert_eq!(back.arms[1].flags & flags::ENGAGED, 0);
     // A reset (new generation) also disengages.
     run(&mut t, &mut seq, 2, [0.27, -0.25, 0.0], true, &s);
     run(&mut t, &mut seq, 1, [0.27, -0.25, 0.0], false, &s);
-    let g = run(&mut t, &mut seq, 1, [0.27, -0.25, 0.0], false, &safety(true, 1));
+    let g = run(
+        &mut t,
+        &mut seq,
+        1,
+        [0.27, -0.25, 0.0],
+        false,
+        &safety(true, 1),
+    );
     assert_eq!(g.arms[1].flags & flags::ENGAGED, 0);
 }
 
@@ -180,7 +218,8 @@ fn absolute_mode_waits_for_alignment_then_blends_without_a_jump() {
     let near = rpy([0.0, 0.0, 0.04]);
     let step = |t: &mut Teleop, seq: &mut u64, r: Matrix3<f64>, clutch: bool| {
         *seq += 1;
-        t.step(&master(*seq, [0.2, -0.25, 0.0], r, clutch), Some(&s), *seq).0
+        t.step(&master(*seq, [0.2, -0.25, 0.0], r, clutch), Some(&s), *seq)
+            .0
     };
     step(&mut t, &mut seq, far, true);
     let out = step(&mut t, &mut seq, far, false);
@@ -189,12 +228,17 @@ fn absolute_mode_waits_for_alignment_then_blends_without_a_jump() {
     let out = step(&mut t, &mut seq, near, false);
     assert_ne!(out.arms[1].flags & flags::ENGAGED, 0);
     // First engaged target equals the slave's orientation; then it converges to the master's.
-    assert!(rotation_angle(&(out.arms[1].pose.rotation().transpose() * slave_home().rotation())) < 1e-3);
+    assert!(
+        rotation_angle(&(out.arms[1].pose.rotation().transpose() * slave_home().rotation())) < 1e-3
+    );
     let mut prev = out.arms[1].pose.rotation();
     for _ in 0..600 {
         let o = step(&mut t, &mut seq, near, false);
         let r = o.arms[1].pose.rotation();
-        assert!(rotation_angle(&(prev.transpose() * r)) < 0.001, "blend step too large");
+        assert!(
+            rotation_angle(&(prev.transpose() * r)) < 0.001,
+            "blend step too large"
+        );
         prev = r;
     }
     assert!(rotation_angle(&(prev.transpose() * near)) < 1e-9);
@@ -231,5 +275,8 @@ fn grip_follows_the_open_and_close_algorithm() {
     let mut seq = 0;
     run(&mut t, &mut seq, 2, [0.2, -0.25, 0.0], true, &s);
     let out = run(&mut t, &mut seq, 1, [0.2, -0.25, 0.0], false, &s);
-    assert!((out.arms[1].grip_rad - 0.6).abs() < 1e-12, "amplitude factor 2 on 0.3 rad");
+    assert!(
+        (out.arms[1].grip_rad - 0.6).abs() < 1e-12,
+        "amplitude factor 2 on 0.3 rad"
+    );
 }

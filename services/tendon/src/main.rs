@@ -42,7 +42,11 @@ fn main() -> anyhow::Result<()> {
         waiter.wait(&joints, monotonic_ns() + timeout_ns);
         while let Ok(Some(j)) = joints.receive() {
             if j.header.seq <= last_seq {
-                tracing::warn!(seq = j.header.seq, last_seq, "out-of-order joint sample dropped");
+                tracing::warn!(
+                    seq = j.header.seq,
+                    last_seq,
+                    "out-of-order joint sample dropped"
+                );
                 continue;
             }
             if last_seq != 0 {
@@ -61,13 +65,22 @@ fn main() -> anyhow::Result<()> {
             waiter.hand_over();
             let _ = outlet.notify();
             let h = &out.header;
-            lat.rec.record_interval(hop, h.t_stage_ns[stage::SLAVE_IK], h.t_stage_ns[stage::TENDON]);
+            lat.rec.record_interval(
+                hop,
+                h.t_stage_ns[stage::SLAVE_IK],
+                h.t_stage_ns[stage::TENDON],
+            );
             for arm in 0..ARMS {
                 let e = out.arms[arm].error;
-                let refused = out.arms[arm].flags & microhand_types::sample::flags::TENDON_RESIDUAL != 0;
+                let refused =
+                    out.arms[arm].flags & microhand_types::sample::flags::TENDON_RESIDUAL != 0;
                 let e = if refused { e.max(1) } else { 0 };
                 if e != last_err[arm] && refused {
-                    tracing::warn!(arm, code = e, "tendon allocation refused: holding the last targets");
+                    tracing::warn!(
+                        arm,
+                        code = e,
+                        "tendon allocation refused: holding the last targets"
+                    );
                 }
                 last_err[arm] = e;
             }

@@ -251,7 +251,9 @@ impl TendonMap {
         }
         for k in 0..4 {
             out.motors_rad[k] = m[k];
-            out.residual_m[k] = res[2 * k].hypot(res[2 * k + 1]);
+            // Plain square root (an overflow to infinity is caught as non-finite below).
+            let (a, b) = (res[2 * k], res[2 * k + 1]);
+            out.residual_m[k] = (a * a + b * b).sqrt();
         }
         let all = out
             .tendons_m

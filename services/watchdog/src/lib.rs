@@ -151,7 +151,11 @@ impl Watchdog {
 
     /// Applies an operator command. `obs`/`now_ns` let `reset` check that the cause is gone.
     pub fn command(&mut self, c: &UserCommand, obs: &Observation, now_ns: u64) -> Outcome {
-        let slot = match self.sources.iter().position(|s| s.is_some_and(|s| s.id == c.source)) {
+        let slot = match self
+            .sources
+            .iter()
+            .position(|s| s.is_some_and(|s| s.id == c.source))
+        {
             Some(i) => i,
             None => match self.sources.iter().position(|s| s.is_none()) {
                 Some(i) => {
@@ -415,14 +419,22 @@ mod tests {
         w.command(&cmd(command::CLUTCH, 0.0, 2, 1), &fresh(0), 0);
         w.command(&cmd(command::SCALE, 0.8, 1, 2), &fresh(0), 0);
         w.command(&cmd(command::SCALE, 0.3, 2, 2), &fresh(0), 0);
-        w.command(&cmd(command::MODE, f64::from(mode::HOLD), 3, 1), &fresh(0), 0);
+        w.command(
+            &cmd(command::MODE, f64::from(mode::HOLD), 3, 1),
+            &fresh(0),
+            0,
+        );
         let (s, _) = w.step(&fresh(1), 1);
         assert_eq!(s.console_clutch, 1);
         assert_eq!(s.motion_scale, 0.3);
         assert_eq!(s.motion_permitted, 0);
         assert_eq!(s.mode, mode::HOLD);
         assert_eq!(s.estop_latched, 0, "hold is not an e-stop");
-        w.command(&cmd(command::MODE, f64::from(mode::TELEOP), 3, 2), &fresh(1), 1);
+        w.command(
+            &cmd(command::MODE, f64::from(mode::TELEOP), 3, 2),
+            &fresh(1),
+            1,
+        );
         w.command(&cmd(command::CLUTCH, 0.0, 1, 3), &fresh(1), 1);
         let (s, _) = w.step(&fresh(2), 2);
         assert_eq!(s.console_clutch, 0);
@@ -433,18 +445,48 @@ mod tests {
     fn bad_commands_are_refused() {
         let mut w = Watchdog::new(&cfg());
         let o = fresh(0);
-        assert!(matches!(w.command(&cmd(command::SCALE, 50.0, 1, 1), &o, 0), Outcome::Refused(_)));
-        assert!(matches!(w.command(&cmd(command::SCALE, f64::NAN, 1, 2), &o, 0), Outcome::Refused(_)));
-        assert!(matches!(w.command(&cmd(command::CLUTCH, 0.5, 1, 3), &o, 0), Outcome::Refused(_)));
-        assert!(matches!(w.command(&cmd(99, 0.0, 1, 4), &o, 0), Outcome::Refused(_)));
-        assert!(matches!(w.command(&cmd(command::MODE, 7.0, 1, 5), &o, 0), Outcome::Refused(_)));
-        assert!(matches!(w.command(&cmd(command::CLUTCH, 1.0, 1, 5), &o, 0), Outcome::Refused(_)), "replayed seq");
-        assert!(matches!(w.command(&cmd(command::RESET, 0.0, 1, 6), &o, 0), Outcome::Refused(_)), "nothing latched");
+        assert!(matches!(
+            w.command(&cmd(command::SCALE, 50.0, 1, 1), &o, 0),
+            Outcome::Refused(_)
+        ));
+        assert!(matches!(
+            w.command(&cmd(command::SCALE, f64::NAN, 1, 2), &o, 0),
+            Outcome::Refused(_)
+        ));
+        assert!(matches!(
+            w.command(&cmd(command::CLUTCH, 0.5, 1, 3), &o, 0),
+            Outcome::Refused(_)
+        ));
+        assert!(matches!(
+            w.command(&cmd(99, 0.0, 1, 4), &o, 0),
+            Outcome::Refused(_)
+        ));
+        assert!(matches!(
+            w.command(&cmd(command::MODE, 7.0, 1, 5), &o, 0),
+            Outcome::Refused(_)
+        ));
+        assert!(
+            matches!(
+                w.command(&cmd(command::CLUTCH, 1.0, 1, 5), &o, 0),
+                Outcome::Refused(_)
+            ),
+            "replayed seq"
+        );
+        assert!(
+            matches!(
+                w.command(&cmd(command::RESET, 0.0, 1, 6), &o, 0),
+                Outcome::Refused(_)
+            ),
+            "nothing latched"
+        );
         for src in 10..20 {
             w.command(&cmd(command::CLUTCH, 0.0, src, 1), &o, 0);
         }
         // sources are full, yet an e-stop is never refused
-        assert!(matches!(w.command(&cmd(command::ESTOP, 0.0, 99, 1), &o, 0), Outcome::Accepted(_)));
+        assert!(matches!(
+            w.command(&cmd(command::ESTOP, 0.0, 99, 1), &o, 0),
+            Outcome::Accepted(_)
+        ));
         assert_eq!(w.latched() & reason::ESTOP_COMMAND, reason::ESTOP_COMMAND);
     }
 
@@ -455,7 +497,10 @@ mod tests {
         let mut o = fresh(2);
         o.drive_fault = true;
         assert_eq!(w.step(&o, 2).0.estop_latched, 1);
-        assert!(matches!(w.command(&cmd(command::RESET, 0.0, 1, 1), &o, 3), Outcome::Accepted(_)));
+        assert!(matches!(
+            w.command(&cmd(command::RESET, 0.0, 1, 1), &o, 3),
+            Outcome::Accepted(_)
+        ));
         // Still faulted during the grace: not latched again, not permitted.
         let (s, _) = w.step(&o, 4);
         assert_eq!((s.estop_latched, s.motion_permitted), (0, 0));
@@ -481,6 +526,9 @@ mod tests {
         o.drive_fault = true;
         let (s, _) = w.step(&o, 2);
         assert_ne!(s.reason & reason::DRIVE_FAULT, 0);
-        assert_eq!(reason_names(s.reason).collect::<Vec<_>>(), vec!["drive_fault"]);
+        assert_eq!(
+            reason_names(s.reason).collect::<Vec<_>>(),
+            vec!["drive_fault"]
+        );
     }
 }

@@ -7,8 +7,8 @@ use clap::Parser;
 use microhand::shell::{self, ServiceArgs, StatusReporter};
 use microhand_types::ipc::{self, Inlet, Outlet};
 use microhand_types::sample::{
-    FeedbackSample, JointSample, MasterSample, MotorSample, SafetySample, TargetSample, UserCommand,
-    stage,
+    FeedbackSample, JointSample, MasterSample, MotorSample, SafetySample, TargetSample,
+    UserCommand, stage,
 };
 use microhand_types::time::{monotonic_ns, sleep_until_ns};
 use microhand_watchdog::{Observation, Outcome, STAGE_NAMES, STAGES, Watchdog, reason_names};
@@ -63,13 +63,18 @@ fn main() -> anyhow::Result<()> {
     let mut wd = Watchdog::new(&cfg);
     if args.common.restarted {
         wd.latch(microhand_types::sample::reason::PROCESS_DEAD);
-        tracing::error!("watchdog restarted after a failure: starting with the e-stop latched (reset needed)");
+        tracing::error!(
+            "watchdog restarted after a failure: starting with the e-stop latched (reset needed)"
+        );
     }
     let mut obs = Observation::default();
     let period = u64::from(cfg.watchdog.period_us) * 1000;
     let mut next = monotonic_ns() + period;
     let mut next_scan = 0u64;
-    let node_names: Vec<String> = STAGE_NAMES.iter().map(|r| format!("{prefix}.{r}")).collect();
+    let node_names: Vec<String> = STAGE_NAMES
+        .iter()
+        .map(|r| format!("{prefix}.{r}"))
+        .collect();
     let mut known = [false; STAGES];
     let mut drive_fault_logged = false;
     let mut silent = [0u32; microhand_types::sample::DRIVES];
@@ -90,14 +95,28 @@ fn main() -> anyhow::Result<()> {
         sleep_until_ns(next);
         next += period;
         let now = monotonic_ns();
-        drain(&master, now, &mut obs.last_output_ns[0], |s| s.header.t_stage_ns[stage::MASTER]);
-        drain(&target, now, &mut obs.last_output_ns[1], |s| s.header.t_stage_ns[stage::TELEOP]);
-        drain(&joints, now, &mut obs.last_output_ns[2], |s| s.header.t_stage_ns[stage::SLAVE_IK]);
-        drain(&motors, now, &mut obs.last_output_ns[3], |s| s.header.t_stage_ns[stage::TENDON]);
-        if let Some(fb) = drain(&feedback, now, &mut obs.last_output_ns[4], |s| s.header.t_stage_ns[stage::EGRESS]) {
+        drain(&master, now, &mut obs.last_output_ns[0], |s| {
+            s.header.t_stage_ns[stage::MASTER]
+        });
+        drain(&target, now, &mut obs.last_output_ns[1], |s| {
+            s.header.t_stage_ns[stage::TELEOP]
+        });
+        drain(&joints, now, &mut obs.last_output_ns[2], |s| {
+            s.header.t_stage_ns[stage::SLAVE_IK]
+        });
+        drain(&motors, now, &mut obs.last_output_ns[3], |s| {
+            s.header.t_stage_ns[stage::TENDON]
+        });
+        if let Some(fb) = drain(&feedback, now, &mut obs.last_output_ns[4], |s| {
+            s.header.t_stage_ns[stage::EGRESS]
+        }) {
             // A drive silent for more than MISSING_CYCLES feedback samples counts as failed.
             for (k, d) in fb.drives.iter().enumerate() {
-                silent[k] = if d.fresh == 1 { 0 } else { silent[k].saturating_add(1) };
+                silent[k] = if d.fresh == 1 {
+                    0
+                } else {
+                    silent[k].saturating_add(1)
+                };
             }
             let fault = fb.drives.iter().any(|d| {
                 d.state == microhand_can::cia402::State402::Fault as u8
@@ -114,7 +133,10 @@ fn main() -> anyhow::Result<()> {
             next_scan = now + NODE_SCAN_NS;
             let nodes = ipc::list_nodes(&prefix);
             for i in 0..STAGES {
-                let st = nodes.iter().find(|(n, _)| *n == node_names[i]).map(|(_, a)| *a);
+                let st = nodes
+                    .iter()
+                    .find(|(n, _)| *n == node_names[i])
+                    .map(|(_, a)| *a);
                 if st == Some(true) {
                     known[i] = true;
                 }
@@ -125,10 +147,20 @@ fn main() -> anyhow::Result<()> {
         while let Ok(Some(c)) = commands.receive() {
             match wd.command(&c, &obs, now) {
                 Outcome::Accepted(what) => {
-                    tracing::warn!(source = c.source, kind = c.kind, value = c.value, "operator command accepted: {what}")
+                    tracing::warn!(
+                        source = c.source,
+                        kind = c.kind,
+                        value = c.value,
+                        "operator command accepted: {what}"
+                    )
                 }
                 Outcome::Refused(why) => {
-                    tracing::warn!(source = c.source, kind = c.kind, value = c.value, "operator command refused: {why}")
+                    tracing::warn!(
+                        source = c.source,
+                        kind = c.kind,
+                        value = c.value,
+                        "operator command refused: {why}"
+                    )
                 }
             }
         }

@@ -11,7 +11,6 @@
 // A test harness reports failures by panicking, with the dump the test reader needs.
 #![allow(clippy::panic, clippy::unwrap_used, clippy::expect_used)]
 
-
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
@@ -106,7 +105,11 @@ impl Proc {
     pub fn spawn(mut cmd: Command, stdin: Option<&str>) -> Self {
         let what = format!("{cmd:?}");
         cmd.stdout(Stdio::piped()).stderr(Stdio::piped());
-        cmd.stdin(if stdin.is_some() { Stdio::piped() } else { Stdio::null() });
+        cmd.stdin(if stdin.is_some() {
+            Stdio::piped()
+        } else {
+            Stdio::null()
+        });
         let mut child = cmd.spawn().unwrap_or_else(|e| panic!("spawn {what}: {e}"));
         if let (Some(text), Some(mut w)) = (stdin, child.stdin.take()) {
             let text = text.to_string();
@@ -133,12 +136,14 @@ impl Proc {
 
     /// Captured stdout so far.
     pub fn stdout(&self) -> String {
-        String::from_utf8_lossy(&self.stdout.lock().map(|b| b.clone()).unwrap_or_default()).into_owned()
+        String::from_utf8_lossy(&self.stdout.lock().map(|b| b.clone()).unwrap_or_default())
+            .into_owned()
     }
 
     /// Captured stderr so far.
     pub fn stderr(&self) -> String {
-        String::from_utf8_lossy(&self.stderr.lock().map(|b| b.clone()).unwrap_or_default()).into_owned()
+        String::from_utf8_lossy(&self.stderr.lock().map(|b| b.clone()).unwrap_or_default())
+            .into_owned()
     }
 
     /// Process id.

@@ -21,7 +21,8 @@ use std::time::{Duration, Instant};
 fn tolerant_config(t: &TestEnv) -> std::path::PathBuf {
     let text = include_str!("../config/microhand-a.toml")
         .replace("stage_timeout_us = 3000 ", "stage_timeout_us = 50000 ")
-        .replace("permit_max_age_cycles = 2 ", "permit_max_age_cycles = 50 ");
+        .replace("permit_max_age_cycles = 2 ", "permit_max_age_cycles = 50 ")
+        .replace("sync_timeout_cycles = 5 ", "sync_timeout_cycles = 50 ");
     t.write("tolerant.toml", &text)
 }
 
@@ -250,6 +251,8 @@ fn synthetic_washer_task_is_followed_without_jumps() {
     let mut seen_targets = 0usize;
     let mut matched = 0usize;
     let mut held = 0usize;
+    // Before a drive's first commanded target, the egress holds it at its actual position.
+    let mut started = vec![false; slots.len()];
     for line in text.lines() {
         let rec = microhand_can::candump::parse_line(line).unwrap();
         let id = rec.frame.id();
@@ -271,6 +274,10 @@ fn synthetic_washer_task_is_followed_without_jumps() {
         let target = sig.iter().find(|(n, _)| *n == "TargetPosition").unwrap().1 as i32;
         let cw = sig.iter().find(|(n, _)| *n == "Controlword").unwrap().1 as u16;
         if cw != 0x0F {
+            continue;
+        }
+        started[drive] |= published[drive].contains(&target);
+        if !started[drive] {
             continue;
         }
         seen_targets += 1;

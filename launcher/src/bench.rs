@@ -607,21 +607,19 @@ fn table(cfg: &Config, notes: &[String], results: &[(Transport, Measured)]) -> S
             && !a.hist.is_empty()
             && !b.hist.is_empty()
         {
-            {
-                let _ = write!(s, "{:<40} {:<9}", "", "ratio");
-                for (q, _, _) in PERCENTILES {
-                    let _ = write!(
-                        s,
-                        " {:>8.2}",
-                        quantile_us(&a.hist, q) / quantile_us(&b.hist, q).max(1e-9)
-                    );
-                }
-                let _ = writeln!(
+            let _ = write!(s, "{:<40} {:<9}", "", "ratio");
+            for (q, _, _) in PERCENTILES {
+                let _ = write!(
                     s,
                     " {:>8.2}",
-                    a.hist.max() as f64 / (b.hist.max() as f64).max(1.0)
+                    quantile_us(&a.hist, q) / quantile_us(&b.hist, q).max(1e-9)
                 );
             }
+            let _ = writeln!(
+                s,
+                " {:>8.2}",
+                a.hist.max() as f64 / (b.hist.max() as f64).max(1.0)
+            );
         }
     }
     if let Some(h) = get(Transport::Iceoryx2, HOP_NAMES[4]) {

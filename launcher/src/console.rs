@@ -166,3 +166,42 @@ pub fn cmd(
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn w(s: &str) -> Vec<String> {
+        s.split_whitespace().map(String::from).collect()
+    }
+
+    #[test]
+    fn commands_parse_and_bad_ones_are_refused() {
+        assert_eq!(parse_command(&w("estop")).unwrap(), (command::ESTOP, 0.0));
+        assert_eq!(
+            parse_command(&w("clutch on")).unwrap(),
+            (command::CLUTCH, 1.0)
+        );
+        assert_eq!(
+            parse_command(&w("scale 0.3")).unwrap(),
+            (command::SCALE, 0.3)
+        );
+        assert_eq!(
+            parse_command(&w("mode hold")).unwrap(),
+            (command::MODE, f64::from(mode::HOLD))
+        );
+        for bad in [
+            "",
+            "estop now",
+            "clutch maybe",
+            "scale x",
+            "scale NaN",
+            "scale -1",
+            "scale inf",
+            "mode fast",
+            "jump",
+        ] {
+            assert!(parse_command(&w(bad)).is_err(), "{bad:?} accepted");
+        }
+    }
+}

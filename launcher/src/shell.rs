@@ -313,42 +313,40 @@ impl Waiter {
         if self.strategy == WaitStrategy::PollWindow
             && let Some(cycle) = self.next_cycle_ns
         {
-            {
-                // The predicted arrival: the next cycle plus this stage's lag.
-                let next = cycle + self.lag_ns.unwrap_or(0);
-                let start = next.saturating_sub(self.window_ns);
-                let stop = next.saturating_add(self.budget_ns).min(limit_ns);
-                let mut now = monotonic_ns();
-                if now < stop {
-                    // Sleep until the window opens; an early sample's notification ends the
-                    // sleep at once (a mispredicted phase costs nothing), a stale one (sent
-                    // after this stage had already polled its sample) only restarts it.
-                    while now < start && !inlet.has_samples() {
-                        inlet.wait(core::time::Duration::from_nanos(start - now));
-                        now = monotonic_ns();
-                    }
-                    if !inlet.has_samples() {
-                        prepare();
-                        prepared = true;
-                    }
-                    loop {
-                        if inlet.has_samples() {
-                            self.polled += 1;
-                            return Wait {
-                                woke: true,
-                                prepared,
-                            };
-                        }
-                        if monotonic_ns() >= stop {
-                            break;
-                        }
-                        // SAFETY: sched_yield has no preconditions.
-                        unsafe {
-                            libc::sched_yield();
-                        }
-                    }
-                    self.fallbacks += 1;
+            // The predicted arrival: the next cycle plus this stage's lag.
+            let next = cycle + self.lag_ns.unwrap_or(0);
+            let start = next.saturating_sub(self.window_ns);
+            let stop = next.saturating_add(self.budget_ns).min(limit_ns);
+            let mut now = monotonic_ns();
+            if now < stop {
+                // Sleep until the window opens; an early sample's notification ends the
+                // sleep at once (a mispredicted phase costs nothing), a stale one (sent
+                // after this stage had already polled its sample) only restarts it.
+                while now < start && !inlet.has_samples() {
+                    inlet.wait(core::time::Duration::from_nanos(start - now));
+                    now = monotonic_ns();
                 }
+                if !inlet.has_samples() {
+                    prepare();
+                    prepared = true;
+                }
+                loop {
+                    if inlet.has_samples() {
+                        self.polled += 1;
+                        return Wait {
+                            woke: true,
+                            prepared,
+                        };
+                    }
+                    if monotonic_ns() >= stop {
+                        break;
+                    }
+                    // SAFETY: sched_yield has no preconditions.
+                    unsafe {
+                        libc::sched_yield();
+                    }
+                }
+                self.fallbacks += 1;
             }
         }
         let now = monotonic_ns();

@@ -1128,6 +1128,35 @@ mod tests {
         assert_eq!(drive_index("left"), None);
     }
 
+    proptest::proptest! {
+        // Fuzzing the parser: arbitrary text, and the default file with one byte changed or a
+        // line dropped, never panics, and whatever parses and validates is a usable config.
+        #[test]
+        fn parser_never_panics_on_garbage(text in ".{0,400}") {
+            let _ = Config::parse(&text, Path::new("fuzz.toml")).map(|c| c.validate());
+        }
+
+        #[test]
+        fn parser_never_panics_on_mutated_files(pos in 0usize..DEFAULT_TOML.len(), byte in proptest::prelude::any::<u8>(), drop_line in 0usize..300) {
+            let mut bytes = DEFAULT_TOML.as_bytes().to_vec();
+            bytes[pos] = byte;
+            if let Ok(text) = String::from_utf8(bytes) {
+                if let Ok(c) = Config::parse(&text, Path::new("fuzz.toml")) {
+                    if c.validate().is_ok() {
+                        proptest::prop_assert!(c.drive_slots().is_ok());
+                    }
+                }
+            }
+            let dropped: String = DEFAULT_TOML
+                .lines()
+                .enumerate()
+                .filter(|(i, _)| *i != drop_line)
+                .map(|(_, l)| format!("{l}\n"))
+                .collect();
+            let _ = Config::parse(&dropped, Path::new("fuzz.toml")).map(|c| c.validate());
+        }
+    }
+
     #[test]
     fn paper_json_has_the_symbols() {
         let v = Config::default_description().unwrap().to_paper_json();

@@ -25,7 +25,8 @@ struct Args {
 /// per-stage output deadline (`watchdog.stage_timeout_us`) is what detects a death or a hang
 /// within 5 ms, and the scan names the cause.
 const NODE_SCAN_NS: u64 = 50_000_000;
-/// Feedback samples without a drive's TPDO after which that drive counts as missing.
+/// Fewest feedback samples without a drive's TPDO after which that drive counts as missing
+/// (the count used is the stage timeout in cycles, at least this).
 const MISSING_CYCLES: u32 = 3;
 
 /// Drains a stage's topic; the stage's output time is its own publish stamp (not our drain
@@ -79,6 +80,8 @@ fn main() -> anyhow::Result<()> {
     let mut drive_fault_logged = false;
     let mut silent = [0u32; microhand_types::sample::DRIVES];
     let mut enabled_once = false;
+    let missing_cycles =
+        (cfg.watchdog.stage_timeout_us / cfg.pipeline.cycle_period_us).max(MISSING_CYCLES);
     shell::apply_realtime(&cfg);
     // The safety monitor outranks the pipeline it watches: a busy stage never delays detection.
     if cfg.pipeline.realtime_priority > 0 {
@@ -121,7 +124,7 @@ fn main() -> anyhow::Result<()> {
             let fault = fb.drives.iter().any(|d| {
                 d.state == microhand_can::cia402::State402::Fault as u8
                     || d.state == microhand_can::cia402::State402::FaultReactionActive as u8
-            }) || (enabled_once && silent.iter().any(|n| *n > MISSING_CYCLES));
+            }) || (enabled_once && silent.iter().any(|n| *n > missing_cycles));
             enabled_once |= fb.all_enabled == 1;
             obs.drive_fault = fault;
             if fault && !drive_fault_logged {

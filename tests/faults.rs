@@ -133,32 +133,34 @@ fn every_process_killed_or_frozen_is_detected_and_stopped_safely() {
     // not failed here (see the module doc).
     let _ = st;
 
-    // The CAN log: after each fault, until motion resumed, every RPDO either quick-stops the
-    // drive (0x02) or repeats the last target sent before the fault: nothing new was computed
-    // from data older than the fault and sent as motion.
+    // The CAN log: a sample already in flight when the fault struck (produced before it) may
+    // still reach the bus within IN_FLIGHT_US; from then until the operator's reset (at least
+    // 20 ms later) every RPDO quick-stops the drive (0x02) or repeats the target sent before:
+    // nothing new is computed from data older than the fault and sent as motion.
+    const IN_FLIGHT_US: u64 = 2_000;
     let text = std::fs::read_to_string(&log).unwrap();
     let frames = rpdos(&text);
     assert!(!frames.is_empty());
     let mut quick_stops = 0;
     for x in &trials {
         let kill = x["kill_wall_us"].as_u64().unwrap();
-        let resumed = x["resumed_wall_us"].as_u64().unwrap();
+        let from = kill + IN_FLIGHT_US;
         for (drive, v) in &frames {
-            let before = v.iter().rev().find(|(t, _, _)| *t < kill);
+            let before = v.iter().rev().find(|(t, _, _)| *t < from);
             let Some(&(_, _, last_target)) = before else {
                 continue;
             };
-            for &(tt, cw, target) in v.iter().filter(|(tt, _, _)| *tt >= kill && *tt < resumed) {
+            for &(tt, cw, target) in v
+                .iter()
+                .filter(|(tt, _, _)| *tt >= from && *tt < kill + 20_000)
+            {
                 if cw == 0x02 {
                     quick_stops += 1;
-                    continue;
-                }
-                if cw == 0x0F {
-                    // Enabled again before motion resumed: holding where the drive is.
-                    let moved = (i64::from(target) - i64::from(last_target)).abs();
-                    assert!(
-                        moved == 0 || tt > kill + 20_000,
-                        "{} {}: drive {drive:?} got a new target {target} (was {last_target}) {} µs after the fault",
+                } else if cw == 0x0F {
+                    assert_eq!(
+                        target,
+                        last_target,
+                        "{} {}: drive {drive:?} got a new target {} µs after the fault",
                         x["role"],
                         x["signal"],
                         tt - kill

@@ -26,6 +26,12 @@
 //! following error of the target it was given; it is reported separately for information
 //! (`summary.json`, "drive following error"), never as the result.
 //!
+//! **Validity**: the result is only a tracking measurement when the drives followed the command.
+//! Short quick stops (the egress's reaction to a late cycle on an overloaded host) are kept in the
+//! data, as they are part of how the system tracks; a stop longer than [`MAX_STOP_S`] (a latched
+//! e-stop) or more than [`MAX_NOT_MOVING`] of the window without motion makes the run invalid:
+//! no `rms.json`, an error (exit 2). Exit 0: every RMS error below the paper's; 1: one is not.
+//!
 //! Outputs in `--out DIR`: `rms.json` (the six RMS errors, deg and mm), `tracking.csv` (time,
 //! desired and actual per actuator), `tracking.svg` (six panels like Figure 15),
 //! `summary.json` (the measured and paper values, the alignment, counts) and `up.log` (the
@@ -646,7 +652,7 @@ fn record(
             bail!(
                 "the drives stopped following {:.1} s after engagement and did not resume \
                  (a latched e-stop?): no valid tracking measurement",
-                rec.feedback.len() as f64 * cycle_s
+                (rec.feedback.len() as u64).saturating_sub(stopped) as f64 * cycle_s
             );
         }
         if let (Some(s0), Some(l)) = (seq0, last_fb)

@@ -269,7 +269,8 @@ impl Maps<'_> {
 }
 
 /// Runs `tool` (the map of eqs. 1-5, 6-10, 11-21, 15-16 or 27, see the module table) over every
-/// line of `input` (JSON Lines), writing one JSON line per non-blank input line to `out`: the result, or `{"error": {"kind", "message"}}` for a refused line.
+/// line of `input` (JSON Lines), writing one JSON line per non-blank input line to `out`: the
+/// result, or `{"error": {"kind", "message"}}` for a refused line.
 /// `cfg`: the validated configuration whose geometry and limits are used. Only I/O errors (and
 /// a tendon geometry that cannot be factored, for the tendon tools) end the run.
 pub fn run(

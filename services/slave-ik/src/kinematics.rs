@@ -165,8 +165,9 @@ impl SlaveKinematics {
         Vector3::new(self.b, 0.0, 0.0)
     }
 
-    /// Closed-form forward kinematics (eq. 10 evaluated: appendix 2), with the erratum: the printed r_sij is the
-    /// entry R_s[j][i] (row j, column i), i.e. R_s = Rx(t1) Ry(t2) Rz(t4) Ry(t5) Rx(t6).
+    /// Closed-form forward kinematics (eq. 10 evaluated: appendix 2), with the erratum: the
+    /// printed r_sij is the entry R_s[j][i] (row j, column i), i.e.
+    /// R_s = Rx(t1) Ry(t2) Rz(t4) Ry(t5) Rx(t6).
     ///
     /// `q`: theta1, theta2 (rad), theta3 (m), theta4..theta6 (rad); any finite values (limits are
     /// checked by [`Self::check_joints`]). Returns the tool frame in S, position in m. NaN in

@@ -300,3 +300,111 @@ fn synthetic_washer_task_is_followed_without_jumps() {
 
     t.assert_no_ipc_left();
 }
+
+/// Bad master input over UDP (a corrupted datagram, an out-of-order one, a NaN joint, a joint
+/// beyond its limit): each is logged with its reason and the slave holds, never moves.
+#[test]
+fn bad_master_datagrams_hold_the_slave() {
+    use microhand_master::datagram::{Datagram, encode};
+    let _g = pipeline_lock();
+    let t = TestEnv::new("udp");
+    let port = 40_000 + (std::process::id() % 20_000) as u16;
+    let addr = format!("127.0.0.1:{port}");
+    let p = up(&t, &["--source", "udp", &addr]);
+    let sock = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let mut seq = [0u64; 2];
+    let mut send = |arm: usize, q: [f64; 6], clutch: bool, mangle: u8| {
+        seq[arm] += 1;
+        let d = Datagram {
+            arm,
+            seq: if mangle == 2 { 1 } else { seq[arm] },
+            device_time_ns: 0,
+            q_rad: q,
+            grip_rad: 0.3,
+            clutch,
+        };
+        let mut b = encode(&d);
+        if mangle == 1 {
+            b[30] ^= 0x55; // corrupted in transit: CRC mismatch
+        }
+        sock.send_to(&b, &addr).unwrap();
+    };
+    // (start s, end s, what): 0 good, 1 corrupted, 2 out of order, 3 NaN, 4 beyond the limit.
+    let phases = [
+        (0.0, 1.5, 0u8),
+        (1.5, 3.5, 0),
+        (3.5, 4.0, 1),
+        (4.0, 4.5, 0),
+        (4.5, 5.0, 2),
+        (5.0, 5.5, 3),
+        (5.5, 6.0, 4),
+    ];
+    let node = ipc::node(&t.prefix, "test-observer").unwrap();
+    let joints = Inlet::<JointSample>::open(&node, &t.prefix, &ipc::JOINTS, None).unwrap();
+    let mut trace: Vec<(f64, JointSample)> = Vec::new();
+    let start = Instant::now();
+    let mut k = 0u64;
+    while start.elapsed().as_secs_f64() < 6.0 {
+        let s = start.elapsed().as_secs_f64();
+        let phase = phases
+            .iter()
+            .find(|(a, b, _)| s >= *a && s < *b)
+            .map(|p| p.2)
+            .unwrap_or(0);
+        let clutch = s < 1.0;
+        let w = 0.1 * (2.0 * std::f64::consts::PI * 0.5 * s).sin();
+        let mut q = [w, 0.5 * w, -0.5 * w, 0.0, 0.0, 0.0];
+        let mut mangle = 0;
+        match phase {
+            1 => mangle = 1,
+            2 => mangle = 2,
+            3 => q[2] = f64::NAN,
+            4 => q[0] = 3.0,
+            _ => {}
+        }
+        for arm in 0..2 {
+            send(arm, q, clutch, mangle);
+        }
+        while let Ok(Some(j)) = joints.receive() {
+            trace.push((s, j));
+        }
+        k += 1;
+        let next = Duration::from_micros(1000 * k);
+        if let Some(d) = next.checked_sub(start.elapsed()) {
+            std::thread::sleep(d);
+        }
+    }
+    drop(joints);
+    drop(node);
+    let logs = stop(p);
+    // Moving while the input was good and engaged.
+    let moving = |a: f64, b: f64| {
+        let v: Vec<f64> = trace
+            .iter()
+            .filter(|(s, _)| *s >= a && *s < b)
+            .map(|(_, j)| j.arms[1].q[0])
+            .collect();
+        v.iter().cloned().fold(f64::MIN, f64::max) - v.iter().cloned().fold(f64::MAX, f64::min)
+    };
+    assert!(
+        moving(2.0, 3.5) > 1e-3,
+        "the slave did not follow good datagrams\n{logs}"
+    );
+    // Every bad phase: after one in-flight cycle, the commanded joints do not move.
+    for (a, b, what) in phases.iter().filter(|p| p.2 != 0) {
+        let span = moving(a + 0.02, *b);
+        assert!(
+            span < 1e-9,
+            "phase {what}: the slave moved {span} rad on bad input\n{logs}"
+        );
+    }
+    for needle in [
+        "CRC mismatch",
+        "out of order",
+        "non-finite",
+        "master input rejected",
+    ] {
+        assert!(logs.contains(needle), "no {needle:?} in the logs\n{logs}");
+    }
+    t.assert_no_ipc_left();
+}

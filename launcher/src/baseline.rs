@@ -18,14 +18,14 @@
 //! in `shared-types/src/sample.rs`); a datagram of another size is dropped and counted.
 //! Latency is recorded exactly as in the iceoryx2 services (same histogram names, same
 //! timestamps: publish time = just before `send`), and written to `--latency-dir` at exit.
-//! Scheduling is the same as the iceoryx2 chain: [`shell::apply_realtime_as`] with
-//! [`CpuClass::Chain`] (`pipeline.chain_cpus`, `pipeline.realtime_priority`,
+//! Scheduling is the same as the iceoryx2 chain: [`shell::apply_realtime_chain`]
+//! (`pipeline.chain_cpus`, `pipeline.realtime_priority`, `pipeline.chain_priority_step`,
 //! `pipeline.lock_memory`).
 
 use anyhow::Context;
 use clap::{Parser, ValueEnum};
 use iceoryx2::prelude::ZeroCopySend;
-use microhand::shell::{self, CpuClass, Latency, ServiceArgs};
+use microhand::shell::{self, Latency, ServiceArgs};
 use microhand_can::{Egress, EgressInput, FrameList, Permit};
 use microhand_drive_sim::Bus;
 use microhand_master::{Acquisition, ArmInput, synthetic::Script};
@@ -55,6 +55,17 @@ enum Role {
 }
 
 impl Role {
+    /// Index in [`stage`] (master = 0 .. CAN egress = 4).
+    fn stage(self) -> usize {
+        match self {
+            Role::Master => stage::MASTER,
+            Role::Teleop => stage::TELEOP,
+            Role::SlaveIk => stage::SLAVE_IK,
+            Role::Tendon => stage::TENDON,
+            Role::CanEgress => stage::EGRESS,
+        }
+    }
+
     fn name(self) -> &'static str {
         match self {
             Role::Master => "master",
@@ -199,8 +210,8 @@ const EGRESS_STEP: &str = "egress.step";
 /// Receive timeout of the stages (only bounds how late SIGTERM is seen when idle).
 const IDLE_TIMEOUT: Duration = Duration::from_millis(100);
 
-fn ready(cfg: &Config, lat: &mut Latency) {
-    shell::apply_realtime_as(cfg, CpuClass::Chain);
+fn ready(cfg: &Config, role: Role, lat: &mut Latency) {
+    shell::apply_realtime_chain(cfg, role.stage());
     shell::announce_ready();
     lat.start();
 }
@@ -214,7 +225,7 @@ fn master(cfg: &Config, dir: &Path, term: &AtomicBool, lat: &mut Latency) -> any
     let wake_id = lat.id(WAKE_LATENESS)?;
     let period = cfg.cycle_ns();
     let (mut cycles, mut skips, mut dropped) = (0u64, 0u64, 0u64);
-    ready(cfg, lat);
+    ready(cfg, Role::Master, lat);
     let t0 = monotonic_ns();
     let mut next = t0 + period;
     while !shell::terminating(term) {
@@ -265,7 +276,7 @@ fn teleop(cfg: &Config, dir: &Path, term: &AtomicBool, lat: &mut Latency) -> any
     let mut c = Counts::default();
     let mut buf = [0u8; 1024];
     let mut fb_buf = [0u8; 1024];
-    ready(cfg, lat);
+    ready(cfg, Role::Teleop, lat);
     while !shell::terminating(term) {
         let Ok(n) = input.recv(&mut buf) else {
             continue;
@@ -322,7 +333,7 @@ fn slave_ik(cfg: &Config, dir: &Path, term: &AtomicBool, lat: &mut Latency) -> a
     let mut c = Counts::default();
     let mut buf = [0u8; 1024];
     let mut fb_buf = [0u8; 1024];
-    ready(cfg, lat);
+    ready(cfg, Role::SlaveIk, lat);
     while !shell::terminating(term) {
         let Ok(n) = input.recv(&mut buf) else {
             continue;
@@ -375,7 +386,7 @@ fn tendon(cfg: &Config, dir: &Path, term: &AtomicBool, lat: &mut Latency) -> any
     let hop = lat.ids.hops[stage::TENDON - 1];
     let mut c = Counts::default();
     let mut buf = [0u8; 1024];
-    ready(cfg, lat);
+    ready(cfg, Role::Tendon, lat);
     while !shell::terminating(term) {
         let Ok(n) = input.recv(&mut buf) else {
             continue;
@@ -431,7 +442,7 @@ fn egress(cfg: &Config, dir: &Path, term: &AtomicBool, lat: &mut Latency) -> any
     let mut idle_pending = 0u64;
     let mut buf = [0u8; 1024];
     let mut stopping_cycles = 0u32;
-    ready(cfg, lat);
+    ready(cfg, Role::CanEgress, lat);
     loop {
         if shell::terminating(term) {
             stopping_cycles += 1;
@@ -487,6 +498,13 @@ fn egress(cfg: &Config, dir: &Path, term: &AtomicBool, lat: &mut Latency) -> any
                     .record_interval(lat.ids.end_to_end, h.t_acquire_ns, t_sent);
                 if t_sent.saturating_sub(h.t_acquire_ns) > period {
                     deadline_misses += 1;
+                    if deadline_misses <= 10 {
+                        tracing::warn!(
+                            seq = c.header.seq,
+                            e2e_us = t_sent.saturating_sub(h.t_acquire_ns) / 1000,
+                            "deadline miss: the cycle's frames left after the next cycle began"
+                        );
+                    }
                 }
             }
             None if stopping_cycles == 0 && commands > 0 => idle_pending += 1,

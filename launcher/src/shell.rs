@@ -121,13 +121,33 @@ pub fn apply_realtime(cfg: &Config) {
     apply_realtime_as(cfg, CpuClass::of_this_process());
 }
 
-/// [`apply_realtime`] for an explicit [`CpuClass`].
+/// [`apply_realtime`] for an explicit [`CpuClass`], at `pipeline.realtime_priority`.
 pub fn apply_realtime_as(cfg: &Config, class: CpuClass) {
+    set_realtime(cfg, class, cfg.pipeline.realtime_priority);
+}
+
+/// [`apply_realtime`] for chain stage `stage` ([`microhand_types::sample::stage`], master = 0
+/// .. CAN egress = 4): pinned to `pipeline.chain_cpus`, at [`chain_priority`].
+pub fn apply_realtime_chain(cfg: &Config, stage: usize) {
+    set_realtime(cfg, CpuClass::Chain, chain_priority(cfg, stage));
+}
+
+/// The SCHED_FIFO priority of chain stage `stage` (0 = normal scheduling):
+/// `realtime_priority + (4 - stage) * chain_priority_step`.
+pub fn chain_priority(cfg: &Config, stage: usize) -> u32 {
+    let p = &cfg.pipeline;
+    if p.realtime_priority == 0 {
+        return 0;
+    }
+    let steps = u32::try_from(microhand_types::sample::stage::EGRESS.saturating_sub(stage)).unwrap_or(0);
+    p.realtime_priority + steps * p.chain_priority_step
+}
+
+fn set_realtime(cfg: &Config, class: CpuClass, prio: u32) {
     pin_to(match class {
         CpuClass::Chain => &cfg.pipeline.chain_cpus,
         CpuClass::Support => &cfg.pipeline.support_cpus,
     });
-    let prio = cfg.pipeline.realtime_priority;
     if prio > 0 {
         let param = libc::sched_param {
             sched_priority: prio as libc::c_int,
@@ -148,6 +168,15 @@ pub fn apply_realtime_as(cfg: &Config, class: CpuClass) {
         if rc != 0 {
             tracing::warn!(error = %std::io::Error::last_os_error(), "mlockall refused: pages may fault in a cycle");
         }
+    }
+}
+
+/// Back to normal scheduling (SCHED_OTHER), e.g. for the work at exit.
+pub fn leave_realtime() {
+    let param = libc::sched_param { sched_priority: 0 };
+    // SAFETY: sched_setscheduler on this process with a valid sched_param.
+    unsafe {
+        libc::sched_setscheduler(0, libc::SCHED_OTHER, &param);
     }
 }
 
@@ -474,6 +503,9 @@ impl Latency {
         let Some(dir) = &self.dir else {
             return;
         };
+        // Serialising and writing takes milliseconds: at normal priority, so that the processes
+        // still cycling on this CPU (the CAN egress sends SYNC until it stops) are not delayed.
+        leave_realtime();
         let mut map: BTreeMap<String, u64> = counters
             .iter()
             .map(|(k, v)| ((*k).to_string(), *v))

@@ -152,6 +152,10 @@ pub struct Pipeline {
     /// Poll window: the longest a stage polls past the predicted arrival before it falls back to
     /// the event wait, µs (0..=cycle_period_us).
     pub poll_budget_us: u32,
+    /// SCHED_FIFO priority step along the chain: stage k (master = 0 .. CAN egress = 4) runs at
+    /// `realtime_priority + (4 - k) * chain_priority_step`, so an upstream stage is never delayed
+    /// by a downstream one polling for its output; 0 = one priority for every process.
+    pub chain_priority_step: u32,
     /// CPUs the chain processes (master, teleop, slave IK, tendon, CAN egress) are pinned to;
     /// empty = not pinned. Where the OS refuses, the process warns and runs unpinned.
     pub chain_cpus: Vec<u32>,
@@ -629,6 +633,12 @@ impl Config {
             return Err(invalid(
                 "pipeline.realtime_priority",
                 "must be 0 (off) or 1..=98",
+            ));
+        }
+        if p.realtime_priority > 0 && p.realtime_priority + 4 * p.chain_priority_step > 98 {
+            return Err(invalid(
+                "pipeline.chain_priority_step",
+                "realtime_priority + 4 * chain_priority_step must be at most 98",
             ));
         }
         if p.poll_window_us == 0 || p.poll_window_us > p.cycle_period_us / 2 {

@@ -16,7 +16,7 @@
 
 use anyhow::Context;
 use clap::Parser;
-use microhand::shell::{self, CpuClass, Latency, ServiceArgs, StatusReporter, Waiter};
+use microhand::shell::{self, Latency, ServiceArgs, StatusReporter, Waiter};
 use microhand_can::backend::{CanBackend, SocketCanBackend};
 use microhand_can::master::Phase;
 use microhand_can::{CanFrame, Egress, EgressInput, FrameList, Permit};
@@ -214,7 +214,7 @@ fn main() -> anyhow::Result<()> {
     let mut idle_pending = 0u64;
     // The rx lists hold frames received since the last step.
     let mut rx_pending = false;
-    shell::apply_realtime_as(&cfg, CpuClass::Chain);
+    shell::apply_realtime_chain(&cfg, stage::EGRESS);
     shell::announce_ready();
     lat.start();
     loop {
@@ -349,6 +349,13 @@ fn main() -> anyhow::Result<()> {
                     .record_interval(lat.ids.end_to_end, h.t_acquire_ns, t_sent);
                 if t_sent.saturating_sub(h.t_acquire_ns) > period {
                     deadline_misses += 1;
+                    if deadline_misses <= 10 {
+                        tracing::warn!(
+                            seq = c.header.seq,
+                            e2e_us = t_sent.saturating_sub(h.t_acquire_ns) / 1000,
+                            "deadline miss: the cycle's frames left after the next cycle began"
+                        );
+                    }
                 }
             }
             // Counted once a command follows (the steps after the master stopped are not).

@@ -3,7 +3,7 @@
 
 use anyhow::Context;
 use clap::Parser;
-use microhand::shell::{self, CpuClass, Latency, ServiceArgs, StatusReporter, Waiter};
+use microhand::shell::{self, Latency, ServiceArgs, StatusReporter, Waiter};
 use microhand_master::{Acquisition, ArmInput, datagram, replay::Replay, synthetic::Script};
 use microhand_types::config::MasterSource;
 use microhand_types::ipc::{self, Outlet};
@@ -76,7 +76,7 @@ fn main() -> anyhow::Result<()> {
     let (mut cycles, mut skips) = (0u64, 0u64);
     // Poll window: the CPU goes to the polling teleop right after the publish.
     let hand = Waiter::new(&cfg);
-    shell::apply_realtime_as(&cfg, CpuClass::Chain);
+    shell::apply_realtime_chain(&cfg, stage::MASTER);
     shell::announce_ready();
     lat.start();
     while !shell::terminating(&term) {

@@ -3,7 +3,7 @@
 //! the drives are stopped.
 
 use clap::Parser;
-use microhand::shell::{self, CpuClass, Latency, ServiceArgs, StatusReporter, Waiter};
+use microhand::shell::{self, Latency, ServiceArgs, StatusReporter, Waiter};
 use microhand_slave_ik::stage::IkStage;
 use microhand_tendon::stage::FeedbackDecoder;
 use microhand_types::ipc::{self, Inlet, Outlet, Reader};
@@ -42,7 +42,7 @@ fn main() -> anyhow::Result<()> {
     let mut permitted = false;
     let mut last_seq = 0u64;
     let mut last_err = [0u32; ARMS];
-    shell::apply_realtime_as(&cfg, CpuClass::Chain);
+    shell::apply_realtime_chain(&cfg, stage::SLAVE_IK);
     shell::announce_ready();
     lat.start();
     while !shell::terminating(&term) {

@@ -3,7 +3,7 @@
 //! slave's measured pose for holding and engagement.
 
 use clap::Parser;
-use microhand::shell::{self, CpuClass, Latency, ServiceArgs, StatusReporter, Waiter};
+use microhand::shell::{self, Latency, ServiceArgs, StatusReporter, Waiter};
 use microhand_slave_ik::kinematics::SlaveKinematics;
 use microhand_teleop::Teleop;
 use microhand_tendon::stage::FeedbackDecoder;
@@ -45,7 +45,7 @@ fn main() -> anyhow::Result<()> {
     let mut last_seq = 0u64;
     let mut errors = 0u64;
     tracing::info!(scale = teleop.motion_scale(), mode = ?cfg.teleop.orientation_mode, "teleop starting");
-    shell::apply_realtime_as(&cfg, CpuClass::Chain);
+    shell::apply_realtime_chain(&cfg, stage::TELEOP);
     shell::announce_ready();
     lat.start();
     while !shell::terminating(&term) {

@@ -3,7 +3,7 @@
 //! the drive targets in encoder counts.
 
 use clap::Parser;
-use microhand::shell::{self, CpuClass, Latency, ServiceArgs, StatusReporter, Waiter};
+use microhand::shell::{self, Latency, ServiceArgs, StatusReporter, Waiter};
 use microhand_tendon::stage::TendonStage;
 use microhand_types::ipc::{self, Inlet, Outlet};
 use microhand_types::sample::{ARMS, JointSample, MotorSample, stage};
@@ -35,7 +35,7 @@ fn main() -> anyhow::Result<()> {
     let mut gaps = 0u64;
     let mut last_seq = 0u64;
     let mut last_err = [0u32; ARMS];
-    shell::apply_realtime_as(&cfg, CpuClass::Chain);
+    shell::apply_realtime_chain(&cfg, stage::TENDON);
     shell::announce_ready();
     lat.start();
     while !shell::terminating(&term) {

@@ -26,13 +26,17 @@ fn tracking_experiment_beats_table_1_and_leaves_nothing_behind() {
     let t = TestEnv::new("tracking");
     let out = t.path("out");
     let mut c = Command::new(env!("CARGO_BIN_EXE_microhand"));
-    // 8 s after engagement: the approach, the grasp and the lift of the washer (the fastest
-    // part of the script), kept short so the test stays quick.
+    // 8 s after engagement: the approach, the grasp, the lift and the carry of the washer, kept
+    // short so the test stays quick (the full 20 s loop is the command's default).
     c.args([
         "experiment",
         "tracking",
         "--duration",
         "8",
+        // A run stopped by a latched e-stop (a missed deadline on a loaded CI host) measures
+        // nothing; the experiment repeats it and says why. Accuracy is judged on a valid run.
+        "--attempts",
+        "3",
         "--prefix",
         &t.prefix,
         "--out",
@@ -44,7 +48,7 @@ fn tracking_experiment_beats_table_1_and_leaves_nothing_behind() {
     // the world and miss the start-up timeout).
     .env_remove("CARGO");
     let mut p = Proc::spawn(c, None);
-    p.assert_success(Duration::from_secs(240));
+    p.assert_success(Duration::from_secs(360));
     let stdout = p.stdout();
     assert!(stdout.contains("paper Table 1"), "{stdout}");
 

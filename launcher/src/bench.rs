@@ -557,10 +557,17 @@ fn table(cfg: &Config, notes: &[String], results: &[(Transport, Measured)]) -> S
     let _ = writeln!(
         s,
         "  scheduling (both): {}, mlockall {}, chain CPUs {:?}, support CPUs {:?}",
-        if p.realtime_priority > 0 {
+        if p.realtime_priority == 0 {
+            "SCHED_OTHER".to_string()
+        } else if p.chain_priority_step == 0 {
             format!("SCHED_FIFO {}", p.realtime_priority)
         } else {
-            "SCHED_OTHER".to_string()
+            format!(
+                "SCHED_FIFO {} (master) .. {} (egress), support {}",
+                p.realtime_priority + 4 * p.chain_priority_step,
+                p.realtime_priority,
+                p.realtime_priority
+            )
         },
         if p.lock_memory { "on" } else { "off" },
         p.chain_cpus,
@@ -798,6 +805,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<i32> {
             "segments_per_transport": args.segments,
             "segment_s": seg_s,
             "realtime_priority": p.realtime_priority,
+            "chain_priority_step": p.chain_priority_step,
             "lock_memory": p.lock_memory,
             "chain_cpus": p.chain_cpus,
             "support_cpus": p.support_cpus,

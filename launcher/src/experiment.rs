@@ -29,8 +29,10 @@
 //! **Validity**: the result is only a tracking measurement when the drives followed the command.
 //! Short quick stops (the egress's reaction to a late cycle on an overloaded host) are kept in the
 //! data, as they are part of how the system tracks; a stop longer than [`MAX_STOP_S`] (a latched
-//! e-stop) or more than [`MAX_NOT_MOVING`] of the window without motion makes the run invalid:
-//! no `rms.json`, an error (exit 2). Exit 0: every RMS error below the paper's; 1: one is not.
+//! e-stop) or more than [`MAX_NOT_MOVING`] of the window without motion makes the run invalid.
+//! An invalid run is repeated up to `--attempts` times (each reason is logged and listed in
+//! `summary.json`, its log kept as `up-invalid-N.log`); when none is valid: no `rms.json`, an
+//! error (exit 2). Exit 0: every RMS error below the paper's; 1: one is not.
 //!
 //! Outputs in `--out DIR`: `rms.json` (the six RMS errors, deg and mm), `tracking.csv` (time,
 //! desired and actual per actuator), `tracking.svg` (six panels like Figure 15),
@@ -98,6 +100,11 @@ pub struct TrackingArgs {
     /// Service prefix of the private pipeline (default: `exp<pid>`).
     #[arg(long)]
     pub prefix: Option<String>,
+    /// Runs of the pipeline allowed to obtain one valid window: a run whose drives were stopped
+    /// (a latched e-stop, e.g. a missed deadline on an overloaded host) measures nothing and is
+    /// repeated, its reason logged and kept in summary.json.
+    #[arg(long, default_value_t = 1)]
+    pub attempts: u32,
 }
 
 /// One paired cycle: time since engagement, desired and actual actuators (SI units).
@@ -601,14 +608,15 @@ struct Recording {
 }
 
 /// Records JOINTS and FEEDBACK until `cycles` cycles after the first engaged cycle of the right
-/// arm. Fails when engagement or the window takes too long, or when the child exits.
+/// arm. `Ok(Err(why))`: no valid window (no engagement, the drives stopped, the window took too
+/// long); `Err`: the child exited, an interruption or an IPC error.
 fn record(
     prefix: &str,
     cycles: u64,
     cycle_s: f64,
     child: &mut Child,
     term: &std::sync::atomic::AtomicBool,
-) -> anyhow::Result<Recording> {
+) -> anyhow::Result<Result<Recording, String>> {
     let node = ipc::node(prefix, "experiment-observer")?;
     let joints = Inlet::<JointSample>::open(&node, prefix, &ipc::JOINTS, None)?;
     let feedback = Inlet::<FeedbackSample>::open(&node, prefix, &ipc::FEEDBACK, None)?;
@@ -620,7 +628,9 @@ fn record(
     };
     let mut seq0: Option<u64> = None;
     let start = Instant::now();
-    let engage_timeout = Duration::from_secs(60);
+    // The washer script releases the clutch 1 s after the master starts; a pipeline that has not
+    // engaged long after that is held by a latched e-stop.
+    let engage_timeout = Duration::from_secs(20);
     let window_timeout = Duration::from_secs_f64(cycles as f64 * cycle_s * 2.0 + 10.0);
     let mut engaged_at = None;
     let mut stopped = 0u64;
@@ -649,17 +659,17 @@ fn record(
             last_fb = Some(f.header.seq);
         }
         if stopped as f64 * cycle_s > 2.0 * MAX_STOP_S {
-            bail!(
+            return Ok(Err(format!(
                 "the drives stopped following {:.1} s after engagement and did not resume \
-                 (a latched e-stop?): no valid tracking measurement",
+                 (a latched e-stop?)",
                 (rec.feedback.len() as u64).saturating_sub(stopped) as f64 * cycle_s
-            );
+            )));
         }
         if let (Some(s0), Some(l)) = (seq0, last_fb)
             && l >= s0 + cycles
         {
             rec.seq0 = s0;
-            return Ok(rec);
+            return Ok(Ok(rec));
         }
         if shell_terminating(term) {
             bail!("interrupted");
@@ -669,10 +679,14 @@ fn record(
         }
         match engaged_at {
             None if start.elapsed() > engage_timeout => {
-                bail!("the right arm did not engage within {engage_timeout:?}")
+                return Ok(Err(format!(
+                    "the right arm did not engage within {engage_timeout:?} (a latched e-stop?)"
+                )));
             }
             Some(t) if t.elapsed() > window_timeout => {
-                bail!("the {cycles}-cycle window was not complete after {window_timeout:?}")
+                return Ok(Err(format!(
+                    "the {cycles}-cycle window was not complete after {window_timeout:?}"
+                )));
             }
             _ => {}
         }
@@ -791,6 +805,53 @@ fn json_row(v: &[f64; 6]) -> serde_json::Value {
     serde_json::Value::Object(m)
 }
 
+/// One run of the pipeline: starts `microhand up`, records, stops it and checks that it exited
+/// cleanly and left no iceoryx2 resources. `Ok(Err(why))`: the run gave no valid window.
+fn run_pipeline(
+    args: &TrackingArgs,
+    prefix: &str,
+    cycles: u64,
+    cycle_s: f64,
+    log: &Path,
+    term: &std::sync::atomic::AtomicBool,
+) -> anyhow::Result<Result<Recording, String>> {
+    let backstop = 60.0 + args.duration * 2.0 + 30.0;
+    let mut child = start_up(
+        args.config.as_deref(),
+        prefix,
+        &args.out.join("run"),
+        log,
+        backstop,
+        term,
+    )?;
+    let recorded = record(prefix, cycles, cycle_s, &mut child, term);
+    // The observer node is dropped inside `record`; now stop the pipeline and check it left nothing.
+    let code = stop_child(&mut child);
+    // `microhand up` removes what its processes leave; anything still here is a leak (reported
+    // below as an error), cleaned so that the next run starts clean.
+    let nodes = ipc::list_nodes(prefix);
+    let services = ipc::list_services(prefix);
+    let cleaned = if nodes.is_empty() {
+        0
+    } else {
+        ipc::remove_stale(prefix)
+    };
+    let rec = recorded.map_err(|e| anyhow::anyhow!("{e:#} (see {})", log.display()))?;
+    if code != Some(0) {
+        bail!(
+            "microhand up did not exit cleanly ({code:?}); see {}",
+            log.display()
+        );
+    }
+    if !nodes.is_empty() || !services.is_empty() {
+        bail!(
+            "iceoryx2 resources left behind by the pipeline: nodes {nodes:?}, services \
+             {services:?} ({cleaned} dead nodes cleaned now)"
+        );
+    }
+    Ok(rec)
+}
+
 /// Runs `microhand experiment tracking`. Returns the exit code: 0 when every RMS error is below
 /// the paper's, 1 otherwise.
 pub fn tracking(args: &TrackingArgs, out: &mut dyn std::io::Write) -> anyhow::Result<u8> {
@@ -815,6 +876,11 @@ pub fn tracking(args: &TrackingArgs, out: &mut dyn std::io::Write) -> anyhow::Re
     if rms_path.exists() {
         std::fs::remove_file(&rms_path)?;
     }
+    for e in std::fs::read_dir(&args.out)?.flatten() {
+        if e.file_name().to_string_lossy().starts_with("up-invalid-") {
+            std::fs::remove_file(e.path())?;
+        }
+    }
     if !ipc::list_nodes(&prefix).is_empty() {
         let cleaned = ipc::remove_stale(&prefix);
         if ipc::list_nodes(&prefix).iter().any(|(_, alive)| *alive) {
@@ -827,58 +893,55 @@ pub fn tracking(args: &TrackingArgs, out: &mut dyn std::io::Write) -> anyhow::Re
     }
     let term = crate::shell::termination_flag()?;
     let log = args.out.join("up.log");
-    let backstop = 60.0 + args.duration * 2.0 + 30.0;
-    tracing::info!(prefix = %prefix, out = %args.out.display(), "starting the pipeline (microhand up)");
-    let mut child = start_up(
-        args.config.as_deref(),
-        &prefix,
-        &args.out.join("run"),
-        &log,
-        backstop,
-        &term,
-    )?;
-    let recorded = record(&prefix, cycles, cycle_s, &mut child, &term);
-    // The observer node is dropped inside `record`; now stop the pipeline and check it left nothing.
-    let code = stop_child(&mut child);
-    // `microhand up` removes what its processes leave; anything still here is a leak (reported
-    // below as an error), cleaned so that the next run starts clean.
-    let nodes = ipc::list_nodes(&prefix);
-    let services = ipc::list_services(&prefix);
-    let cleaned = if nodes.is_empty() {
-        0
-    } else {
-        ipc::remove_stale(&prefix)
+    let mut invalid_attempts: Vec<String> = Vec::new();
+    let mut last: Option<(Analysis, Option<String>)> = None;
+    for attempt in 1..=args.attempts.max(1) {
+        tracing::info!(prefix = %prefix, out = %args.out.display(), attempt, "starting the pipeline (microhand up)");
+        let outcome = match run_pipeline(args, &prefix, cycles, cycle_s, &log, &term)? {
+            Err(why) => Err(why),
+            Ok(rec) => {
+                let a = analyse(
+                    &rec.joints,
+                    &rec.feedback,
+                    &decoder,
+                    rec.seq0,
+                    cycles,
+                    cycle_s,
+                );
+                let why = if (a.rows.len() as f64) < 0.9 * cycles as f64 {
+                    Some(format!(
+                        "only {} of {cycles} cycles could be paired (the observer missed samples)",
+                        a.rows.len()
+                    ))
+                } else {
+                    validity(&a, cycle_s)
+                };
+                let valid = why.is_none();
+                last = Some((a, why.clone()));
+                if valid {
+                    Ok(())
+                } else {
+                    Err(why.unwrap_or_default())
+                }
+            }
+        };
+        match outcome {
+            Ok(()) => break,
+            Err(why) => {
+                let kept = args.out.join(format!("up-invalid-{attempt}.log"));
+                let _ = std::fs::rename(&log, &kept);
+                tracing::warn!(attempt, reason = %why, log = %kept.display(), "no valid tracking measurement");
+                invalid_attempts.push(why);
+            }
+        }
+    }
+    let Some((a, invalid)) = last else {
+        bail!(
+            "no valid tracking measurement in {} attempt(s): {}",
+            invalid_attempts.len(),
+            invalid_attempts.join("; ")
+        );
     };
-    let rec = recorded.map_err(|e| anyhow::anyhow!("{e:#} (see {})", log.display()))?;
-    if code != Some(0) {
-        bail!(
-            "microhand up did not exit cleanly ({code:?}); see {}",
-            log.display()
-        );
-    }
-    if !nodes.is_empty() || !services.is_empty() {
-        bail!(
-            "iceoryx2 resources left behind by the pipeline: nodes {nodes:?}, services \
-             {services:?} ({cleaned} dead nodes cleaned now)"
-        );
-    }
-
-    let a = analyse(
-        &rec.joints,
-        &rec.feedback,
-        &decoder,
-        rec.seq0,
-        cycles,
-        cycle_s,
-    );
-    if (a.rows.len() as f64) < 0.9 * cycles as f64 {
-        bail!(
-            "only {} of {} cycles could be paired (the observer missed samples)",
-            a.rows.len(),
-            cycles
-        );
-    }
-    let invalid = validity(&a, cycle_s);
     let rms = json_row(&a.rms);
     if invalid.is_none() {
         std::fs::write(&rms_path, serde_json::to_string_pretty(&rms)? + "\n")?;
@@ -902,6 +965,7 @@ pub fn tracking(args: &TrackingArgs, out: &mut dyn std::io::Write) -> anyhow::Re
         "paired_cycles": a.rows.len(),
         "valid": invalid.is_none(),
         "invalid_because": invalid,
+        "invalid_attempts": invalid_attempts,
         "not_moving_cycles": a.not_moving,
         "longest_stop_cycles": a.longest_stop,
         "stale_feedback_cycles": a.stale,
@@ -920,10 +984,13 @@ pub fn tracking(args: &TrackingArgs, out: &mut dyn std::io::Write) -> anyhow::Re
         serde_json::to_string_pretty(&summary)? + "\n",
     )?;
     write!(out, "{}", table(&a))?;
-    if let Some(why) = invalid {
+    if invalid.is_some() {
         bail!(
-            "the run is not a valid tracking measurement: {why} (see {}); no rms.json written",
-            log.display()
+            "no valid tracking measurement in {} attempt(s): {} (logs up-invalid-N.log in {}); \
+             no rms.json written",
+            invalid_attempts.len(),
+            invalid_attempts.join("; "),
+            args.out.display()
         );
     }
     writeln!(

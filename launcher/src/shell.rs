@@ -139,7 +139,8 @@ pub fn chain_priority(cfg: &Config, stage: usize) -> u32 {
     if p.realtime_priority == 0 {
         return 0;
     }
-    let steps = u32::try_from(microhand_types::sample::stage::EGRESS.saturating_sub(stage)).unwrap_or(0);
+    let steps =
+        u32::try_from(microhand_types::sample::stage::EGRESS.saturating_sub(stage)).unwrap_or(0);
     p.realtime_priority + steps * p.chain_priority_step
 }
 

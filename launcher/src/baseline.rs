@@ -137,6 +137,21 @@ fn connect(dir: &Path, name: &str) -> anyhow::Result<UnixDatagram> {
     Ok(s)
 }
 
+/// One datagram if one is queued (`MSG_DONTWAIT` on a blocking socket).
+fn recv_dontwait(s: &UnixDatagram, buf: &mut [u8]) -> Option<usize> {
+    use std::os::fd::AsRawFd;
+    // SAFETY: a valid descriptor and a writable buffer of the given length.
+    let n = unsafe {
+        libc::recv(
+            s.as_raw_fd(),
+            buf.as_mut_ptr().cast(),
+            buf.len(),
+            libc::MSG_DONTWAIT,
+        )
+    };
+    usize::try_from(n).ok()
+}
+
 /// The newest sample queued on a non-blocking socket.
 fn latest<T: ZeroCopySend + Copy>(s: &UnixDatagram, buf: &mut [u8]) -> Option<T> {
     let mut last = None;
@@ -440,6 +455,7 @@ fn egress(cfg: &Config, dir: &Path, term: &AtomicBool, lat: &mut Latency) -> any
         (0u64, 0u64, 0u64, 0u64, 0u64);
     let mut last_cmd_seq = 0u64;
     let mut idle_pending = 0u64;
+    let mut coalesced = 0u64;
     let mut buf = [0u8; 1024];
     let mut stopping_cycles = 0u32;
     ready(cfg, Role::CanEgress, lat);
@@ -453,6 +469,18 @@ fn egress(cfg: &Config, dir: &Path, term: &AtomicBool, lat: &mut Latency) -> any
                 match from_bytes::<MotorSample>(&buf[..n]) {
                     Some(m) => command = Some(m),
                     None => bad += 1,
+                }
+                // As the iceoryx2 egress: after a late burst, only the newest command is sent.
+                while let Some(n) = recv_dontwait(&input, &mut buf) {
+                    match from_bytes::<MotorSample>(&buf[..n]) {
+                        Some(m) => {
+                            if command.is_some() {
+                                coalesced += 1;
+                            }
+                            command = Some(m);
+                        }
+                        None => bad += 1,
+                    }
                 }
             } else if shell::terminating(term) {
                 continue;
@@ -517,10 +545,12 @@ fn egress(cfg: &Config, dir: &Path, term: &AtomicBool, lat: &mut Latency) -> any
     lat.finish(&[
         ("cycles", commands),
         ("deadline_misses", deadline_misses),
-        ("lost", lost),
+        // Sequence gaps at the egress that are not commands it received and superseded.
+        ("lost", lost.saturating_sub(coalesced)),
         ("egress.idle_steps", idle_steps),
         ("egress.steps", egress.counters().cycles),
         ("bad.can-egress", bad),
+        ("egress.coalesced", coalesced),
     ]);
     Ok(())
 }

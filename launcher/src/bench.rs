@@ -514,6 +514,7 @@ fn transport_json(m: &Measured, cycles_per_s: f64) -> Value {
         "cycles": counter(set, "cycles"),
         "master_cycles": counter(set, "master.cycles"),
         "egress_idle_steps": counter(set, "egress.idle_steps"),
+        "coalesced": counter(set, "egress.coalesced"),
         "segments": m.segments,
         "seconds": m.seconds,
         "cpu": cpu,
@@ -665,12 +666,13 @@ fn table(cfg: &Config, notes: &[String], results: &[(Transport, Measured)]) -> S
             .unwrap_or_default();
         let _ = writeln!(
             s,
-            "{:<9} cycles {} (master {}), deadline misses {}, lost {}, egress steps without a command {}; {jitter}",
+            "{:<9} cycles {} (master {}), deadline misses {}, lost {}, coalesced {}, egress steps without a command {}; {jitter}",
             t.name(),
             counter(set, "cycles"),
             counter(set, "master.cycles"),
             counter(set, "deadline_misses"),
             counter(set, "lost"),
+            counter(set, "egress.coalesced"),
             counter(set, "egress.idle_steps"),
         );
     }

@@ -172,6 +172,17 @@ fn set_realtime(cfg: &Config, class: CpuClass, prio: u32) {
     }
 }
 
+/// SCHED_FIFO at `prio` for this process (errors ignored: the caller already warned at start).
+fn set_fifo(prio: u32) {
+    let param = libc::sched_param {
+        sched_priority: prio as libc::c_int,
+    };
+    // SAFETY: sched_setscheduler on this process with a valid sched_param.
+    unsafe {
+        libc::sched_setscheduler(0, libc::SCHED_FIFO, &param);
+    }
+}
+
 /// Back to normal scheduling (SCHED_OTHER), e.g. for the work at exit.
 pub fn leave_realtime() {
     let param = libc::sched_param { sched_priority: 0 };
@@ -267,6 +278,10 @@ pub struct Waiter {
     budget_ns: u64,
     next_cycle_ns: Option<u64>,
     lag_ns: Option<u64>,
+    /// This stage's SCHED_FIFO priority and the one it steps down to after publishing
+    /// (`pipeline.chain_priority_step` > 0), or None (one priority for all: yield instead).
+    demotion: Option<(u32, u32)>,
+    demoted: bool,
     /// Waits that found the sample by polling.
     pub polled: u64,
     /// Waits whose poll budget ran out (then waited on the event).
@@ -274,15 +289,22 @@ pub struct Waiter {
 }
 
 impl Waiter {
-    /// A waiter with the configured strategy.
-    pub fn new(cfg: &Config) -> Self {
+    /// A waiter with the configured strategy for chain stage `stage` ([`stage`] index).
+    ///
+    /// [`stage`]: microhand_types::sample::stage
+    pub fn new(cfg: &Config, stage: usize) -> Self {
+        let p = &cfg.pipeline;
+        let demotion = (p.realtime_priority > 1 && p.chain_priority_step > 0)
+            .then(|| (chain_priority(cfg, stage), p.realtime_priority - 1));
         Self {
-            strategy: cfg.pipeline.wait_strategy,
+            strategy: p.wait_strategy,
             period_ns: cfg.cycle_ns(),
-            window_ns: u64::from(cfg.pipeline.poll_window_us) * 1000,
-            budget_ns: u64::from(cfg.pipeline.poll_budget_us) * 1000,
+            window_ns: u64::from(p.poll_window_us) * 1000,
+            budget_ns: u64::from(p.poll_budget_us) * 1000,
             next_cycle_ns: None,
             lag_ns: None,
+            demotion,
+            demoted: false,
             polled: 0,
             fallbacks: 0,
         }
@@ -340,6 +362,7 @@ impl Waiter {
         prepare: impl FnOnce(),
     ) -> Wait {
         let mut prepared = false;
+        self.restore_priority();
         if self.strategy == WaitStrategy::PollWindow
             && let Some(cycle) = self.next_cycle_ns
         {
@@ -371,9 +394,16 @@ impl Waiter {
                     if monotonic_ns() >= stop {
                         break;
                     }
-                    // SAFETY: sched_yield has no preconditions.
-                    unsafe {
-                        libc::sched_yield();
+                    if self.demotion.is_some() {
+                        // Priorities fall along the chain: the producer preempts this poll
+                        // when it wakes, and nothing this poll could yield to needs the CPU.
+                        core::hint::spin_loop();
+                    } else {
+                        // One priority: let the producer (queued behind) run.
+                        // SAFETY: sched_yield has no preconditions.
+                        unsafe {
+                            libc::sched_yield();
+                        }
                     }
                 }
                 self.fallbacks += 1;
@@ -388,16 +418,37 @@ impl Waiter {
         Wait { woke, prepared }
     }
 
+    /// Back at this stage's chain priority after [`Waiter::hand_over`] stepped it down (done by
+    /// [`Waiter::wait_with`]; the master calls it before its cycle sleep).
+    pub fn restore_priority(&mut self) {
+        if self.demoted
+            && let Some((high, _)) = self.demotion
+        {
+            set_fifo(high);
+            self.demoted = false;
+        }
+    }
+
     /// After publishing a sample in the poll-window strategy: gives the CPU to the (polling)
     /// consumer at once, before this process's own bookkeeping and the wake-up notification
-    /// (which only a consumer that fell back to the event wait needs). With the chain on one
-    /// CPU at one SCHED_FIFO priority, a hop is then one context switch. A no-op for `event`.
-    pub fn hand_over(&self) {
-        if self.strategy == WaitStrategy::PollWindow {
-            // SAFETY: sched_yield has no preconditions.
-            unsafe {
-                libc::sched_yield();
+    /// (which only a consumer that fell back to the event wait needs). With one priority for
+    /// the chain: `sched_yield`. With priorities falling along the chain
+    /// (`pipeline.chain_priority_step`): this process steps down below every chain stage until
+    /// its next wait ([`Waiter::wait_with`] steps it up again), so the whole rest of the chain
+    /// runs before its bookkeeping. A no-op for `event`.
+    pub fn hand_over(&mut self) {
+        if self.strategy != WaitStrategy::PollWindow {
+            return;
+        }
+        match self.demotion {
+            Some((_, low)) => {
+                set_fifo(low);
+                self.demoted = true;
             }
+            // SAFETY: sched_yield has no preconditions.
+            None => unsafe {
+                libc::sched_yield();
+            },
         }
     }
 

@@ -203,7 +203,7 @@ fn main() -> anyhow::Result<()> {
     let mut stopping_cycles = 0u32;
     let mut last_generation: Option<u32> = None;
     let mut last_fault_mask = 0u16;
-    let mut waiter = Waiter::new(&cfg);
+    let mut waiter = Waiter::new(&cfg, stage::EGRESS);
     // Besides its hop and the end to end: the step's compute time and the time to hand every
     // bus's frames to the backend.
     let mut lat = Latency::new(&args.common, "can-egress", &["egress.step", "egress.tx"])?;
@@ -212,6 +212,7 @@ fn main() -> anyhow::Result<()> {
     let (mut commands, mut deadline_misses, mut lost, mut idle_steps) = (0u64, 0u64, 0u64, 0u64);
     let mut last_cmd_seq = 0u64;
     let mut idle_pending = 0u64;
+    let mut coalesced = 0u64;
     // The rx lists hold frames received since the last step.
     let mut rx_pending = false;
     shell::apply_realtime_chain(&cfg, stage::EGRESS);
@@ -233,6 +234,10 @@ fn main() -> anyhow::Result<()> {
         }
         let mut command: Option<MotorSample> = None;
         while let Ok(Some(m)) = motors.receive() {
+            // After a late burst only the newest command is sent (the older ones are counted).
+            if command.is_some() {
+                coalesced += 1;
+            }
             command = Some(m);
         }
         if let Some(c) = &command {
@@ -420,8 +425,10 @@ fn main() -> anyhow::Result<()> {
     lat.finish(&[
         ("cycles", commands),
         ("deadline_misses", deadline_misses),
-        ("lost", lost),
+        // Sequence gaps at the egress that are not commands it received and superseded.
+        ("lost", lost.saturating_sub(coalesced)),
         ("egress.idle_steps", idle_steps),
+        ("egress.coalesced", coalesced),
         ("egress.steps", egress.counters().cycles),
         ("polled.can-egress", waiter.polled),
         ("poll_fallbacks.can-egress", waiter.fallbacks),

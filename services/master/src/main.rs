@@ -75,11 +75,12 @@ fn main() -> anyhow::Result<()> {
     let wake_id = lat.id(WAKE_LATENESS)?;
     let (mut cycles, mut skips) = (0u64, 0u64);
     // Poll window: the CPU goes to the polling teleop right after the publish.
-    let hand = Waiter::new(&cfg);
+    let mut hand = Waiter::new(&cfg, stage::MASTER);
     shell::apply_realtime_chain(&cfg, stage::MASTER);
     shell::announce_ready();
     lat.start();
     while !shell::terminating(&term) {
+        hand.restore_priority();
         sleep_until_ns(next);
         let now = monotonic_ns();
         lat.rec.record_cycle(now);

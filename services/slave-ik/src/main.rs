@@ -34,7 +34,7 @@ fn main() -> anyhow::Result<()> {
     let outlet = Outlet::<JointSample>::open(&node, prefix, &ipc::JOINTS, None)?;
     let mut status = StatusReporter::new(&node, prefix, "slave-ik")?;
     let timeout_ns = 2 * cfg.cycle_ns();
-    let mut waiter = Waiter::new(&cfg);
+    let mut waiter = Waiter::new(&cfg, stage::SLAVE_IK);
     // This process records the hop that ends at it: teleop publish -> slave IK publish.
     let mut lat = Latency::new(&args.common, "slave-ik", &[])?;
     let hop = lat.ids.hops[stage::SLAVE_IK - 1];

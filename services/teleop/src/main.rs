@@ -36,7 +36,7 @@ fn main() -> anyhow::Result<()> {
     let outlet = Outlet::<TargetSample>::open(&node, prefix, &ipc::TARGET, None)?;
     let mut status = StatusReporter::new(&node, prefix, "teleop")?;
     let timeout_ns = 2 * cfg.cycle_ns();
-    let mut waiter = Waiter::new(&cfg);
+    let mut waiter = Waiter::new(&cfg, stage::TELEOP);
     // This process records the hop that ends at it: master publish -> teleop publish.
     let mut lat = Latency::new(&args.common, "teleop", &[])?;
     let hop = lat.ids.hops[stage::TELEOP - 1];

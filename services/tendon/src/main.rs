@@ -28,7 +28,7 @@ fn main() -> anyhow::Result<()> {
     let outlet = Outlet::<MotorSample>::open(&node, prefix, &ipc::MOTORS, None)?;
     let mut status = StatusReporter::new(&node, prefix, "tendon")?;
     let timeout_ns = 2 * cfg.cycle_ns();
-    let mut waiter = Waiter::new(&cfg);
+    let mut waiter = Waiter::new(&cfg, stage::TENDON);
     // This process records the hop that ends at it: slave IK publish -> tendon publish.
     let mut lat = Latency::new(&args.common, "tendon", &[])?;
     let hop = lat.ids.hops[stage::TENDON - 1];

@@ -301,16 +301,17 @@ fn bench_config(args: &BenchArgs) -> anyhow::Result<(Config, Vec<String>)> {
             cfg.watchdog.period_us = cfg.pipeline.cycle_period_us;
         }
         let half = cfg.pipeline.cycle_period_us / 2;
+        let quarter = cfg.pipeline.cycle_period_us / 4;
         if cfg.pipeline.poll_window_us > half {
             notes.push(format!(
                 "pipeline.poll_window_us lowered to half a cycle, {half} µs"
             ));
             cfg.pipeline.poll_window_us = half;
         }
-        if cfg.pipeline.poll_budget_us > cfg.pipeline.cycle_period_us {
-            cfg.pipeline.poll_budget_us = cfg.pipeline.cycle_period_us;
+        if cfg.pipeline.poll_budget_us > quarter {
+            cfg.pipeline.poll_budget_us = quarter;
             notes.push(format!(
-                "pipeline.poll_budget_us lowered to one cycle, {us} µs"
+                "pipeline.poll_budget_us lowered to a quarter cycle, {quarter} µs"
             ));
         }
     }
@@ -557,22 +558,33 @@ fn table(cfg: &Config, notes: &[String], results: &[(Transport, Measured)]) -> S
     }
     let _ = writeln!(
         s,
-        "  scheduling (both): {}, mlockall {}, chain CPUs {:?}, support CPUs {:?}",
+        "  scheduling (both): {}, mlockall {}, chain CPUs {:?} ({:?}), support CPUs {:?}, CPU wake-up limit {}",
         if p.realtime_priority == 0 {
             "SCHED_OTHER".to_string()
         } else if p.chain_priority_step == 0 {
             format!("SCHED_FIFO {}", p.realtime_priority)
         } else {
+            let pr = |k: usize| crate::shell::chain_priority(cfg, k);
             format!(
-                "SCHED_FIFO {} (master) .. {} (egress), support {}",
-                p.realtime_priority + 4 * p.chain_priority_step,
+                "SCHED_FIFO master {} teleop {} slave-ik {} tendon {} egress {}, after publishing {}, drive sims {}",
+                pr(0),
+                pr(1),
+                pr(2),
+                pr(3),
+                pr(4),
                 p.realtime_priority,
                 p.realtime_priority
             )
         },
         if p.lock_memory { "on" } else { "off" },
         p.chain_cpus,
-        p.support_cpus
+        p.chain_placement,
+        p.support_cpus,
+        if p.cpu_wakeup_latency_us < 0 {
+            "system default".to_string()
+        } else {
+            format!("{} µs", p.cpu_wakeup_latency_us)
+        }
     );
     let _ = writeln!(
         s,
@@ -719,6 +731,8 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<i32> {
         .unwrap_or_else(|| std::env::temp_dir().join(format!("microhand-bench-{prefix}")));
     std::fs::create_dir_all(&out).with_context(|| format!("output dir {}", out.display()))?;
     std::fs::write(out.join("config.toml"), toml::to_string(&cfg)?)?;
+    // Held for every segment of both transports.
+    let _wakeup_latency = crate::shell::hold_cpu_wakeup_latency(&cfg);
     let transports: Vec<Transport> = match args.transports {
         Transports::Both => vec![Transport::Iceoryx2, Transport::Sockets],
         Transports::Iceoryx2 => vec![Transport::Iceoryx2],
@@ -808,8 +822,11 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<i32> {
             "segment_s": seg_s,
             "realtime_priority": p.realtime_priority,
             "chain_priority_step": p.chain_priority_step,
+            "egress_above_chain": p.egress_above_chain,
             "lock_memory": p.lock_memory,
             "chain_cpus": p.chain_cpus,
+            "chain_placement": p.chain_placement,
+            "cpu_wakeup_latency_us": p.cpu_wakeup_latency_us,
             "support_cpus": p.support_cpus,
             "wait_strategy": p.wait_strategy,
             "poll_window_us": p.poll_window_us,

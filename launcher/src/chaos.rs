@@ -278,6 +278,12 @@ fn step_ratio(js: &[JointSample], lim: &[f64; 6]) -> f64 {
             if w[0].arms[a].flags & flags::VALID == 0 || w[1].arms[a].flags & flags::VALID == 0 {
                 continue;
             }
+            // Two holds in a row: while the drives do not follow commands, the slave IK's hold
+            // tracks the measured joints (re-seeding, so that the next motion starts where the
+            // arm is); that is the drives' own motion, not a commanded step.
+            if w[0].arms[a].flags & flags::HOLD != 0 && w[1].arms[a].flags & flags::HOLD != 0 {
+                continue;
+            }
             for j in 0..6 {
                 worst = worst.max((w[1].arms[a].q[j] - w[0].arms[a].q[j]).abs() / lim[j]);
             }

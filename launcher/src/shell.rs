@@ -5,7 +5,7 @@
 use core::fmt::Debug;
 use iceoryx2::prelude::ZeroCopySend;
 use microhand_latency::{HistId, PipelineIds, Recorder};
-use microhand_types::config::{Config, WaitStrategy};
+use microhand_types::config::{ChainPlacement, Config, WaitStrategy};
 use microhand_types::ipc::{self, Inlet, Outlet, Svc};
 use microhand_types::sample::{Header, ProcessStatus};
 use microhand_types::time::monotonic_ns;
@@ -129,26 +129,57 @@ pub fn apply_realtime_as(cfg: &Config, class: CpuClass) {
 /// [`apply_realtime`] for chain stage `stage` ([`microhand_types::sample::stage`], master = 0
 /// .. CAN egress = 4): pinned to `pipeline.chain_cpus`, at [`chain_priority`].
 pub fn apply_realtime_chain(cfg: &Config, stage: usize) {
-    set_realtime(cfg, CpuClass::Chain, chain_priority(cfg, stage));
+    let p = &cfg.pipeline;
+    let one;
+    let cpus: &[u32] = match p.chain_placement {
+        ChainPlacement::Alternate if !p.chain_cpus.is_empty() => {
+            one = [p.chain_cpus[stage % p.chain_cpus.len()]];
+            &one
+        }
+        _ => &p.chain_cpus,
+    };
+    set_realtime_on(cfg, cpus, chain_priority(cfg, stage));
 }
 
-/// The SCHED_FIFO priority of chain stage `stage` (0 = normal scheduling):
-/// `realtime_priority + (4 - stage) * chain_priority_step`.
+/// The SCHED_FIFO priority of chain stage `stage` (0 = normal scheduling). With
+/// `chain_priority_step` = 0, `realtime_priority` for all. Otherwise priorities fall along the
+/// chain, so that a stage polling for its input never delays its producer: master
+/// `realtime_priority + 5 step`, teleop `+ 4 step`, slave IK `+ 3 step`, tendon `+ 2 step`, CAN
+/// egress `+ step` (the last stage), or, with `egress_above_chain`, `+ 6 step` (above the chain,
+/// event-driven, so that no chain process can delay its SYNC). A stage doing its bookkeeping after
+/// publishing steps down to `realtime_priority`, below every chain stage ([`Waiter::hand_over`];
+/// strictly below: Linux puts a thread whose priority is lowered at the front of its new
+/// priority's queue).
 pub fn chain_priority(cfg: &Config, stage: usize) -> u32 {
+    use microhand_types::sample::stage as st;
     let p = &cfg.pipeline;
     if p.realtime_priority == 0 {
         return 0;
     }
-    let steps =
-        u32::try_from(microhand_types::sample::stage::EGRESS.saturating_sub(stage)).unwrap_or(0);
+    if p.chain_priority_step == 0 {
+        return p.realtime_priority;
+    }
+    let steps = if stage >= st::EGRESS {
+        if p.egress_above_chain { 6 } else { 1 }
+    } else {
+        u32::try_from(5 - stage).unwrap_or(0)
+    };
     p.realtime_priority + steps * p.chain_priority_step
 }
 
 fn set_realtime(cfg: &Config, class: CpuClass, prio: u32) {
-    pin_to(match class {
-        CpuClass::Chain => &cfg.pipeline.chain_cpus,
-        CpuClass::Support => &cfg.pipeline.support_cpus,
-    });
+    set_realtime_on(
+        cfg,
+        match class {
+            CpuClass::Chain => &cfg.pipeline.chain_cpus,
+            CpuClass::Support => &cfg.pipeline.support_cpus,
+        },
+        prio,
+    );
+}
+
+fn set_realtime_on(cfg: &Config, cpus: &[u32], prio: u32) {
+    pin_to(cpus);
     if prio > 0 {
         let param = libc::sched_param {
             sched_priority: prio as libc::c_int,
@@ -168,6 +199,33 @@ fn set_realtime(cfg: &Config, class: CpuClass, prio: u32) {
         let rc = unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) };
         if rc != 0 {
             tracing::warn!(error = %std::io::Error::last_os_error(), "mlockall refused: pages may fault in a cycle");
+        }
+    }
+}
+
+/// Requests `pipeline.cpu_wakeup_latency_us` from the kernel's PM QoS for as long as the
+/// returned file is open (the kernel drops the request when it is closed, also when this
+/// process dies). None when the setting is -1 or the kernel refused (with a warning).
+pub fn hold_cpu_wakeup_latency(cfg: &Config) -> Option<std::fs::File> {
+    let us = cfg.pipeline.cpu_wakeup_latency_us;
+    if us < 0 {
+        return None;
+    }
+    let open = std::fs::OpenOptions::new()
+        .write(true)
+        .open("/dev/cpu_dma_latency")
+        .and_then(|mut f| f.write_all(&us.to_ne_bytes()).map(|()| f));
+    match open {
+        Ok(f) => {
+            tracing::info!(
+                latency_us = us,
+                "CPU wake-up latency limit held for the run (/dev/cpu_dma_latency)"
+            );
+            Some(f)
+        }
+        Err(e) => {
+            tracing::warn!(latency_us = us, error = %e, "CPU wake-up latency limit refused: idle CPUs may halt (larger wake-up latency)");
+            None
         }
     }
 }
@@ -282,6 +340,13 @@ pub struct Waiter {
     /// (`pipeline.chain_priority_step` > 0), or None (one priority for all: yield instead).
     demotion: Option<(u32, u32)>,
     demoted: bool,
+    /// Poll in the window (false for the CAN egress above the chain: it waits on its event).
+    spin: bool,
+    /// Yield between polls (one priority for the chain) instead of spinning.
+    yield_polls: bool,
+    /// The consumer of this stage's output waits on its event (the tendon stage feeding the
+    /// CAN egress above the chain): notify before stepping down.
+    notify_first: bool,
     /// Waits that found the sample by polling.
     pub polled: u64,
     /// Waits whose poll budget ran out (then waited on the event).
@@ -294,8 +359,12 @@ impl Waiter {
     /// [`stage`]: microhand_types::sample::stage
     pub fn new(cfg: &Config, stage: usize) -> Self {
         let p = &cfg.pipeline;
-        let demotion = (p.realtime_priority > 1 && p.chain_priority_step > 0)
-            .then(|| (chain_priority(cfg, stage), p.realtime_priority - 1));
+        let graded = p.realtime_priority > 0 && p.chain_priority_step > 0;
+        let demotion = graded.then(|| (chain_priority(cfg, stage), p.realtime_priority));
+        let yield_polls = !graded;
+        let above = graded && p.egress_above_chain;
+        let spin = !(above && stage >= microhand_types::sample::stage::EGRESS);
+        let notify_first = above && stage == microhand_types::sample::stage::TENDON;
         Self {
             strategy: p.wait_strategy,
             period_ns: cfg.cycle_ns(),
@@ -305,6 +374,9 @@ impl Waiter {
             lag_ns: None,
             demotion,
             demoted: false,
+            spin,
+            yield_polls,
+            notify_first,
             polled: 0,
             fallbacks: 0,
         }
@@ -351,10 +423,12 @@ impl Waiter {
         self.wait_with(inlet, limit_ns, || {}).woke
     }
 
-    /// [`Waiter::wait`], running `prepare` when the poll window opens and the sample is not there
-    /// yet: work that does not depend on the sample (draining side inputs) is then done before
-    /// it arrives instead of after. `prepare` runs at most once, and only in the poll window
-    /// ([`Wait::prepared`] says whether it ran; if not, the caller does that work itself).
+    /// [`Waiter::wait`], running `prepare` half a cycle before the predicted cycle (when the
+    /// chain is idle) if the sample is not there yet: work that does not depend on the sample
+    /// (draining side inputs) is then done before it arrives instead of after, and not while
+    /// the upstream stages run. `prepare` runs at most once, and only in the poll-window
+    /// strategy ([`Wait::prepared`] says whether it ran; if not, the caller does that work
+    /// itself).
     pub fn wait_with<T: ZeroCopySend + Debug + Copy + 'static>(
         &mut self,
         inlet: &Inlet<T>,
@@ -370,19 +444,18 @@ impl Waiter {
             let next = cycle + self.lag_ns.unwrap_or(0);
             let start = next.saturating_sub(self.window_ns);
             let stop = next.saturating_add(self.budget_ns).min(limit_ns);
-            let mut now = monotonic_ns();
-            if now < stop {
-                // Sleep until the window opens; an early sample's notification ends the
-                // sleep at once (a mispredicted phase costs nothing), a stale one (sent
-                // after this stage had already polled its sample) only restarts it.
-                while now < start && !inlet.has_samples() {
-                    inlet.wait(core::time::Duration::from_nanos(start - now));
-                    now = monotonic_ns();
-                }
+            let prepare_at = cycle.saturating_sub(self.period_ns / 2).min(start);
+            if monotonic_ns() < stop {
+                sleep_until_or_sample(inlet, prepare_at);
                 if !inlet.has_samples() {
                     prepare();
                     prepared = true;
                 }
+                if !self.spin {
+                    // Above the chain (the CAN egress): never polls; the event wait below.
+                    return self.event_wait(inlet, limit_ns, prepared);
+                }
+                sleep_until_or_sample(inlet, start);
                 loop {
                     if inlet.has_samples() {
                         self.polled += 1;
@@ -394,7 +467,7 @@ impl Waiter {
                     if monotonic_ns() >= stop {
                         break;
                     }
-                    if self.demotion.is_some() {
+                    if !self.yield_polls {
                         // Priorities fall along the chain: the producer preempts this poll
                         // when it wakes, and nothing this poll could yield to needs the CPU.
                         core::hint::spin_loop();
@@ -409,6 +482,15 @@ impl Waiter {
                 self.fallbacks += 1;
             }
         }
+        self.event_wait(inlet, limit_ns, prepared)
+    }
+
+    fn event_wait<T: ZeroCopySend + Debug + Copy + 'static>(
+        &self,
+        inlet: &Inlet<T>,
+        limit_ns: u64,
+        prepared: bool,
+    ) -> Wait {
         let now = monotonic_ns();
         let woke = if now >= limit_ns {
             inlet.has_samples()
@@ -416,6 +498,22 @@ impl Waiter {
             inlet.wait(core::time::Duration::from_nanos(limit_ns - now)) || inlet.has_samples()
         };
         Wait { woke, prepared }
+    }
+
+    /// After `outlet.publish(..)`: [`Waiter::hand_over`] and the outlet's notification, in the
+    /// order that puts the consumer on the CPU first (a polling consumer needs no notification,
+    /// an event-driven one needs it before this process steps down).
+    pub fn hand_over_and_notify<T: ZeroCopySend + Debug + Copy + 'static>(
+        &mut self,
+        outlet: &Outlet<T>,
+    ) {
+        if self.notify_first {
+            let _ = outlet.notify();
+            self.hand_over();
+        } else {
+            self.hand_over();
+            let _ = outlet.notify();
+        }
     }
 
     /// Back at this stage's chain priority after [`Waiter::hand_over`] stepped it down (done by
@@ -433,9 +531,10 @@ impl Waiter {
     /// consumer at once, before this process's own bookkeeping and the wake-up notification
     /// (which only a consumer that fell back to the event wait needs). With one priority for
     /// the chain: `sched_yield`. With priorities falling along the chain
-    /// (`pipeline.chain_priority_step`): this process steps down below every chain stage until
-    /// its next wait ([`Waiter::wait_with`] steps it up again), so the whole rest of the chain
-    /// runs before its bookkeeping. A no-op for `event`.
+    /// (`pipeline.chain_priority_step`): this process steps down below every chain stage
+    /// (to `realtime_priority`) until its next wait ([`Waiter::wait_with`] steps it up again),
+    /// so the whole rest of the chain runs before its bookkeeping and notification. A no-op for
+    /// `event`.
     pub fn hand_over(&mut self) {
         if self.strategy != WaitStrategy::PollWindow {
             return;
@@ -458,6 +557,20 @@ impl Waiter {
         if self.strategy == WaitStrategy::PollWindow {
             inlet.clear_events();
         }
+    }
+}
+
+/// Sleeps until `deadline_ns` on the inlet's event: a sample's notification ends the sleep at
+/// once (a mispredicted phase costs nothing), a stale one (sent after this stage had already
+/// polled its sample) only restarts it.
+fn sleep_until_or_sample<T: ZeroCopySend + Debug + Copy + 'static>(
+    inlet: &Inlet<T>,
+    deadline_ns: u64,
+) {
+    let mut now = monotonic_ns();
+    while now < deadline_ns && !inlet.has_samples() {
+        inlet.wait(core::time::Duration::from_nanos(deadline_ns - now));
+        now = monotonic_ns();
     }
 }
 

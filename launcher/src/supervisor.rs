@@ -347,6 +347,7 @@ pub fn up(args: &UpArgs) -> anyhow::Result<i32> {
         .context("launcher has no directory")?;
     let specs = process_specs(&cfg, args.can_log.as_deref());
     ensure_binaries(&bin_dir, &specs)?;
+    let _wakeup_latency = crate::shell::hold_cpu_wakeup_latency(&cfg);
     let term = shell::termination_flag()?;
     let (ready_tx, ready_rx) = mpsc::channel::<String>();
     let mut running: Vec<Running> = Vec::new();

@@ -144,23 +144,50 @@ pub struct Pipeline {
     pub realtime_priority: u32,
     /// Lock every pipeline process's memory (mlockall) so a page fault never stalls a cycle.
     pub lock_memory: bool,
+    /// CPU wake-up latency limit the launcher requests for the whole run through the kernel's
+    /// PM QoS (`/dev/cpu_dma_latency`), µs (0..=10000): idle CPUs then stay in idle states
+    /// that wake within that time (0 = poll, never halt: no halt/wake-up cost on a timer or a
+    /// cross-CPU wake-up, at the price of idle CPUs spinning); -1 = leave the system's setting.
+    /// Where refused (no permission), the launcher warns and the run goes on.
+    pub cpu_wakeup_latency_us: i32,
     /// How a downstream stage (teleop, slave IK, tendon, CAN egress) waits for its input.
     pub wait_strategy: WaitStrategy,
     /// Poll window: the stage sleeps until this long before the predicted arrival of the next
     /// sample (the next master cycle), then polls, µs (1..cycle_period_us/2).
     pub poll_window_us: u32,
     /// Poll window: the longest a stage polls past the predicted arrival before it falls back to
-    /// the event wait, µs (0..=cycle_period_us).
+    /// the event wait, µs (0..=cycle_period_us/4).
     pub poll_budget_us: u32,
-    /// SCHED_FIFO priority step along the chain: stage k (master = 0 .. CAN egress = 4) runs at
-    /// `realtime_priority + (4 - k) * chain_priority_step`, so an upstream stage is never delayed
-    /// by a downstream one polling for its output; 0 = one priority for every process.
+    /// SCHED_FIFO priority step along the chain (0 = one priority for every process). With a
+    /// step, priorities fall along the chain (master `realtime_priority + 5 step` .. CAN egress
+    /// `+ step`), so a stage polling for its input never delays its producer; a stage steps down
+    /// to `realtime_priority` for its bookkeeping after publishing.
     pub chain_priority_step: u32,
+    /// With a `chain_priority_step`: the CAN egress runs above the whole chain
+    /// (`realtime_priority + 6 step`) and waits on its event (it cannot poll there), so no chain
+    /// process can delay its SYNC; false: it is the last, lowest stage (`+ step`) and polls like
+    /// the others (lower latency).
+    pub egress_above_chain: bool,
     /// CPUs the chain processes (master, teleop, slave IK, tendon, CAN egress) are pinned to;
     /// empty = not pinned. Where the OS refuses, the process warns and runs unpinned.
     pub chain_cpus: Vec<u32>,
+    /// How the chain stages use `chain_cpus`.
+    pub chain_placement: ChainPlacement,
     /// CPUs the drive simulators and the watchdog are pinned to; empty = not pinned.
     pub support_cpus: Vec<u32>,
+}
+
+/// How the chain stages are placed on `pipeline.chain_cpus`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ChainPlacement {
+    /// Every chain stage may run on any CPU of `chain_cpus` (one CPU: each hop is a context
+    /// switch on that CPU).
+    Shared,
+    /// Chain stage k (master = 0 .. CAN egress = 4) runs on `chain_cpus[k mod len]`: with two
+    /// CPUs consecutive stages alternate, so a stage polls for its input on one CPU while its
+    /// producer computes on the other, and a hop is a cache-line transfer, not a wake-up.
+    Alternate,
 }
 
 /// How a downstream pipeline stage waits for its input sample.
@@ -170,10 +197,10 @@ pub enum WaitStrategy {
     /// Block on the topic's event (an iceoryx2 listener, a Unix datagram socket) until the
     /// producer's notification, with a timeout.
     Event,
-    /// Sleep (absolute `clock_nanosleep`) until `poll_window_us` before the predicted arrival,
-    /// then poll the subscriber, yielding the CPU between polls, for at most `poll_budget_us`
-    /// past the prediction; then fall back to the event wait. No wake-up is on the sample's
-    /// path when the prediction holds.
+    /// Predict the next sample's arrival from the master's cycle; do the sample-independent work
+    /// half a cycle before; sleep until `poll_window_us` before the arrival, then poll the
+    /// subscriber for at most `poll_budget_us` past the prediction; then fall back to the event
+    /// wait. No wake-up is on the sample's path when the prediction holds.
     PollWindow,
 }
 
@@ -635,10 +662,16 @@ impl Config {
                 "must be 0 (off) or 1..=98",
             ));
         }
-        if p.realtime_priority > 0 && p.realtime_priority + 4 * p.chain_priority_step > 98 {
+        if p.realtime_priority > 0 && p.realtime_priority + 6 * p.chain_priority_step > 98 {
             return Err(invalid(
                 "pipeline.chain_priority_step",
-                "realtime_priority + 4 * chain_priority_step must be at most 98",
+                "realtime_priority + 6 * chain_priority_step must be at most 98",
+            ));
+        }
+        if !(-1..=10_000).contains(&p.cpu_wakeup_latency_us) {
+            return Err(invalid(
+                "pipeline.cpu_wakeup_latency_us",
+                "must be -1 (leave the system's setting) or 0..=10000 µs",
             ));
         }
         if p.poll_window_us == 0 || p.poll_window_us > p.cycle_period_us / 2 {
@@ -647,10 +680,18 @@ impl Config {
                 "must be 1..=cycle_period_us/2 µs",
             ));
         }
-        if p.poll_budget_us > p.cycle_period_us {
+        if p.poll_budget_us > p.cycle_period_us / 4 {
+            // The CAN egress's deadline is 1.5 cycles after its last step; the polls of the
+            // stages above it (they overlap in time) must end well before.
             return Err(invalid(
                 "pipeline.poll_budget_us",
-                "must be at most pipeline.cycle_period_us",
+                "must be at most cycle_period_us/4 µs",
+            ));
+        }
+        if p.chain_placement == ChainPlacement::Alternate && p.chain_cpus.len() < 2 {
+            return Err(invalid(
+                "pipeline.chain_placement",
+                "\"alternate\" needs at least two pipeline.chain_cpus",
             ));
         }
         for (key, cpus) in [

@@ -41,7 +41,7 @@ struct Args {
 /// The virtual bus to the drive simulators: one iceoryx2 topic pair per bus.
 struct SimBackend {
     tx: Vec<Outlet<CanBatch>>,
-    rx: Vec<Inlet<CanBatch>>,
+    rx: Vec<Reader<CanBatch>>,
     header: Header,
     rejected: u64,
 }
@@ -151,7 +151,7 @@ fn main() -> anyhow::Result<()> {
                     &ipc::bus_spec("bus"),
                     Some(&tn),
                 )?);
-                rx.push(Inlet::open(
+                rx.push(Reader::open(
                     &node,
                     &prefix,
                     &ipc::bus_spec("bus"),
@@ -271,9 +271,8 @@ fn main() -> anyhow::Result<()> {
                 age_cycles: u32::try_from(now.saturating_sub(rx) / period).unwrap_or(u32::MAX),
             })
         };
-        if !rx_pending {
-            drain_rx(backend.as_dyn(), &mut rx_lists, &mut rx_pending);
-        }
+        // Frames that came after the early drain (an empty receive costs ~0.1 µs).
+        drain_rx(backend.as_dyn(), &mut rx_lists, &mut rx_pending);
         let wall = realtime_ns();
         if let Some((tx, _)) = &log_tx {
             for (b, list) in rx_lists.iter().enumerate() {

@@ -10,7 +10,7 @@ use microhand_can::FrameList;
 use microhand_drive_sim::Bus;
 use microhand_types::ipc::{self, Inlet, Outlet};
 use microhand_types::sample::{CanBatch, Header, stage};
-use microhand_types::time::monotonic_ns;
+use microhand_types::time::{MonitorClock, monotonic_ns};
 use std::time::Duration;
 
 #[derive(Parser, Debug)]
@@ -57,8 +57,22 @@ fn main() -> anyhow::Result<()> {
     shell::apply_realtime_as(&cfg, CpuClass::Support);
     shell::announce_ready();
     lat.start();
+    // The simulated drives run on this process's own time: a host stall that froze this
+    // simulator is not a SYNC loss (a real drive does not stall with its controller's host);
+    // a silent CAN egress while this process runs is detected as before.
+    let period_ns = u64::try_from(period.as_nanos()).unwrap_or(u64::MAX);
+    let mut clock = MonitorClock::new(period_ns);
     while !shell::terminating(&term) {
+        let started = monotonic_ns();
         let woke = rx.wait(period);
+        let stall = clock.tick(started.saturating_add(period_ns), monotonic_ns());
+        if stall > period_ns {
+            tracing::warn!(
+                bus = args.bus,
+                stall_us = stall / 1000,
+                "drive simulator was not scheduled (host stall): its drives' time stood still"
+            );
+        }
         let mut header = Header::default();
         let mut any = false;
         while let Ok(Some(batch)) = rx.receive() {
@@ -70,7 +84,7 @@ fn main() -> anyhow::Result<()> {
             rejected += u64::from(bad);
             header = batch.header;
             out.clear();
-            bus.step(frames.as_slice(), monotonic_ns(), &mut out);
+            bus.step(frames.as_slice(), clock.now(monotonic_ns()), &mut out);
             any = true;
             if !out.is_empty() {
                 let _ = tx.send(out.to_batch(header, args.bus as u32));
@@ -79,7 +93,7 @@ fn main() -> anyhow::Result<()> {
         if !any && !woke {
             // Silence: step anyway so the SYNC watchdog runs.
             out.clear();
-            bus.step(&[], monotonic_ns(), &mut out);
+            bus.step(&[], clock.now(monotonic_ns()), &mut out);
             if !out.is_empty() {
                 let _ = tx.send(out.to_batch(header, args.bus as u32));
             }

@@ -141,8 +141,7 @@ fn main() -> anyhow::Result<()> {
         if let Err(e) = outlet.publish(sample) {
             tracing::error!(error = %e, "publish failed");
         }
-        hand.hand_over();
-        let _ = outlet.notify();
+        hand.hand_over_and_notify(&outlet);
         cycles += 1;
         lat.rec.record_interval(
             lat.ids.acquire_to_master,

@@ -84,8 +84,7 @@ fn main() -> anyhow::Result<()> {
             if let Err(e) = outlet.publish(out) {
                 tracing::error!(error = %e, "publish failed");
             }
-            waiter.hand_over();
-            let _ = outlet.notify();
+            waiter.hand_over_and_notify(&outlet);
             let h = &out.header;
             lat.rec.record_interval(
                 hop,

@@ -295,8 +295,76 @@ pub fn reason_names(bits: u32) -> impl Iterator<Item = &'static str> {
         .map(|(_, n)| *n)
 }
 
+/// Where, within a watchdog period, the watchdog's ticks fall relative to the master's
+/// acquisition: 3/5 of a period after it (at 1 kHz with a 250 µs period: 150, 400, 650 and
+/// 900 µs into the cycle), when the chain (tens of µs after the acquisition) has finished.
+pub const TICK_PHASE_NUM: u64 = 3;
+/// Denominator of [`TICK_PHASE_NUM`].
+pub const TICK_PHASE_DEN: u64 = 5;
+
+/// The watchdog's next tick: the point of the grid `anchor_ns + phase + k * period_ns` nearest to
+/// the nominal tick `nominal_ns` (at most half a period away), so that the watchdog, which
+/// outranks the pipeline, never runs while the cycle's chain does (it would delay it by its own
+/// run time). `anchor_ns` is a master acquisition time (None: not known yet, the nominal tick).
+/// The tick rate is unchanged, so detection latency is too.
+///
+/// ```
+/// use microhand_watchdog::aligned_tick;
+/// // 250 µs period, an acquisition at t = 1 ms: ticks at 1.15, 1.40, ... ms.
+/// assert_eq!(aligned_tick(1_390_000, Some(1_000_000), 250_000), 1_400_000);
+/// assert_eq!(aligned_tick(1_390_000, None, 250_000), 1_390_000);
+/// ```
+pub fn aligned_tick(nominal_ns: u64, anchor_ns: Option<u64>, period_ns: u64) -> u64 {
+    let Some(anchor) = anchor_ns else {
+        return nominal_ns;
+    };
+    if period_ns == 0 {
+        return nominal_ns;
+    }
+    let phase = period_ns * TICK_PHASE_NUM / TICK_PHASE_DEN;
+    let grid0 = anchor + phase;
+    // Offset of the nominal tick from the grid, in -period/2 ..= period/2.
+    let off = if nominal_ns >= grid0 {
+        ((nominal_ns - grid0) % period_ns) as i64
+    } else {
+        -(((grid0 - nominal_ns) % period_ns) as i64)
+    };
+    let p = period_ns as i64;
+    let off = if off > p / 2 {
+        off - p
+    } else if off < -p / 2 {
+        off + p
+    } else {
+        off
+    };
+    (nominal_ns as i64 - off).max(0) as u64
+}
+
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn ticks_snap_to_the_grid_after_the_acquisition() {
+        use super::aligned_tick;
+        let p = 250_000;
+        // On either side of a grid point (1.15 ms), within half a period.
+        assert_eq!(aligned_tick(1_100_000, Some(1_000_000), p), 1_150_000);
+        assert_eq!(aligned_tick(1_200_000, Some(1_000_000), p), 1_150_000);
+        // Before the anchor: the grid extends backwards.
+        assert_eq!(aligned_tick(800_000, Some(1_000_000), p), 900_000);
+        // A tick already on the grid stays; successive ticks stay one period apart.
+        let mut t = aligned_tick(5_000_000, Some(1_000_000), p);
+        for _ in 0..10 {
+            let n = aligned_tick(t + p, Some(1_000_000), p);
+            assert_eq!(n - t, p);
+            t = n;
+        }
+        // Never moves a tick by more than half a period.
+        for nominal in (250_000..3_000_000u64).step_by(7_919) {
+            let a = aligned_tick(nominal, Some(1_234_567), p);
+            assert!(a.abs_diff(nominal) <= p / 2, "{nominal} -> {a}");
+            assert_eq!((a as i64 - (1_234_567 + 150_000)).rem_euclid(p as i64), 0);
+        }
+    }
     use super::*;
 
     fn cfg() -> Config {

@@ -10,8 +10,10 @@ use microhand_types::sample::{
     FeedbackSample, JointSample, MasterSample, MotorSample, SafetySample, TargetSample,
     UserCommand, stage,
 };
-use microhand_types::time::{monotonic_ns, sleep_until_ns};
-use microhand_watchdog::{Observation, Outcome, STAGE_NAMES, STAGES, Watchdog, reason_names};
+use microhand_types::time::{MonitorClock, monotonic_ns, sleep_until_ns};
+use microhand_watchdog::{
+    Observation, Outcome, STAGE_NAMES, STAGES, Watchdog, aligned_tick, reason_names,
+};
 
 #[derive(Parser, Debug)]
 #[command(about = "MicroHand watchdog")]
@@ -21,10 +23,44 @@ struct Args {
 }
 
 /// Node-list scan period. iceoryx2 sees a dead process at once (its node's file lock is gone),
-/// but a scan walks the node directory and costs about 0.8 ms here, so it runs every 50 ms; the
-/// per-stage output deadline (`watchdog.stage_timeout_us`) is what detects a death or a hang
-/// within 5 ms, and the scan names the cause.
-const NODE_SCAN_NS: u64 = 50_000_000;
+/// but a scan walks the node directory and costs about 0.8 ms here, so it runs every 50 ms on
+/// its own thread at normal scheduling (never delaying the real-time loop or, on a shared CPU, a
+/// pipeline stage); the per-stage output deadline (`watchdog.stage_timeout_us`) is what detects
+/// a death or a hang within 5 ms, and the scan names the cause.
+const NODE_SCAN: std::time::Duration = std::time::Duration::from_millis(50);
+
+/// The node scanner's latest result, one word: bit i = stage i's node is listed and alive, bit
+/// 8 + i = listed and dead (its owner is gone), bit 16 = at least one scan done.
+fn spawn_node_scanner(
+    prefix: String,
+    term: std::sync::Arc<std::sync::atomic::AtomicBool>,
+) -> anyhow::Result<std::sync::Arc<std::sync::atomic::AtomicU32>> {
+    use std::sync::atomic::{AtomicU32, Ordering};
+    let word = std::sync::Arc::new(AtomicU32::new(0));
+    let out = std::sync::Arc::clone(&word);
+    let names: Vec<String> = STAGE_NAMES
+        .iter()
+        .map(|r| format!("{prefix}.{r}"))
+        .collect();
+    std::thread::Builder::new()
+        .name("node-scan".into())
+        .spawn(move || {
+            while !shell::terminating(&term) {
+                let nodes = ipc::list_nodes(&prefix);
+                let mut w = 1u32 << 16;
+                for (i, name) in names.iter().enumerate() {
+                    match nodes.iter().find(|(n, _)| n == name).map(|(_, a)| *a) {
+                        Some(true) => w |= 1 << i,
+                        Some(false) => w |= 1 << (8 + i),
+                        None => {}
+                    }
+                }
+                out.store(w, Ordering::Release);
+                std::thread::sleep(NODE_SCAN);
+            }
+        })?;
+    Ok(word)
+}
 /// Fewest feedback samples without a drive's TPDO after which that drive counts as missing
 /// (the count used is the stage timeout in cycles, at least this).
 const MISSING_CYCLES: u32 = 3;
@@ -33,13 +69,14 @@ const MISSING_CYCLES: u32 = 3;
 /// time, which lags by up to one watchdog period), capped at `now`.
 fn drain<T: iceoryx2::prelude::ZeroCopySend + core::fmt::Debug + Copy + 'static>(
     inlet: &Inlet<T>,
+    clock: &MonitorClock,
     now: u64,
     seen: &mut Option<u64>,
     stamp: impl Fn(&T) -> u64,
 ) -> Option<T> {
     let mut last = None;
     while let Ok(Some(s)) = inlet.receive() {
-        let t = stamp(&s).min(now);
+        let t = clock.at(stamp(&s).min(now));
         *seen = Some(seen.map_or(t, |p| p.max(t)));
         last = Some(s);
     }
@@ -71,11 +108,8 @@ fn main() -> anyhow::Result<()> {
     let mut obs = Observation::default();
     let period = u64::from(cfg.watchdog.period_us) * 1000;
     let mut next = monotonic_ns() + period;
-    let mut next_scan = 0u64;
-    let node_names: Vec<String> = STAGE_NAMES
-        .iter()
-        .map(|r| format!("{prefix}.{r}"))
-        .collect();
+    // Spawned before this thread turns real-time: the scanner stays on normal scheduling.
+    let scan = spawn_node_scanner(prefix.clone(), std::sync::Arc::clone(&term))?;
     let mut known = [false; STAGES];
     let mut drive_fault_logged = false;
     let mut silent = [0u32; microhand_types::sample::DRIVES];
@@ -94,23 +128,40 @@ fn main() -> anyhow::Result<()> {
         }
     }
     shell::announce_ready();
+    // The latest master acquisition time: the ticks are phased after it (see aligned_tick).
+    let mut anchor: Option<u64> = None;
+    // Deadlines run on this watchdog's own time: a host stall that froze it (and, as a rule,
+    // the pipeline with it) is not a stage's fault. A stage that hangs while the watchdog runs
+    // is detected as before.
+    let mut clock = MonitorClock::new(period);
     while !shell::terminating(&term) {
         sleep_until_ns(next);
-        next += period;
-        let now = monotonic_ns();
-        drain(&master, now, &mut obs.last_output_ns[0], |s| {
+        let wall = monotonic_ns();
+        let stall = clock.tick(next, wall);
+        if stall > u64::from(cfg.watchdog.stage_timeout_us) * 1000 {
+            tracing::warn!(
+                stall_us = stall / 1000,
+                "watchdog was not scheduled (host stall): that time is not counted against the stages"
+            );
+        }
+        let now = clock.now(wall);
+        if let Some(m) = drain(&master, &clock, wall, &mut obs.last_output_ns[0], |s| {
             s.header.t_stage_ns[stage::MASTER]
-        });
-        drain(&target, now, &mut obs.last_output_ns[1], |s| {
+        }) {
+            anchor = Some(m.header.t_acquire_ns).filter(|t| *t > 0 && *t <= wall);
+        }
+        // Never earlier than a quarter period from now: a late tick does not cause a burst.
+        next = aligned_tick(next + period, anchor, period).max(wall + period / 4);
+        drain(&target, &clock, wall, &mut obs.last_output_ns[1], |s| {
             s.header.t_stage_ns[stage::TELEOP]
         });
-        drain(&joints, now, &mut obs.last_output_ns[2], |s| {
+        drain(&joints, &clock, wall, &mut obs.last_output_ns[2], |s| {
             s.header.t_stage_ns[stage::SLAVE_IK]
         });
-        drain(&motors, now, &mut obs.last_output_ns[3], |s| {
+        drain(&motors, &clock, wall, &mut obs.last_output_ns[3], |s| {
             s.header.t_stage_ns[stage::TENDON]
         });
-        if let Some(fb) = drain(&feedback, now, &mut obs.last_output_ns[4], |s| {
+        if let Some(fb) = drain(&feedback, &clock, wall, &mut obs.last_output_ns[4], |s| {
             s.header.t_stage_ns[stage::EGRESS]
         }) {
             // A drive silent for more than MISSING_CYCLES feedback samples counts as failed.
@@ -132,19 +183,14 @@ fn main() -> anyhow::Result<()> {
             }
             drive_fault_logged = fault;
         }
-        if now >= next_scan {
-            next_scan = now + NODE_SCAN_NS;
-            let nodes = ipc::list_nodes(&prefix);
+        let w = scan.load(std::sync::atomic::Ordering::Acquire);
+        if w & (1 << 16) != 0 {
             for i in 0..STAGES {
-                let st = nodes
-                    .iter()
-                    .find(|(n, _)| *n == node_names[i])
-                    .map(|(_, a)| *a);
-                if st == Some(true) {
-                    known[i] = true;
-                }
+                let alive = w & (1 << i) != 0;
+                let dead = w & (1 << (8 + i)) != 0;
+                known[i] |= alive;
                 // Dead by file lock, or gone after having been alive.
-                obs.dead[i] = st == Some(false) || (known[i] && st.is_none());
+                obs.dead[i] = dead || (known[i] && !alive);
             }
         }
         while let Ok(Some(c)) = commands.receive() {
@@ -167,13 +213,21 @@ fn main() -> anyhow::Result<()> {
                 }
             }
         }
-        let (s, tr) = wd.step(&obs, now);
+        let (mut s, tr) = wd.step(&obs, now);
+        // Consumers compare the sample's time with their CLOCK_MONOTONIC.
+        s.t_ns = wall;
         if tr.latched != 0 {
             let reasons: Vec<&str> = reason_names(tr.latched).collect();
+            // Each stage's output age in µs (watchdog time), for the diagnosis.
+            let ages_us = obs
+                .last_output_ns
+                .map(|t| t.map_or(u64::MAX, |t| now.saturating_sub(t) / 1000));
             tracing::error!(
                 stage = tr.stage.map(|i| STAGE_NAMES[i]),
                 ?reasons,
-                t_mono_ns = now,
+                ?ages_us,
+                stalled_us = clock.stalled_ns() / 1000,
+                t_mono_ns = wall,
                 "E-STOP latched"
             );
         }
@@ -183,7 +237,7 @@ fn main() -> anyhow::Result<()> {
         if let Err(e) = outlet.send(s) {
             tracing::error!(error = %e, "publish failed");
         }
-        status.cycle(now, 0);
+        status.cycle(wall, 0);
     }
     tracing::info!("watchdog stopped");
     Ok(())

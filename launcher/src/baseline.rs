@@ -8,7 +8,9 @@
 //! classic design the iceoryx2 pipeline is compared with). The differences, all in the
 //! baseline's favour: no watchdog (a constant "motion permitted" safety sample), no drive
 //! simulator processes (the drives are simulated in the egress process, after the cycle's
-//! timestamp, and their frames are a memory copy instead of a publish), no status topics. The
+//! timestamp), no status topics. The CAN write is one datagram per bus on that bus's socket
+//! (`bus<k>.sock`, read back by the in-process drives), as the iceoryx2 egress publishes one
+//! batch per bus: both end-to-end figures end when the last bus's frames are written. The
 //! egress sends the drive feedback back to teleop and slave IK (one datagram each, after the
 //! timestamp), as the iceoryx2 egress publishes it, so that both engage and seed the same way.
 //!
@@ -35,7 +37,7 @@ use microhand_teleop::Teleop;
 use microhand_tendon::stage::{FeedbackDecoder, TendonStage};
 use microhand_types::config::Config;
 use microhand_types::sample::{
-    ARMS, DRIVES_PER_ARM, FeedbackSample, JointSample, MasterSample, MotorSample, Pose,
+    ARMS, CanBatch, DRIVES_PER_ARM, FeedbackSample, JointSample, MasterSample, MotorSample, Pose,
     SafetySample, TargetSample, stage,
 };
 use microhand_types::time::{monotonic_ns, sleep_until_ns};
@@ -202,7 +204,7 @@ fn main() -> anyhow::Result<()> {
     std::fs::create_dir_all(&args.socket_dir)?;
     let extra: &[&str] = match role {
         Role::Master => &[WAKE_LATENESS],
-        Role::CanEgress => &[EGRESS_STEP],
+        Role::CanEgress => &[EGRESS_STEP, EGRESS_TX],
         _ => &[],
     };
     let mut lat = Latency::new(&args.common, role.name(), extra)?;
@@ -222,6 +224,8 @@ fn main() -> anyhow::Result<()> {
 const WAKE_LATENESS: &str = "master.wake_lateness";
 /// Histogram of the egress step's compute time (as in the iceoryx2 egress).
 const EGRESS_STEP: &str = "egress.step";
+/// Histogram of the CAN write (every bus's datagram), as in the iceoryx2 egress.
+const EGRESS_TX: &str = "egress.tx";
 /// Receive timeout of the stages (only bounds how late SIGTERM is seen when idle).
 const IDLE_TIMEOUT: Duration = Duration::from_millis(100);
 
@@ -449,8 +453,22 @@ fn egress(cfg: &Config, dir: &Path, term: &AtomicBool, lat: &mut Latency) -> any
         sims.push(Bus::from_config(cfg, b, &[])?);
     }
     let mut rx_lists: Vec<FrameList> = (0..buses).map(|_| FrameList::new()).collect();
+    // The CAN write: each bus's frames as one datagram on that bus's socket (as the iceoryx2
+    // egress publishes one batch per bus, and a SocketCAN egress writes each bus's frames);
+    // the simulated drives below read them back.
+    let mut bus_in = Vec::with_capacity(buses);
+    let mut bus_out = Vec::with_capacity(buses);
+    for b in 0..buses {
+        let name = format!("bus{b}");
+        bus_in.push(bind(dir, &name, Duration::from_millis(1))?);
+        let out = connect(dir, &name)?;
+        bus_out.push(out);
+    }
+    let mut tx_list = FrameList::new();
+    let mut bus_buf = vec![0u8; core::mem::size_of::<CanBatch>()];
     let hop = lat.ids.hops[stage::EGRESS - 1];
     let step_id = lat.id(EGRESS_STEP)?;
+    let tx_id = lat.id(EGRESS_TX)?;
     let (mut commands, mut deadline_misses, mut lost, mut idle_steps, mut bad) =
         (0u64, 0u64, 0u64, 0u64, 0u64);
     let mut last_cmd_seq = 0u64;
@@ -498,9 +516,16 @@ fn egress(cfg: &Config, dir: &Path, term: &AtomicBool, lat: &mut Latency) -> any
             rx: &rx_lists,
         };
         let out = egress.step(&input_step, now);
-        // The frames of every bus are "written": here, handed to the in-process drives below.
+        let t_stepped = monotonic_ns();
+        for (b, sock) in bus_out.iter().enumerate() {
+            tx_list.clear();
+            let _ = tx_list.extend_from_slice(out.tx(b));
+            let batch = tx_list.to_batch(out.feedback.header, b as u32);
+            let _ = sock.send(bytes_of(&batch));
+        }
         let t_sent = monotonic_ns();
-        lat.rec.record_interval(step_id, now, t_sent);
+        lat.rec.record_interval(step_id, now, t_stepped);
+        lat.rec.record_interval(tx_id, t_stepped, t_sent);
         let mut fb = out.feedback;
         fb.header = fb.header.stamped(stage::EGRESS, t_sent);
         for p in &fb_paths {
@@ -508,7 +533,16 @@ fn egress(cfg: &Config, dir: &Path, term: &AtomicBool, lat: &mut Latency) -> any
         }
         for (b, sim) in sims.iter_mut().enumerate() {
             rx_lists[b].clear();
-            sim.step(out.tx(b), monotonic_ns(), &mut rx_lists[b]);
+            let frames = match recv_dontwait(&bus_in[b], &mut bus_buf)
+                .and_then(|n| from_bytes::<CanBatch>(&bus_buf[..n]))
+            {
+                Some(batch) => FrameList::from_batch(&batch).0,
+                None => {
+                    bad += 1;
+                    FrameList::new()
+                }
+            };
+            sim.step(frames.as_slice(), monotonic_ns(), &mut rx_lists[b]);
         }
         match &command {
             Some(c) if stopping_cycles == 0 => {

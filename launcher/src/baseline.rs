@@ -198,7 +198,7 @@ fn permit() -> SafetySample {
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
     let role = args.role;
-    shell::init_logging(role.name());
+    let _log = shell::init_logging(role.name());
     let cfg = args.common.load()?;
     let term = shell::termination_flag()?;
     std::fs::create_dir_all(&args.socket_dir)?;

@@ -102,7 +102,7 @@ fn load(config: &Option<PathBuf>, prefix: &Option<String>) -> anyhow::Result<Con
 }
 
 fn main() -> std::process::ExitCode {
-    microhand::shell::init_logging("microhand");
+    let _log = microhand::shell::init_logging("microhand");
     let cli = Cli::parse();
     match run(cli) {
         Ok(code) => std::process::ExitCode::from(code),

@@ -41,16 +41,22 @@ impl ServiceArgs {
 
 /// Sets up `tracing` to stderr (`RUST_LOG` filters, default `info`) and quiets iceoryx2's
 /// own logger to errors.
-pub fn init_logging(role: &str) {
+#[must_use = "dropping the guard stops the log writer; keep it until main returns"]
+pub fn init_logging(role: &str) -> tracing_appender::non_blocking::WorkerGuard {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    // A real-time loop never blocks on its log: lines go through a bounded queue to a writer
+    // thread (spawned here, before the process turns real-time, so it runs at normal
+    // priority); when the reader of stderr falls behind, lines are dropped, not waited for.
+    let (writer, guard) = tracing_appender::non_blocking(std::io::stderr());
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
-        .with_writer(std::io::stderr)
+        .with_writer(writer)
         .with_target(false)
         .try_init();
     iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
     tracing::debug!(role, "logging up");
+    guard
 }
 
 /// Set by SIGINT or SIGTERM; every loop checks it once per cycle.

@@ -125,7 +125,7 @@ struct Logged {
 
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
-    shell::init_logging("can-egress");
+    let _log = shell::init_logging("can-egress");
     let cfg = args.common.load()?;
     let term = shell::termination_flag()?;
     let loads = microhand_can::busload::check(&cfg)?;

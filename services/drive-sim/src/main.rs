@@ -25,7 +25,7 @@ struct Args {
 
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
-    shell::init_logging("drive-sim");
+    let _log = shell::init_logging("drive-sim");
     let cfg = args.common.load()?;
     let term = shell::termination_flag()?;
     let role = format!("drive-sim-{}", args.bus);

@@ -33,7 +33,7 @@ enum Source {
 
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
-    shell::init_logging("master");
+    let _log = shell::init_logging("master");
     let cfg = args.common.load()?;
     let term = shell::termination_flag()?;
     let ma = &cfg.master_acquisition;

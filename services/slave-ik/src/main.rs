@@ -21,7 +21,7 @@ struct Args {
 
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
-    shell::init_logging("slave-ik");
+    let _log = shell::init_logging("slave-ik");
     let cfg = args.common.load()?;
     let term = shell::termination_flag()?;
     let mut stage = IkStage::new(&cfg);

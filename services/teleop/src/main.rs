@@ -22,7 +22,7 @@ struct Args {
 
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
-    shell::init_logging("teleop");
+    let _log = shell::init_logging("teleop");
     let cfg = args.common.load()?;
     let term = shell::termination_flag()?;
     let mut teleop = Teleop::new(&cfg)?;

@@ -18,7 +18,7 @@ struct Args {
 
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
-    shell::init_logging("tendon");
+    let _log = shell::init_logging("tendon");
     let cfg = args.common.load()?;
     let term = shell::termination_flag()?;
     let mut stage = TendonStage::new(&cfg)?;

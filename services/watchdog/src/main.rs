@@ -85,7 +85,7 @@ fn drain<T: iceoryx2::prelude::ZeroCopySend + core::fmt::Debug + Copy + 'static>
 
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
-    shell::init_logging("watchdog");
+    let _log = shell::init_logging("watchdog");
     let cfg = args.common.load()?;
     let term = shell::termination_flag()?;
     let prefix = cfg.pipeline.service_prefix.clone();

@@ -27,7 +27,7 @@
 use anyhow::Context;
 use clap::{Parser, ValueEnum};
 use iceoryx2::prelude::ZeroCopySend;
-use microhand::shell::{self, Latency, ServiceArgs};
+use microhand::shell::{self, EGRESS_STEP, EGRESS_TX, EgressTally, Latency, ServiceArgs};
 use microhand_can::{Egress, EgressInput, FrameList, Permit};
 use microhand_drive_sim::Bus;
 use microhand_master::{Acquisition, ArmInput, synthetic::Script};
@@ -222,10 +222,6 @@ fn main() -> anyhow::Result<()> {
 
 /// Histogram of the master's wake-up lateness (as in the iceoryx2 master).
 const WAKE_LATENESS: &str = "master.wake_lateness";
-/// Histogram of the egress step's compute time (as in the iceoryx2 egress).
-const EGRESS_STEP: &str = "egress.step";
-/// Histogram of the CAN write (every bus's datagram), as in the iceoryx2 egress.
-const EGRESS_TX: &str = "egress.tx";
 /// Receive timeout of the stages (only bounds how late SIGTERM is seen when idle).
 const IDLE_TIMEOUT: Duration = Duration::from_millis(100);
 
@@ -464,16 +460,11 @@ fn egress(cfg: &Config, dir: &Path, term: &AtomicBool, lat: &mut Latency) -> any
         let out = connect(dir, &name)?;
         bus_out.push(out);
     }
-    let mut tx_list = FrameList::new();
     let mut bus_buf = vec![0u8; core::mem::size_of::<CanBatch>()];
-    let hop = lat.ids.hops[stage::EGRESS - 1];
     let step_id = lat.id(EGRESS_STEP)?;
     let tx_id = lat.id(EGRESS_TX)?;
-    let (mut commands, mut deadline_misses, mut lost, mut idle_steps, mut bad) =
-        (0u64, 0u64, 0u64, 0u64, 0u64);
-    let mut last_cmd_seq = 0u64;
-    let mut idle_pending = 0u64;
-    let mut coalesced = 0u64;
+    let mut tally = EgressTally::default();
+    let mut bad = 0u64;
     let mut buf = [0u8; 1024];
     let mut stopping_cycles = 0u32;
     ready(cfg, Role::CanEgress, lat);
@@ -493,7 +484,7 @@ fn egress(cfg: &Config, dir: &Path, term: &AtomicBool, lat: &mut Latency) -> any
                     match from_bytes::<MotorSample>(&buf[..n]) {
                         Some(m) => {
                             if command.is_some() {
-                                coalesced += 1;
+                                tally.coalesced();
                             }
                             command = Some(m);
                         }
@@ -517,11 +508,9 @@ fn egress(cfg: &Config, dir: &Path, term: &AtomicBool, lat: &mut Latency) -> any
         };
         let out = egress.step(&input_step, now);
         let t_stepped = monotonic_ns();
-        for (b, sock) in bus_out.iter().enumerate() {
-            tx_list.clear();
-            let _ = tx_list.extend_from_slice(out.tx(b));
-            let batch = tx_list.to_batch(out.feedback.header, b as u32);
-            let _ = sock.send(bytes_of(&batch));
+        for (b, (sock, frames)) in bus_out.iter().zip(out.tx_lists()).enumerate() {
+            // A failed write shows as a missing batch below (counted in `bad`).
+            let _ = sock.send(bytes_of(&frames.to_batch(out.feedback.header, b as u32)));
         }
         let t_sent = monotonic_ns();
         lat.rec.record_interval(step_id, now, t_stepped);
@@ -544,47 +533,23 @@ fn egress(cfg: &Config, dir: &Path, term: &AtomicBool, lat: &mut Latency) -> any
             };
             sim.step(frames.as_slice(), monotonic_ns(), &mut rx_lists[b]);
         }
-        match &command {
-            Some(c) if stopping_cycles == 0 => {
-                let h = &fb.header;
-                commands += 1;
-                idle_steps += idle_pending;
-                idle_pending = 0;
-                if last_cmd_seq != 0 && c.header.seq > last_cmd_seq {
-                    lost += c.header.seq - last_cmd_seq - 1;
-                }
-                last_cmd_seq = last_cmd_seq.max(c.header.seq);
-                lat.rec
-                    .record_interval(hop, h.t_stage_ns[stage::TENDON], t_sent);
-                lat.rec
-                    .record_interval(lat.ids.end_to_end, h.t_acquire_ns, t_sent);
-                if t_sent.saturating_sub(h.t_acquire_ns) > period {
-                    deadline_misses += 1;
-                    if deadline_misses <= 10 {
-                        tracing::warn!(
-                            seq = c.header.seq,
-                            e2e_us = t_sent.saturating_sub(h.t_acquire_ns) / 1000,
-                            "deadline miss: the cycle's frames left after the next cycle began"
-                        );
-                    }
-                }
-            }
-            None if stopping_cycles == 0 && commands > 0 => idle_pending += 1,
-            _ => {}
-        }
+        tally.step(
+            lat,
+            command.as_ref().map(|c| c.header.seq),
+            &fb.header,
+            t_sent,
+            period,
+            stopping_cycles > 0,
+        );
         if stopping_cycles >= 3 {
             break;
         }
     }
-    lat.finish(&[
-        ("cycles", commands),
-        ("deadline_misses", deadline_misses),
-        // Sequence gaps at the egress that are not commands it received and superseded.
-        ("lost", lost.saturating_sub(coalesced)),
-        ("egress.idle_steps", idle_steps),
+    let mut counters = tally.counters().to_vec();
+    counters.extend([
         ("egress.steps", egress.counters().cycles),
         ("bad.can-egress", bad),
-        ("egress.coalesced", coalesced),
     ]);
+    lat.finish(&counters);
     Ok(())
 }

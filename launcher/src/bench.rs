@@ -106,8 +106,14 @@ const REPORTED: [(&str, &str); 9] = [
     (HOP_NAMES[1], "hop teleop -> slave IK"),
     (HOP_NAMES[2], "hop slave IK -> tendon"),
     (HOP_NAMES[3], "hop tendon -> egress (frames written)"),
-    ("egress.step", "  of which egress step (compute)"),
-    ("egress.tx", "  of which egress CAN write (all buses)"),
+    (
+        crate::shell::EGRESS_STEP,
+        "  of which egress step (compute)",
+    ),
+    (
+        crate::shell::EGRESS_TX,
+        "  of which egress CAN write (all buses)",
+    ),
     (CYCLE_PERIOD, "master cycle period"),
 ];
 

@@ -348,8 +348,6 @@ pub struct Waiter {
     demoted: bool,
     /// Poll in the window (false for the CAN egress above the chain: it waits on its event).
     spin: bool,
-    /// Yield between polls (one priority for the chain) instead of spinning.
-    yield_polls: bool,
     /// The consumer of this stage's output waits on its event (the tendon stage feeding the
     /// CAN egress above the chain): notify before stepping down.
     notify_first: bool,
@@ -367,7 +365,6 @@ impl Waiter {
         let p = &cfg.pipeline;
         let graded = p.realtime_priority > 0 && p.chain_priority_step > 0;
         let demotion = graded.then(|| (chain_priority(cfg, stage), p.realtime_priority));
-        let yield_polls = !graded;
         let above = graded && p.egress_above_chain;
         let spin = !(above && stage >= microhand_types::sample::stage::EGRESS);
         let notify_first = above && stage == microhand_types::sample::stage::TENDON;
@@ -381,7 +378,6 @@ impl Waiter {
             demotion,
             demoted: false,
             spin,
-            yield_polls,
             notify_first,
             polled: 0,
             fallbacks: 0,
@@ -473,7 +469,7 @@ impl Waiter {
                     if monotonic_ns() >= stop {
                         break;
                     }
-                    if !self.yield_polls {
+                    if self.demotion.is_some() {
                         // Priorities fall along the chain: the producer preempts this poll
                         // when it wakes, and nothing this poll could yield to needs the CPU.
                         core::hint::spin_loop();
@@ -616,6 +612,97 @@ impl Usage {
             voluntary: ru.ru_nvcsw as u64,
             involuntary: ru.ru_nivcsw as u64,
         }
+    }
+}
+
+/// Histogram of the CAN egress's step (compute), in both the iceoryx2 egress and the baseline.
+pub const EGRESS_STEP: &str = "egress.step";
+/// Histogram of the CAN egress's write of every bus's frames.
+pub const EGRESS_TX: &str = "egress.tx";
+
+/// The CAN egress's per-step accounting: commands, lost samples, deadline misses, steps without
+/// a command, and its hop and end-to-end histograms. One type for the iceoryx2 egress and the
+/// socket baseline, so that `microhand bench` counts both alike. No allocation.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct EgressTally {
+    commands: u64,
+    deadline_misses: u64,
+    gaps: u64,
+    coalesced: u64,
+    idle_steps: u64,
+    idle_pending: u64,
+    last_seq: u64,
+}
+
+impl EgressTally {
+    /// A command superseded by a newer one before it was sent (a late burst).
+    pub fn coalesced(&mut self) {
+        self.coalesced += 1;
+    }
+
+    /// One egress step whose frames were all written at `t_sent_ns`. `command_seq` is the
+    /// sequence number of the step's command (None: the step ran on its timeout without one),
+    /// `h` the header of the command the frames carry (its stage stamps are the hop's and the
+    /// end to end's start); `stopping`: the egress is shutting down (those steps are not
+    /// counted). A step whose frames left after the next cycle began (`period_ns` after the
+    /// acquisition) is a deadline miss, logged for the first ten.
+    pub fn step(
+        &mut self,
+        lat: &mut Latency,
+        command_seq: Option<u64>,
+        h: &Header,
+        t_sent_ns: u64,
+        period_ns: u64,
+        stopping: bool,
+    ) {
+        if stopping {
+            return;
+        }
+        let Some(seq) = command_seq else {
+            // Counted once a command follows (the steps after the master stopped are not).
+            if self.commands > 0 {
+                self.idle_pending += 1;
+            }
+            return;
+        };
+        self.commands += 1;
+        self.idle_steps += self.idle_pending;
+        self.idle_pending = 0;
+        if self.last_seq != 0 && seq > self.last_seq {
+            self.gaps += seq - self.last_seq - 1;
+        }
+        self.last_seq = self.last_seq.max(seq);
+        let hop = lat.ids.hops[microhand_types::sample::stage::EGRESS - 1];
+        lat.rec.record_interval(
+            hop,
+            h.t_stage_ns[microhand_types::sample::stage::TENDON],
+            t_sent_ns,
+        );
+        lat.rec
+            .record_interval(lat.ids.end_to_end, h.t_acquire_ns, t_sent_ns);
+        let e2e = t_sent_ns.saturating_sub(h.t_acquire_ns);
+        if e2e > period_ns {
+            self.deadline_misses += 1;
+            if self.deadline_misses <= 10 {
+                tracing::warn!(
+                    seq,
+                    e2e_us = e2e / 1000,
+                    "deadline miss: the cycle's frames left after the next cycle began"
+                );
+            }
+        }
+    }
+
+    /// The counters for [`Latency::finish`].
+    pub fn counters(&self) -> [(&'static str, u64); 5] {
+        [
+            ("cycles", self.commands),
+            ("deadline_misses", self.deadline_misses),
+            // Sequence gaps at the egress that are not commands it received and superseded.
+            ("lost", self.gaps.saturating_sub(self.coalesced)),
+            ("egress.idle_steps", self.idle_steps),
+            ("egress.coalesced", self.coalesced),
+        ]
     }
 }
 

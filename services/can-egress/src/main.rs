@@ -16,7 +16,9 @@
 
 use anyhow::Context;
 use clap::Parser;
-use microhand::shell::{self, Latency, ServiceArgs, StatusReporter, Waiter};
+use microhand::shell::{
+    self, EGRESS_STEP, EGRESS_TX, EgressTally, Latency, ServiceArgs, StatusReporter, Waiter,
+};
 use microhand_can::backend::{CanBackend, SocketCanBackend};
 use microhand_can::master::Phase;
 use microhand_can::{CanFrame, Egress, EgressInput, FrameList, Permit};
@@ -206,13 +208,9 @@ fn main() -> anyhow::Result<()> {
     let mut waiter = Waiter::new(&cfg, stage::EGRESS);
     // Besides its hop and the end to end: the step's compute time and the time to hand every
     // bus's frames to the backend.
-    let mut lat = Latency::new(&args.common, "can-egress", &["egress.step", "egress.tx"])?;
-    let (step_id, tx_id) = (lat.id("egress.step")?, lat.id("egress.tx")?);
-    let hop = lat.ids.hops[stage::EGRESS - 1];
-    let (mut commands, mut deadline_misses, mut lost, mut idle_steps) = (0u64, 0u64, 0u64, 0u64);
-    let mut last_cmd_seq = 0u64;
-    let mut idle_pending = 0u64;
-    let mut coalesced = 0u64;
+    let mut lat = Latency::new(&args.common, "can-egress", &[EGRESS_STEP, EGRESS_TX])?;
+    let (step_id, tx_id) = (lat.id(EGRESS_STEP)?, lat.id(EGRESS_TX)?);
+    let mut tally = EgressTally::default();
     // The rx lists hold frames received since the last step.
     let mut rx_pending = false;
     shell::apply_realtime_chain(&cfg, stage::EGRESS);
@@ -236,7 +234,7 @@ fn main() -> anyhow::Result<()> {
         while let Ok(Some(m)) = motors.receive() {
             // After a late burst only the newest command is sent (the older ones are counted).
             if command.is_some() {
-                coalesced += 1;
+                tally.coalesced();
             }
             command = Some(m);
         }
@@ -337,35 +335,14 @@ fn main() -> anyhow::Result<()> {
         fb.header = fb.header.stamped(stage::EGRESS, t_sent);
         let _ = feedback.send(fb);
         last_step = now;
-        match &command {
-            Some(c) if stopping_cycles == 0 => {
-                let h = &fb.header;
-                commands += 1;
-                idle_steps += idle_pending;
-                idle_pending = 0;
-                if last_cmd_seq != 0 && c.header.seq > last_cmd_seq {
-                    lost += c.header.seq - last_cmd_seq - 1;
-                }
-                last_cmd_seq = last_cmd_seq.max(c.header.seq);
-                lat.rec
-                    .record_interval(hop, h.t_stage_ns[stage::TENDON], t_sent);
-                lat.rec
-                    .record_interval(lat.ids.end_to_end, h.t_acquire_ns, t_sent);
-                if t_sent.saturating_sub(h.t_acquire_ns) > period {
-                    deadline_misses += 1;
-                    if deadline_misses <= 10 {
-                        tracing::warn!(
-                            seq = c.header.seq,
-                            e2e_us = t_sent.saturating_sub(h.t_acquire_ns) / 1000,
-                            "deadline miss: the cycle's frames left after the next cycle began"
-                        );
-                    }
-                }
-            }
-            // Counted once a command follows (the steps after the master stopped are not).
-            None if stopping_cycles == 0 && commands > 0 => idle_pending += 1,
-            _ => {}
-        }
+        tally.step(
+            &mut lat,
+            command.as_ref().map(|c| c.header.seq),
+            &fb.header,
+            t_sent,
+            period,
+            stopping_cycles > 0,
+        );
         waiter.done(&motors);
         // State-change logging only.
         if report.phase != last_phase {
@@ -421,17 +398,13 @@ fn main() -> anyhow::Result<()> {
     if log_dropped > 0 {
         tracing::warn!(log_dropped, "CAN log lines dropped (logger too slow)");
     }
-    lat.finish(&[
-        ("cycles", commands),
-        ("deadline_misses", deadline_misses),
-        // Sequence gaps at the egress that are not commands it received and superseded.
-        ("lost", lost.saturating_sub(coalesced)),
-        ("egress.idle_steps", idle_steps),
-        ("egress.coalesced", coalesced),
+    let mut counters = tally.counters().to_vec();
+    counters.extend([
         ("egress.steps", egress.counters().cycles),
         ("polled.can-egress", waiter.polled),
         ("poll_fallbacks.can-egress", waiter.fallbacks),
     ]);
+    lat.finish(&counters);
     tracing::info!(counters = ?egress.counters(), "CAN egress stopped (drives quick-stopped)");
     Ok(())
 }

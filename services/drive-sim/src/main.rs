@@ -60,7 +60,7 @@ fn main() -> anyhow::Result<()> {
     // The simulated drives run on this process's own time: a host stall that froze this
     // simulator is not a SYNC loss (a real drive does not stall with its controller's host);
     // a silent CAN egress while this process runs is detected as before.
-    let period_ns = u64::try_from(period.as_nanos()).unwrap_or(u64::MAX);
+    let period_ns = cfg.cycle_ns();
     let mut clock = MonitorClock::new(period_ns);
     while !shell::terminating(&term) {
         let started = monotonic_ns();

@@ -342,9 +342,10 @@ pub fn aligned_tick(nominal_ns: u64, anchor_ns: Option<u64>, period_ns: u64) -> 
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+
     #[test]
     fn ticks_snap_to_the_grid_after_the_acquisition() {
-        use super::aligned_tick;
         let p = 250_000;
         // On either side of a grid point (1.15 ms), within half a period.
         assert_eq!(aligned_tick(1_100_000, Some(1_000_000), p), 1_150_000);
@@ -365,7 +366,6 @@ mod tests {
             assert_eq!((a as i64 - (1_234_567 + 150_000)).rem_euclid(p as i64), 0);
         }
     }
-    use super::*;
 
     fn cfg() -> Config {
         Config::default_description().unwrap()

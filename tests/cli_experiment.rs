@@ -37,6 +37,10 @@ fn tracking_experiment_beats_table_1_and_leaves_nothing_behind() {
         // nothing; the experiment repeats it and says why. Accuracy is judged on a valid run.
         "--attempts",
         "3",
+        // Accuracy is what this test judges: wide watchdog deadlines (a host stall of this
+        // shared VM must not stop the run); the deadlines themselves are tests/faults.rs's.
+        "--config",
+        t.tolerant_config().to_str().unwrap(),
         "--prefix",
         &t.prefix,
         "--out",

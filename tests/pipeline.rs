@@ -15,19 +15,8 @@ use std::collections::HashMap;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-/// The default config with watchdog deadlines wide enough that a stall of this shared VM (up to
-/// tens of ms, see shared/design/iceoryx2-notes.md) does not latch an e-stop in the middle of a
-/// behaviour test; the fault tests use the default deadlines.
-fn tolerant_config(t: &TestEnv) -> std::path::PathBuf {
-    let text = include_str!("../config/microhand-a.toml")
-        .replace("stage_timeout_us = 3000 ", "stage_timeout_us = 50000 ")
-        .replace("permit_max_age_cycles = 2 ", "permit_max_age_cycles = 50 ")
-        .replace("sync_timeout_cycles = 5 ", "sync_timeout_cycles = 50 ");
-    t.write("tolerant.toml", &text)
-}
-
 fn up(t: &TestEnv, extra: &[&str]) -> Proc {
-    let cfg = tolerant_config(t);
+    let cfg = t.tolerant_config();
     let mut c = Command::new(env!("CARGO_BIN_EXE_microhand"));
     c.arg("up")
         .arg("--config")
@@ -48,7 +37,7 @@ fn cmd(t: &TestEnv, words: &[&str]) -> String {
     let mut c = Command::new(env!("CARGO_BIN_EXE_microhand"));
     c.arg("cmd")
         .arg("--config")
-        .arg(tolerant_config(t))
+        .arg(t.tolerant_config())
         .arg("--prefix")
         .arg(&t.prefix)
         .args(words);

@@ -56,6 +56,18 @@ impl TestEnv {
         p
     }
 
+    /// The default config with watchdog deadlines wide enough that a stall of this shared VM (up
+    /// to tens of ms, see shared/design/iceoryx2-notes.md) does not latch an e-stop in the
+    /// middle of a behaviour test, written as `tolerant.toml`; the fault tests use the default
+    /// deadlines.
+    pub fn tolerant_config(&self) -> PathBuf {
+        let text = include_str!("../../../config/microhand-a.toml")
+            .replace("stage_timeout_us = 3000 ", "stage_timeout_us = 50000 ")
+            .replace("permit_max_age_cycles = 2 ", "permit_max_age_cycles = 50 ")
+            .replace("sync_timeout_cycles = 5 ", "sync_timeout_cycles = 50 ");
+        self.write("tolerant.toml", &text)
+    }
+
     /// Asserts that no iceoryx2 node or service of this test's prefix is left behind.
     pub fn assert_no_ipc_left(&self) {
         let nodes = microhand_types::ipc::list_nodes(&self.prefix);

@@ -347,6 +347,15 @@ pub struct Watchdog {
     pub stage_timeout_us: u32,
     /// Watchdog period, µs (at most the pipeline cycle).
     pub period_us: u32,
+    /// A stage silent (no output) for longer than this latches the e-stop, ms (above
+    /// `stage_timeout_us`; dVRK's watchdog trips at 30 ms).
+    pub latch_after_ms: u32,
+    /// After a hold, motion resumes once every stage has been fresh for this many cycles
+    /// (1..=1000).
+    pub resume_after_cycles: u32,
+    /// More holds than this within a minute latch the e-stop: the host cannot run this
+    /// configuration (1..=100000).
+    pub max_holds_per_min: u32,
 }
 
 /// One-DOF two-port model of the master-slave loop (eqs. 28-37), for the stability analysis
@@ -877,6 +886,18 @@ impl Config {
                 "watchdog.stage_timeout_us",
                 "must be at least two cycles (one late sample is not a dead stage)",
             ));
+        }
+        if u64::from(w.latch_after_ms) * 1000 <= u64::from(w.stage_timeout_us) {
+            return Err(invalid(
+                "watchdog.latch_after_ms",
+                "must be above watchdog.stage_timeout_us (a hold comes before a latch)",
+            ));
+        }
+        if !(1..=1000).contains(&w.resume_after_cycles) {
+            return Err(invalid("watchdog.resume_after_cycles", "must be 1..=1000"));
+        }
+        if !(1..=100_000).contains(&w.max_holds_per_min) {
+            return Err(invalid("watchdog.max_holds_per_min", "must be 1..=100000"));
         }
         Ok(())
     }

@@ -36,8 +36,7 @@ fn up(t: &TestEnv, config: &std::path::Path, log: &std::path::Path) -> Proc {
         .arg(t.path("run"))
         .arg("--can-log")
         .arg(log)
-        .env("RUST_LOG", "info")
-        .env("MICROHAND_NO_BUILD", "1");
+        .env("RUST_LOG", "info");
     let mut p = Proc::spawn(c, None);
     p.wait_for_stdout("microhand-ready", Duration::from_secs(90));
     p

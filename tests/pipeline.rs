@@ -26,8 +26,7 @@ fn up(t: &TestEnv, extra: &[&str]) -> Proc {
         .arg("--run-dir")
         .arg(t.path("run"))
         .args(extra)
-        .env("RUST_LOG", "info")
-        .env("MICROHAND_NO_BUILD", "1");
+        .env("RUST_LOG", "info");
     let mut p = Proc::spawn(c, None);
     p.wait_for_stdout("microhand-ready", Duration::from_secs(90));
     p

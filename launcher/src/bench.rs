@@ -22,12 +22,16 @@
 //! A benchmark, not a test: it reports and exits 0 whenever every segment ran and stopped
 //! cleanly, whatever the figures.
 
-use crate::supervisor::{self, Pipeline, ProcSpec};
+use crate::service::TransportKind;
+use crate::supervisor::{self, Layout, Pipeline};
 use anyhow::{Context, bail};
 use microhand_latency::recorder::{ACQUIRE_TO_MASTER, CYCLE_PERIOD, END_TO_END, HOP_NAMES};
 use microhand_latency::svg::{Series, percentile_plot};
 use microhand_latency::{HistSummary, HistogramSet, merge, read_dumps};
-use microhand_types::config::{Config, MasterSource};
+use microhand_runtime::Role;
+use microhand_runtime::latency::{EGRESS_STEP, EGRESS_TX};
+use microhand_runtime::process;
+use microhand_types::config::{Config, MasterSource, RawConfig};
 use microhand_types::ipc;
 use serde_json::{Value, json};
 use std::collections::BTreeMap;
@@ -35,17 +39,6 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
-
-/// Which transports a bench runs.
-#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Transports {
-    /// iceoryx2 and the socket baseline, alternating.
-    Both,
-    /// Only the iceoryx2 pipeline.
-    Iceoryx2,
-    /// Only the socket baseline.
-    Sockets,
-}
 
 /// `microhand bench` arguments.
 #[derive(clap::Args, Debug, Clone)]
@@ -74,28 +67,13 @@ pub struct BenchArgs {
     /// Alternating segments per transport.
     #[arg(long, default_value_t = 3)]
     pub segments: u32,
-    /// Which transports to run.
-    #[arg(long, value_enum, default_value_t = Transports::Both)]
-    pub transports: Transports,
+    /// Which transports to run, in each round of segments: iceoryx2 (the product), sockets
+    /// (the same processes over Unix datagram sockets), local (every stage in one thread).
+    #[arg(long, value_enum, value_delimiter = ',', default_values_t = vec![TransportKind::Iceoryx2, TransportKind::Sockets, TransportKind::Local])]
+    pub transports: Vec<TransportKind>,
     /// iceoryx2 service prefix (default: `bench<pid>`; each segment appends its own suffix).
     #[arg(long)]
     pub prefix: Option<String>,
-}
-
-/// The two transports.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Transport {
-    Iceoryx2,
-    Sockets,
-}
-
-impl Transport {
-    fn name(self) -> &'static str {
-        match self {
-            Transport::Iceoryx2 => "iceoryx2",
-            Transport::Sockets => "sockets",
-        }
-    }
 }
 
 /// The histograms reported, in table order: (name, label).
@@ -106,14 +84,8 @@ const REPORTED: [(&str, &str); 9] = [
     (HOP_NAMES[1], "hop teleop -> slave IK"),
     (HOP_NAMES[2], "hop slave IK -> tendon"),
     (HOP_NAMES[3], "hop tendon -> egress (frames written)"),
-    (
-        crate::shell::EGRESS_STEP,
-        "  of which egress step (compute)",
-    ),
-    (
-        crate::shell::EGRESS_TX,
-        "  of which egress CAN write (all buses)",
-    ),
+    (EGRESS_STEP, "  of which egress step (compute)"),
+    (EGRESS_TX, "  of which egress CAN write (all buses)"),
     (CYCLE_PERIOD, "master cycle period"),
 ];
 
@@ -247,41 +219,12 @@ struct SegmentResult {
     cpu: Vec<(String, ProcCpu)>,
 }
 
-/// Sets `key` (dotted) to the TOML `value` in `table`.
-fn set_key(table: &mut toml::Table, key: &str, value: &str) -> anyhow::Result<()> {
-    let parsed: toml::Value = match toml::from_str::<toml::Table>(&format!("v = {value}")) {
-        Ok(mut t) => t.remove("v").context("no value")?,
-        Err(_) => toml::Value::String(value.to_string()),
-    };
-    let mut parts: Vec<&str> = key.split('.').collect();
-    let last = parts.pop().filter(|l| !l.is_empty()).context("empty key")?;
-    let mut t = table;
-    for p in parts {
-        t = t
-            .get_mut(p)
-            .and_then(toml::Value::as_table_mut)
-            .with_context(|| format!("--set {key}: no section {p:?}"))?;
-    }
-    if !t.contains_key(last) {
-        bail!("--set {key}: no such key");
-    }
-    t.insert(last.to_string(), parsed);
-    Ok(())
-}
-
 /// The bench's configuration: the file, `--rate`, `--set`, a synthetic master; validated, and
 /// the CAN bus load checked at the rate. Returns it with notes on what was adjusted.
 fn bench_config(args: &BenchArgs) -> anyhow::Result<(Config, Vec<String>)> {
-    let base = Config::load(args.config.as_deref())?;
-    let mut table: toml::Table = toml::from_str(&toml::to_string(&base)?)?;
+    let mut cfg = RawConfig::read(args.config.as_deref())?;
+    cfg.set_all(&args.set)?;
     let mut notes = Vec::new();
-    for s in &args.set {
-        let (k, v) = s
-            .split_once('=')
-            .with_context(|| format!("--set {s:?}: expected KEY=VALUE"))?;
-        set_key(&mut table, k.trim(), v.trim())?;
-    }
-    let mut cfg = Config::parse(&toml::to_string(&table)?, Path::new("<bench>"))?;
     if let Some(hz) = args.rate {
         if !(hz.is_finite() && hz > 0.0) {
             bail!("--rate must be a positive number of Hz");
@@ -322,7 +265,7 @@ fn bench_config(args: &BenchArgs) -> anyhow::Result<(Config, Vec<String>)> {
         }
     }
     cfg.master_acquisition.source = MasterSource::Synthetic;
-    cfg.validate()?;
+    let cfg = cfg.validate()?;
     microhand_can::busload::check(&cfg).with_context(|| {
         format!(
             "CAN bus load at {:.0} Hz (the drive simulators run the real bus timing)",
@@ -332,27 +275,10 @@ fn bench_config(args: &BenchArgs) -> anyhow::Result<(Config, Vec<String>)> {
     Ok((cfg, notes))
 }
 
-/// The socket baseline's processes, downstream first (each connects to the next one's socket).
-fn socket_specs(socket_dir: &Path) -> Vec<ProcSpec> {
-    ["can-egress", "tendon", "slave-ik", "teleop", "master"]
-        .iter()
-        .map(|role| ProcSpec {
-            role: (*role).to_string(),
-            bin: "microhand-uds-stage",
-            args: vec![
-                "--role".into(),
-                (*role).to_string(),
-                "--socket-dir".into(),
-                socket_dir.display().to_string(),
-            ],
-        })
-        .collect()
-}
-
 /// Runs one segment and returns the merged histograms of its processes.
 fn segment(
     cfg: &Config,
-    transport: Transport,
+    transport: TransportKind,
     index: u32,
     seconds: f64,
     out: &Path,
@@ -364,22 +290,19 @@ fn segment(
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).with_context(|| format!("{}", dir.display()))?;
     let latency_dir = dir.join("latency");
-    let mut cfg = cfg.clone();
     let prefix = format!("{}s{index}", cfg.pipeline.service_prefix);
-    cfg.pipeline.service_prefix = prefix.clone();
+    let cfg = cfg.with(|r| r.pipeline.service_prefix = prefix.clone())?;
     let config_path = dir.join("config.toml");
     std::fs::write(&config_path, toml::to_string(&cfg)?)?;
-    let specs = match transport {
-        Transport::Iceoryx2 => {
-            ipc::remove_stale(&prefix);
-            supervisor::process_specs(&cfg, None)
-        }
-        Transport::Sockets => {
-            let sock = dir.join("sock");
-            std::fs::create_dir_all(&sock)?;
-            socket_specs(&sock)
-        }
+    if transport == TransportKind::Iceoryx2 {
+        ipc::remove_stale(&prefix);
+    }
+    let layout = Layout {
+        transport,
+        socket_dir: (transport == TransportKind::Sockets).then(|| dir.join("sock")),
+        can_log: None,
     };
+    let specs = supervisor::process_specs(&cfg, &layout);
     tracing::info!(
         transport = transport.name(),
         segment = index,
@@ -395,7 +318,7 @@ fn segment(
     let mut failed = None;
     while start.elapsed().as_secs_f64() < seconds {
         std::thread::sleep(Duration::from_millis(20));
-        if crate::shell::terminating(term) {
+        if process::terminating(term) {
             failed = Some("interrupted".to_string());
             break;
         }
@@ -411,7 +334,7 @@ fn segment(
         .filter_map(|((role, pid), b)| Some((role.clone(), ProcCpu::read(*pid)?.delta(b?))))
         .collect();
     let results = pipeline.stop();
-    if transport == Transport::Iceoryx2 {
+    if transport == TransportKind::Iceoryx2 {
         ipc::remove_stale(&prefix);
     }
     if let Some(f) = failed {
@@ -462,15 +385,7 @@ fn hist_json(set: &HistogramSet, name: &str) -> Value {
 /// run-queue wait µs per cycle, voluntary and involuntary context switches per cycle), in
 /// pipeline order.
 fn cpu_table(m: &Measured, cycles_per_s: f64) -> Vec<(String, f64, f64, f64, f64, f64)> {
-    let order = |r: &str| match r {
-        "master" => 0,
-        "teleop" => 1,
-        "slave-ik" => 2,
-        "tendon" => 3,
-        "can-egress" => 4,
-        "watchdog" => 5,
-        _ => 6,
-    };
+    let order = |r: &str| Role::parse(r).map_or(u8::MAX, |r| r.stop_rank());
     let mut out: Vec<_> = m
         .cpu
         .iter()
@@ -542,7 +457,7 @@ fn fmt_us(v: f64) -> String {
 }
 
 /// The printed report.
-fn table(cfg: &Config, notes: &[String], results: &[(Transport, Measured)]) -> String {
+fn table(cfg: &Config, notes: &[String], results: &[(TransportKind, Measured)]) -> String {
     let p = &cfg.pipeline;
     let hz = 1e6 / f64::from(p.cycle_period_us);
     let mut s = String::new();
@@ -564,13 +479,13 @@ fn table(cfg: &Config, notes: &[String], results: &[(Transport, Measured)]) -> S
     }
     let _ = writeln!(
         s,
-        "  scheduling (both): {}, mlockall {}, chain CPUs {:?} ({:?}), support CPUs {:?}, CPU wake-up limit {}",
+        "  scheduling (every transport): {}, mlockall {}, chain CPUs {:?} ({:?}), support CPUs {:?}, CPU wake-up limit {}",
         if p.realtime_priority == 0 {
             "SCHED_OTHER".to_string()
         } else if p.chain_priority_step == 0 {
             format!("SCHED_FIFO {}", p.realtime_priority)
         } else {
-            let pr = |k: usize| crate::shell::chain_priority(cfg, k);
+            let pr = |k: usize| microhand_runtime::role::CHAIN[k].priority(cfg);
             format!(
                 "SCHED_FIFO master {} teleop {} slave-ik {} tendon {} egress {}, after publishing {}, drive sims {}",
                 pr(0),
@@ -594,7 +509,7 @@ fn table(cfg: &Config, notes: &[String], results: &[(Transport, Measured)]) -> S
     );
     let _ = writeln!(
         s,
-        "  iceoryx2 wait: {:?} (window {} µs, budget {} µs); sockets: blocking recv",
+        "  iceoryx2 and local wait: {:?} (window {} µs, budget {} µs); sockets: blocking wait on the socket",
         p.wait_strategy, p.poll_window_us, p.poll_budget_us
     );
     for n in notes {
@@ -606,7 +521,7 @@ fn table(cfg: &Config, notes: &[String], results: &[(Transport, Measured)]) -> S
         let _ = write!(s, " {title:>8}");
     }
     let _ = writeln!(s, " {:>8} {:>9}", "max", "n");
-    let get = |t: Transport, name: &str| {
+    let get = |t: TransportKind, name: &str| {
         results
             .iter()
             .find(|(x, _)| *x == t)
@@ -626,14 +541,17 @@ fn table(cfg: &Config, notes: &[String], results: &[(Transport, Measured)]) -> S
             };
             let _ = writeln!(s, " {:>8} {:>9}", fmt_us(max), h.hist.len());
         }
-        if let (Some(a), Some(b)) = (
-            get(Transport::Iceoryx2, name),
-            get(Transport::Sockets, name),
-        ) && name != CYCLE_PERIOD
-            && !a.hist.is_empty()
-            && !b.hist.is_empty()
-        {
-            let _ = write!(s, "{:<40} {:<9}", "", "ratio");
+        for (other, label) in [
+            (TransportKind::Sockets, "/sockets"),
+            (TransportKind::Local, "/local"),
+        ] {
+            let (Some(a), Some(b)) = (get(TransportKind::Iceoryx2, name), get(other, name)) else {
+                continue;
+            };
+            if name == CYCLE_PERIOD || a.hist.is_empty() || b.hist.is_empty() {
+                continue;
+            }
+            let _ = write!(s, "{:<40} {:<9}", "ratio iceoryx2", label);
             for (q, _, _) in PERCENTILES {
                 let _ = write!(
                     s,
@@ -648,7 +566,7 @@ fn table(cfg: &Config, notes: &[String], results: &[(Transport, Measured)]) -> S
             );
         }
     }
-    if let Some(h) = get(Transport::Iceoryx2, HOP_NAMES[4]) {
+    if let Some(h) = get(TransportKind::Iceoryx2, HOP_NAMES[4]) {
         let _ = write!(
             s,
             "{:<40} {:<9}",
@@ -721,7 +639,7 @@ fn table(cfg: &Config, notes: &[String], results: &[(Transport, Measured)]) -> S
 
 /// Runs `microhand bench`. Returns the exit code.
 pub fn run(args: &BenchArgs) -> anyhow::Result<i32> {
-    let (mut cfg, notes) = bench_config(args)?;
+    let (cfg, notes) = bench_config(args)?;
     if !(args.duration.is_finite() && args.duration > 0.0) || args.segments == 0 {
         bail!("--duration must be > 0 s and --segments > 0");
     }
@@ -729,24 +647,27 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<i32> {
         .prefix
         .clone()
         .unwrap_or_else(|| format!("bench{}", std::process::id()));
-    cfg.pipeline.service_prefix = prefix.clone();
-    cfg.validate()?;
+    let cfg = cfg.with(|r| r.pipeline.service_prefix = prefix.clone())?;
     let out = args
         .out
         .clone()
         .unwrap_or_else(|| std::env::temp_dir().join(format!("microhand-bench-{prefix}")));
     std::fs::create_dir_all(&out).with_context(|| format!("output dir {}", out.display()))?;
     std::fs::write(out.join("config.toml"), toml::to_string(&cfg)?)?;
-    // Held for every segment of both transports.
-    let _wakeup_latency = crate::shell::hold_cpu_wakeup_latency(&cfg);
-    let transports: Vec<Transport> = match args.transports {
-        Transports::Both => vec![Transport::Iceoryx2, Transport::Sockets],
-        Transports::Iceoryx2 => vec![Transport::Iceoryx2],
-        Transports::Sockets => vec![Transport::Sockets],
-    };
+    // Held for every segment of every transport.
+    let _wakeup_latency = process::hold_cpu_wakeup_latency(&cfg);
+    let mut transports: Vec<TransportKind> = Vec::new();
+    for t in &args.transports {
+        if !transports.contains(t) {
+            transports.push(*t);
+        }
+    }
+    if transports.is_empty() {
+        bail!("--transports names no transport");
+    }
     let seg_s = args.duration / f64::from(args.segments);
-    let term = crate::shell::termination_flag()?;
-    let mut results: Vec<(Transport, Measured, Vec<HistogramSet>)> = transports
+    let term = process::termination_flag()?;
+    let mut results: Vec<(TransportKind, Measured, Vec<HistogramSet>)> = transports
         .iter()
         .map(|t| (*t, Measured::default(), Vec::new()))
         .collect();
@@ -762,7 +683,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<i32> {
             m.seconds += seg_s;
         }
     }
-    let mut done: Vec<(Transport, Measured)> = Vec::new();
+    let mut done: Vec<(TransportKind, Measured)> = Vec::new();
     for (t, mut m, sets) in results {
         m.merged = merge(&sets)?;
         m.merged.write_report(&out.join(t.name()))?;
@@ -793,10 +714,13 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<i32> {
     for (t, m) in &done {
         doc.insert(t.name().into(), transport_json(m, hz));
     }
-    if let (Some((_, a)), Some((_, b))) = (
-        done.iter().find(|(t, _)| *t == Transport::Iceoryx2),
-        done.iter().find(|(t, _)| *t == Transport::Sockets),
-    ) {
+    for other in [TransportKind::Sockets, TransportKind::Local] {
+        let (Some((_, a)), Some((_, b))) = (
+            done.iter().find(|(t, _)| *t == TransportKind::Iceoryx2),
+            done.iter().find(|(t, _)| *t == other),
+        ) else {
+            continue;
+        };
         let mut ratio = serde_json::Map::new();
         for (name, _) in REPORTED {
             if let (Some(x), Some(y)) = (a.merged.get(name), b.merged.get(name)) {
@@ -817,7 +741,10 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<i32> {
                 ratio.insert(name.into(), Value::Object(r));
             }
         }
-        doc.insert("ratio_iceoryx2_over_sockets".into(), Value::Object(ratio));
+        doc.insert(
+            format!("ratio_iceoryx2_over_{}", other.name()),
+            Value::Object(ratio),
+        );
     }
     doc.insert(
         "settings".into(),
@@ -859,18 +786,6 @@ mod tests {
     use super::*;
 
     #[test]
-    fn set_key_sets_known_keys_only() {
-        let mut t: toml::Table =
-            toml::from_str("[pipeline]\na = 1\nb = \"x\"\n").unwrap_or_default();
-        assert!(set_key(&mut t, "pipeline.a", "[1, 2]").is_ok());
-        assert!(set_key(&mut t, "pipeline.b", "event").is_ok());
-        assert!(set_key(&mut t, "pipeline.c", "1").is_err());
-        assert!(set_key(&mut t, "nosuch.a", "1").is_err());
-        assert_eq!(t["pipeline"]["a"].as_array().map(Vec::len), Some(2));
-        assert_eq!(t["pipeline"]["b"].as_str(), Some("event"));
-    }
-
-    #[test]
     fn rate_and_bus_load() {
         let args = |rate: f64, set: &[&str]| BenchArgs {
             duration: 1.0,
@@ -880,7 +795,7 @@ mod tests {
             json: None,
             out: None,
             segments: 1,
-            transports: Transports::Both,
+            transports: vec![TransportKind::Iceoryx2, TransportKind::Sockets],
             prefix: None,
         };
         let (cfg, _) = bench_config(&args(1000.0, &["pipeline.wait_strategy=event"]))

@@ -300,9 +300,10 @@ pub fn run_trials(
 ) -> anyhow::Result<Vec<Trial>> {
     let mut obs = Observer::new(cfg)?;
     let roles: Vec<String> = if args.roles.is_empty() {
-        crate::console::roles(cfg)
+        microhand_runtime::Role::all(cfg)
             .into_iter()
-            .filter(|r| cfg.supervision.policy(r) == RestartPolicy::OnFailure)
+            .filter(|r| r.restart_policy(cfg) == RestartPolicy::OnFailure)
+            .map(|r| r.name().to_string())
             .collect()
     } else {
         args.roles.clone()

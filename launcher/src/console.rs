@@ -9,9 +9,9 @@ use std::time::Duration;
 
 /// The roles of a configuration's processes.
 pub fn roles(cfg: &Config) -> Vec<String> {
-    crate::supervisor::process_specs(cfg, None)
+    microhand_runtime::Role::all(cfg)
         .into_iter()
-        .map(|s| s.role)
+        .map(|r| r.name().to_string())
         .collect()
 }
 

@@ -42,7 +42,7 @@
 use anyhow::{Context, bail};
 use microhand_latency::svg::escape;
 use microhand_tendon::stage::FeedbackDecoder;
-use microhand_types::config::{Config, MasterSource};
+use microhand_types::config::{MasterSource, RawConfig};
 use microhand_types::ipc::{self, Inlet};
 use microhand_types::sample::{DRIVES_PER_ARM, FeedbackSample, JointSample, flags};
 use std::collections::HashMap;
@@ -694,7 +694,7 @@ fn record(
 }
 
 fn shell_terminating(term: &std::sync::atomic::AtomicBool) -> bool {
-    crate::shell::terminating(term)
+    microhand_runtime::process::terminating(term)
 }
 
 /// Starts `microhand up` (this very binary) on `prefix` with the washer script; returns the child
@@ -742,7 +742,7 @@ fn start_up(
     if let Some(out) = child.stdout.take() {
         std::thread::spawn(move || {
             for line in BufReader::new(out).lines().map_while(Result::ok) {
-                if line.trim() == crate::shell::READY_LINE {
+                if line.trim() == microhand_runtime::process::READY_LINE {
                     let _ = tx.send(());
                 }
             }
@@ -858,15 +858,15 @@ pub fn tracking(args: &TrackingArgs, out: &mut dyn std::io::Write) -> anyhow::Re
     if !(args.duration.is_finite() && args.duration > 0.0) {
         bail!("--duration must be a positive number of seconds");
     }
-    let mut cfg = Config::load(args.config.as_deref())?;
+    let mut raw = RawConfig::read(args.config.as_deref())?;
     let prefix = args
         .prefix
         .clone()
         .unwrap_or_else(|| format!("exp{}", std::process::id()));
-    cfg.pipeline.service_prefix = prefix.clone();
-    cfg.master_acquisition.source = MasterSource::Synthetic;
-    cfg.master_acquisition.synthetic_script = "washer".into();
-    cfg.validate()?;
+    raw.pipeline.service_prefix = prefix.clone();
+    raw.master_acquisition.source = MasterSource::Synthetic;
+    raw.master_acquisition.synthetic_script = "washer".into();
+    let cfg = raw.validate()?;
     let cycle_s = f64::from(cfg.pipeline.cycle_period_us) * 1e-6;
     let cycles = (args.duration / cycle_s).round() as u64;
     let decoder = FeedbackDecoder::new(&cfg)?;
@@ -891,7 +891,7 @@ pub fn tracking(args: &TrackingArgs, out: &mut dyn std::io::Write) -> anyhow::Re
             "removed resources of dead processes of an earlier run"
         );
     }
-    let term = crate::shell::termination_flag()?;
+    let term = microhand_runtime::process::termination_flag()?;
     let log = args.out.join("up.log");
     let mut invalid_attempts: Vec<String> = Vec::new();
     let mut last: Option<(Analysis, Option<String>)> = None;
@@ -1004,6 +1004,7 @@ pub fn tracking(args: &TrackingArgs, out: &mut dyn std::io::Write) -> anyhow::Re
 #[cfg(test)]
 mod tests {
     use super::*;
+    use microhand_types::config::Config;
     use microhand_types::sample::{DriveFeedback, Header, JointArm};
 
     fn cfg() -> Config {

@@ -1,6 +1,7 @@
-//! The `microhand` command line and the shared shell of the service processes.
+//! The `microhand` command line: one binary for every tool and every process of the pipeline.
 //!
-//! * [`shell`]: what every service binary shares (arguments, logging, signals, readiness, status);
+//! * [`service`]: `microhand service <role>`, the processes of the pipeline (their loop is the
+//!   runtime's, `microhand-runtime`; their computation the service libraries');
 //! * [`supervisor`]: `microhand up`, starting, watching and stopping the pipeline;
 //! * [`console`]: `microhand status` and `microhand cmd`;
 //! * [`kinematics_cli`], [`stability_cli`]: the offline tools.
@@ -10,6 +11,6 @@ pub mod chaos;
 pub mod console;
 pub mod experiment;
 pub mod kinematics_cli;
-pub mod shell;
+pub mod service;
 pub mod stability_cli;
 pub mod supervisor;

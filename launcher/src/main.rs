@@ -1,8 +1,8 @@
 //! `microhand`: the MicroHand command line. See `microhand --help`.
 
 use clap::{Parser, Subcommand};
-use microhand::{console, kinematics_cli, stability_cli, supervisor};
-use microhand_types::config::Config;
+use microhand::{console, kinematics_cli, service, stability_cli, supervisor};
+use microhand_types::config::{Config, RawConfig};
 use std::path::PathBuf;
 
 #[derive(Parser, Debug)]
@@ -21,6 +21,8 @@ struct Cli {
 enum Cmd {
     /// Start the whole pipeline (default: built-in config, synthetic master, simulated drives).
     Up(supervisor::UpArgs),
+    /// One process of the pipeline (started by `microhand up`, not by hand).
+    Service(service::ServiceArgs),
     /// List each process of a running pipeline: alive or dead, cycles, age of its last output.
     Status {
         /// Configuration file of the running pipeline.
@@ -93,16 +95,15 @@ enum ConfigCmd {
 }
 
 fn load(config: &Option<PathBuf>, prefix: &Option<String>) -> anyhow::Result<Config> {
-    let mut cfg = Config::load(config.as_deref())?;
+    let mut raw = RawConfig::read(config.as_deref())?;
     if let Some(p) = prefix {
-        cfg.pipeline.service_prefix = p.clone();
-        cfg.validate()?;
+        raw.pipeline.service_prefix = p.clone();
     }
-    Ok(cfg)
+    Ok(raw.validate()?)
 }
 
 fn main() -> std::process::ExitCode {
-    let _log = microhand::shell::init_logging("microhand");
+    let _log = microhand_runtime::process::init_logging("microhand");
     let cli = Cli::parse();
     match run(cli) {
         Ok(code) => std::process::ExitCode::from(code),
@@ -117,6 +118,10 @@ fn run(cli: Cli) -> anyhow::Result<u8> {
     let stdout = std::io::stdout();
     match cli.cmd {
         Cmd::Up(args) => Ok(u8::try_from(supervisor::up(&args)?).unwrap_or(1)),
+        Cmd::Service(args) => {
+            service::run(&args)?;
+            Ok(0)
+        }
         Cmd::Status { config, prefix } => {
             let cfg = load(&config, &prefix)?;
             Ok(if console::status(&cfg, &mut stdout.lock())? {

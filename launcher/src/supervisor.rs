@@ -8,11 +8,13 @@
 //! watchdog last). If the launcher itself is killed, the kernel sends SIGTERM to every child
 //! (PDEATHSIG), so no pipeline keeps running unsupervised.
 
-use crate::shell;
+use crate::service::TransportKind;
 use anyhow::{Context, bail};
-use microhand_types::config::{Config, MasterSource, RestartPolicy};
+use microhand_runtime::Role;
+use microhand_runtime::process::{self, READY_LINE};
+use microhand_types::config::{Config, MasterSource, RawConfig, RestartPolicy};
 use microhand_types::ipc;
-use std::io::{BufRead, BufReader};
+use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
@@ -24,6 +26,10 @@ pub struct UpArgs {
     /// Configuration file (default: the built-in config/microhand-a.toml).
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// Override one configuration key, `SECTION.KEY=VALUE` (VALUE in TOML syntax, e.g.
+    /// `watchdog.stage_timeout_us=5000`, `pipeline.chain_cpus=[]`); repeatable.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
     /// Run for this many seconds, then stop (default: until Ctrl-C or SIGTERM).
     #[arg(long)]
     pub duration: Option<f64>,
@@ -40,95 +46,109 @@ pub struct UpArgs {
     /// Override `pipeline.service_prefix` (isolates concurrent runs, e.g. in tests).
     #[arg(long)]
     pub prefix: Option<String>,
+    /// How the processes exchange samples: iceoryx2 (the product), sockets (the classic
+    /// design), local (every stage in one thread of one process).
+    #[arg(long, value_enum, default_value_t = TransportKind::Iceoryx2)]
+    pub transport: TransportKind,
 }
 
-/// One pipeline process.
+/// One process of a pipeline: `microhand service <args>`.
 #[derive(Debug, Clone)]
 pub struct ProcSpec {
-    /// Role (node name suffix).
-    pub role: String,
-    /// Binary name.
-    pub bin: &'static str,
-    /// Extra arguments.
+    /// Name in logs and reports (the role's name, or `all` for the one-thread pipeline).
+    pub name: String,
+    /// The role (None for the one-thread pipeline).
+    pub role: Option<Role>,
+    /// Arguments after `microhand service`.
     pub args: Vec<String>,
 }
 
-/// The processes in start order.
-pub fn process_specs(cfg: &Config, can_log: Option<&Path>) -> Vec<ProcSpec> {
-    // Start order: the watchdog first; the stages that wait for input; then the drives and the
-    // CAN egress, which starts SYNC (from then on few processes start, so start-up churn cannot
-    // delay a SYNC); the master, which paces everything, last.
-    let mut v = vec![ProcSpec {
-        role: "watchdog".into(),
-        bin: "microhand-watchdog",
-        args: vec![],
-    }];
-    for (role, bin) in [
-        ("tendon", "microhand-tendon"),
-        ("slave-ik", "microhand-slave-ik"),
-        ("teleop", "microhand-teleop"),
-    ] {
-        v.push(ProcSpec {
-            role: role.into(),
-            bin,
-            args: vec![],
-        });
-    }
-    if cfg.can.backend == microhand_types::config::CanBackend::Sim {
-        for b in 0..cfg.can.bus.len() {
-            v.push(ProcSpec {
-                role: format!("drive-sim-{b}"),
-                bin: "microhand-drive-sim",
-                args: vec!["--bus".into(), b.to_string()],
-            });
-        }
-    }
-    let mut egress_args = vec![];
-    if let Some(p) = can_log {
-        egress_args.push("--can-log".into());
-        egress_args.push(p.display().to_string());
-    }
-    v.push(ProcSpec {
-        role: "can-egress".into(),
-        bin: "microhand-can-egress",
-        args: egress_args,
-    });
-    v.push(ProcSpec {
-        role: "master".into(),
-        bin: "microhand-master",
-        args: vec![],
-    });
-    v
+/// How a pipeline's processes are laid out.
+#[derive(Debug, Clone, Default)]
+pub struct Layout {
+    /// The transport.
+    pub transport: TransportKind,
+    /// The sockets' directory (`sockets`).
+    pub socket_dir: Option<PathBuf>,
+    /// The CAN egress's candump log.
+    pub can_log: Option<PathBuf>,
 }
 
-/// Applies the command-line overrides and validates the result.
-pub fn effective_config(args: &UpArgs) -> anyhow::Result<Config> {
-    let mut cfg = Config::load(args.config.as_deref())?;
-    if let Some(p) = &args.prefix {
-        cfg.pipeline.service_prefix = p.clone();
+/// The processes of a pipeline in start order ([`Role::all`]); with the local transport, the
+/// one process that runs them all.
+pub fn process_specs(cfg: &Config, layout: &Layout) -> Vec<ProcSpec> {
+    let mut common = vec![
+        "--transport".to_string(),
+        layout.transport.name().to_string(),
+    ];
+    if let Some(d) = &layout.socket_dir {
+        common.push("--socket-dir".into());
+        common.push(d.display().to_string());
     }
+    let can_log = |args: &mut Vec<String>| {
+        if let Some(p) = &layout.can_log {
+            args.push("--can-log".into());
+            args.push(p.display().to_string());
+        }
+    };
+    if layout.transport == TransportKind::Local {
+        let mut args = vec!["all".to_string()];
+        args.extend(common);
+        can_log(&mut args);
+        return vec![ProcSpec {
+            name: "all".into(),
+            role: None,
+            args,
+        }];
+    }
+    Role::all(cfg)
+        .into_iter()
+        .map(|role| {
+            let mut args = vec![role.name().to_string()];
+            args.extend(common.iter().cloned());
+            if role == Role::CanEgress {
+                can_log(&mut args);
+            }
+            ProcSpec {
+                name: role.name().to_string(),
+                role: Some(role),
+                args,
+            }
+        })
+        .collect()
+}
+
+/// Applies the command-line overrides (typed, through [`RawConfig::set`]) and validates.
+pub fn effective_config(args: &UpArgs) -> anyhow::Result<Config> {
+    let mut raw = RawConfig::read(args.config.as_deref())?;
+    if let Some(p) = &args.prefix {
+        raw.pipeline.service_prefix = p.clone();
+    }
+    let ma = &mut raw.master_acquisition;
     match args.source.as_slice() {
         [] => {}
-        [k] if k == "synthetic" => cfg.master_acquisition.source = MasterSource::Synthetic,
+        [k] if k == "synthetic" => ma.source = MasterSource::Synthetic,
         [k, s] if k == "synthetic" => {
-            cfg.master_acquisition.source = MasterSource::Synthetic;
-            cfg.master_acquisition.synthetic_script = s.clone();
+            ma.source = MasterSource::Synthetic;
+            ma.synthetic_script = s.clone();
         }
         [k, f] if k == "replay" => {
-            cfg.master_acquisition.source = MasterSource::Replay;
-            cfg.master_acquisition.replay_file = std::fs::canonicalize(f)
+            ma.source = MasterSource::Replay;
+            ma.replay_file = std::fs::canonicalize(f)
                 .with_context(|| format!("replay file {f}"))?
                 .display()
                 .to_string();
         }
         [k, a] if k == "udp" => {
-            cfg.master_acquisition.source = MasterSource::Udp;
-            cfg.master_acquisition.udp_bind = a.clone();
+            ma.source = MasterSource::Udp;
+            ma.udp_bind = a.clone();
         }
         other => {
             bail!("--source takes `synthetic [SCRIPT]`, `replay FILE` or `udp ADDR`, not {other:?}")
         }
     }
+    raw.set_all(&args.set)?;
+    let cfg = raw.validate()?;
     if microhand_master::synthetic::Script::by_name(&cfg.master_acquisition.synthetic_script)
         .is_none()
     {
@@ -138,65 +158,7 @@ pub fn effective_config(args: &UpArgs) -> anyhow::Result<Config> {
             microhand_master::synthetic::NAMES
         );
     }
-    cfg.validate()?;
     Ok(cfg)
-}
-
-/// Makes sure every service binary exists next to the launcher and is not older than it.
-///
-/// `cargo run` builds only the binary it runs, so when the launcher was started by cargo (the
-/// `CARGO` variable is set) and a sibling is missing or stale, it asks the same cargo to build the
-/// launcher package's binaries, in the launcher's own profile. Started any other way, a missing
-/// binary is an error that says how to build it.
-fn ensure_binaries(bin_dir: &Path, specs: &[ProcSpec]) -> anyhow::Result<()> {
-    let me = std::env::current_exe()?;
-    let my_time = std::fs::metadata(&me).and_then(|m| m.modified()).ok();
-    let stale = specs.iter().any(|s| {
-        let t = std::fs::metadata(bin_dir.join(s.bin))
-            .and_then(|m| m.modified())
-            .ok();
-        match (t, my_time) {
-            (None, _) => true,
-            (Some(t), Some(mine)) => t < mine,
-            (Some(_), None) => false,
-        }
-    });
-    // Tests and scripted runs that built everything themselves set MICROHAND_NO_BUILD.
-    if !stale || std::env::var_os("MICROHAND_NO_BUILD").is_some() {
-        return Ok(());
-    }
-    let (Ok(cargo), Ok(manifest_dir)) =
-        (std::env::var("CARGO"), std::env::var("CARGO_MANIFEST_DIR"))
-    else {
-        let missing: Vec<&str> = specs
-            .iter()
-            .map(|s| s.bin)
-            .filter(|b| !bin_dir.join(b).exists())
-            .collect();
-        if missing.is_empty() {
-            return Ok(());
-        }
-        bail!(
-            "missing service binaries {missing:?} in {}: build them with `cargo build --release`",
-            bin_dir.display()
-        );
-    };
-    let release = bin_dir.file_name().is_some_and(|n| n == "release");
-    tracing::info!(
-        "building the service binaries (cargo build --bins{})",
-        if release { " --release" } else { "" }
-    );
-    let mut c = Command::new(cargo);
-    c.args(["build", "--bins", "--manifest-path"])
-        .arg(Path::new(&manifest_dir).join("Cargo.toml"));
-    if release {
-        c.arg("--release");
-    }
-    let st = c.status().context("running cargo build")?;
-    if !st.success() {
-        bail!("cargo build of the service binaries failed ({st})");
-    }
-    Ok(())
 }
 
 struct Running {
@@ -205,21 +167,28 @@ struct Running {
     restarts: Vec<Instant>,
 }
 
+/// Writes one line of a child's output to our stderr. A failed write (a closed pipe, a full
+/// disk) drops the line: logging must never stop the launcher, and with it the robot.
+fn forward(name: &str, line: &str) {
+    let mut err = std::io::stderr().lock();
+    let _ = writeln!(err, "[{name}] {line}");
+}
+
 fn spawn(
     spec: &ProcSpec,
-    bin_dir: &Path,
     config: &Path,
     latency_dir: &Path,
     ready_tx: &mpsc::Sender<String>,
     restarted: bool,
 ) -> anyhow::Result<Child> {
-    let path = bin_dir.join(spec.bin);
-    let mut cmd = Command::new(&path);
-    cmd.arg("--config")
+    let me = std::env::current_exe().context("the launcher's own executable")?;
+    let mut cmd = Command::new(&me);
+    cmd.arg("service")
+        .args(&spec.args)
+        .arg("--config")
         .arg(config)
         .arg("--latency-dir")
         .arg(latency_dir)
-        .args(&spec.args)
         .args(if restarted {
             &["--restarted"][..]
         } else {
@@ -239,22 +208,19 @@ fn spawn(
             });
         }
     }
-    let mut child = cmd.spawn().with_context(|| {
-        format!(
-            "cannot start {} (build it with `cargo build --release`)",
-            path.display()
-        )
-    })?;
-    let role = spec.role.clone();
+    let mut child = cmd
+        .spawn()
+        .with_context(|| format!("cannot start {} service {}", me.display(), spec.name))?;
+    let name = spec.name.clone();
     if let Some(out) = child.stdout.take() {
         let tx = ready_tx.clone();
-        let role = role.clone();
+        let name = name.clone();
         std::thread::spawn(move || {
             for line in BufReader::new(out).lines().map_while(Result::ok) {
-                if line.trim() == shell::READY_LINE {
-                    let _ = tx.send(role.clone());
+                if line.trim() == READY_LINE {
+                    let _ = tx.send(name.clone());
                 } else {
-                    eprintln!("[{role}] {line}");
+                    forward(&name, &line);
                 }
             }
         });
@@ -262,7 +228,7 @@ fn spawn(
     if let Some(err) = child.stderr.take() {
         std::thread::spawn(move || {
             for line in BufReader::new(err).lines().map_while(Result::ok) {
-                eprintln!("[{role}] {line}");
+                forward(&name, &line);
             }
         });
     }
@@ -278,23 +244,15 @@ fn signal(child: &Child, sig: i32) {
     }
 }
 
+/// Stops every process in the safe order ([`Role::stop_rank`]: master first, so the slave
+/// holds; the CAN egress before the drives, so it can quick-stop them; the watchdog last):
+/// SIGTERM, then SIGKILL after 3 s. Returns each process's exit code.
 fn stop_all(running: &mut [Running]) -> Vec<(String, Option<i32>)> {
     let mut results = Vec::new();
-    // Master first (the slave holds), then the stages, then the CAN egress (it quick-stops the
-    // drives), then the drives, the watchdog last.
-    let rank = |role: &str| match role {
-        "master" => 0,
-        "teleop" => 1,
-        "slave-ik" => 2,
-        "tendon" => 3,
-        "can-egress" => 4,
-        "watchdog" => 6,
-        _ => 5,
-    };
-    running.sort_by_key(|r| rank(&r.spec.role));
+    running.sort_by_key(|r| r.spec.role.map_or(0, |r| r.stop_rank()));
     for r in running.iter_mut() {
         if let Ok(Some(st)) = r.child.try_wait() {
-            results.push((r.spec.role.clone(), st.code()));
+            results.push((r.spec.name.clone(), st.code()));
             continue;
         }
         signal(&r.child, libc::SIGTERM);
@@ -306,15 +264,52 @@ fn stop_all(running: &mut [Running]) -> Vec<(String, Option<i32>)> {
                     std::thread::sleep(Duration::from_millis(5))
                 }
                 _ => {
-                    tracing::warn!(role = %r.spec.role, "did not stop on SIGTERM, killing");
+                    tracing::warn!(process = %r.spec.name, "did not stop on SIGTERM, killing");
                     let _ = r.child.kill();
                     break r.child.wait().ok().and_then(|s| s.code());
                 }
             }
         };
-        results.push((r.spec.role.clone(), code));
+        results.push((r.spec.name.clone(), code));
     }
     results
+}
+
+/// Starts `spec` and waits for its readiness line (15 s at most).
+fn start_one(
+    spec: &ProcSpec,
+    config: &Path,
+    latency_dir: &Path,
+    ready_tx: &mpsc::Sender<String>,
+    ready_rx: &mpsc::Receiver<String>,
+    term: &std::sync::atomic::AtomicBool,
+    running: &mut Vec<Running>,
+) -> Result<(), String> {
+    let child = spawn(spec, config, latency_dir, ready_tx, false).map_err(|e| format!("{e:#}"))?;
+    running.push(Running {
+        spec: spec.clone(),
+        child,
+        restarts: Vec::new(),
+    });
+    let deadline = Instant::now() + Duration::from_secs(15);
+    loop {
+        if let Ok(name) = ready_rx.recv_timeout(Duration::from_millis(10))
+            && name == spec.name
+        {
+            return Ok(());
+        }
+        if let Some(r) = running.last_mut()
+            && let Ok(Some(st)) = r.child.try_wait()
+        {
+            return Err(format!("{} exited during start-up ({st})", spec.name));
+        }
+        if Instant::now() > deadline {
+            return Err(format!("{} did not become ready within 15 s", spec.name));
+        }
+        if process::terminating(term) {
+            return Err("interrupted during start-up".into());
+        }
+    }
 }
 
 /// Runs `microhand up`. Returns the process exit code.
@@ -334,71 +329,49 @@ pub fn up(args: &UpArgs) -> anyhow::Result<i32> {
     std::fs::create_dir_all(&latency_dir)?;
     let config_path = run_dir.join("config.toml");
     std::fs::write(&config_path, toml::to_string(&cfg)?)?;
-    let cleaned = ipc::remove_stale(&prefix);
-    if cleaned > 0 {
-        tracing::info!(
-            cleaned,
-            "removed resources of dead processes of an earlier run"
-        );
+    let iceoryx2 = args.transport == TransportKind::Iceoryx2;
+    if iceoryx2 {
+        let cleaned = ipc::remove_stale(&prefix);
+        if cleaned > 0 {
+            tracing::info!(
+                cleaned,
+                "removed resources of dead processes of an earlier run"
+            );
+        }
     }
-    let bin_dir = std::env::current_exe()?
-        .parent()
-        .map(Path::to_path_buf)
-        .context("launcher has no directory")?;
-    let specs = process_specs(&cfg, args.can_log.as_deref());
-    ensure_binaries(&bin_dir, &specs)?;
-    let _wakeup_latency = crate::shell::hold_cpu_wakeup_latency(&cfg);
-    let term = shell::termination_flag()?;
+    let layout = Layout {
+        transport: args.transport,
+        socket_dir: (args.transport == TransportKind::Sockets).then(|| run_dir.join("sockets")),
+        can_log: args.can_log.clone(),
+    };
+    let specs = process_specs(&cfg, &layout);
+    let _wakeup_latency = process::hold_cpu_wakeup_latency(&cfg);
+    let term = process::termination_flag()?;
     let (ready_tx, ready_rx) = mpsc::channel::<String>();
     let mut running: Vec<Running> = Vec::new();
     let mut failed: Option<String> = None;
     for spec in &specs {
-        let child = match spawn(spec, &bin_dir, &config_path, &latency_dir, &ready_tx, false) {
-            Ok(c) => c,
-            Err(e) => {
-                failed = Some(format!("{e:#}"));
-                break;
-            }
-        };
-        running.push(Running {
-            spec: spec.clone(),
-            child,
-            restarts: Vec::new(),
-        });
-        let deadline = Instant::now() + Duration::from_secs(15);
-        let ok = loop {
-            match ready_rx.recv_timeout(Duration::from_millis(20)) {
-                Ok(role) if role == spec.role => break true,
-                Ok(_) => {}
-                Err(_) => {}
-            }
-            if let Some(r) = running.last_mut() {
-                if let Ok(Some(st)) = r.child.try_wait() {
-                    failed = Some(format!("{} exited during start-up ({st})", spec.role));
-                    break false;
-                }
-            }
-            if Instant::now() > deadline {
-                failed = Some(format!("{} did not become ready within 15 s", spec.role));
-                break false;
-            }
-            if shell::terminating(&term) {
-                failed = Some("interrupted during start-up".into());
-                break false;
-            }
-        };
-        if !ok {
+        if let Err(f) = start_one(
+            spec,
+            &config_path,
+            &latency_dir,
+            &ready_tx,
+            &ready_rx,
+            &term,
+            &mut running,
+        ) {
+            failed = Some(f);
             break;
         }
-        tracing::info!(role = %spec.role, pid = running.last().map(|r| r.child.id()), "ready");
+        tracing::info!(process = %spec.name, pid = running.last().map(|r| r.child.id()), "ready");
     }
     if failed.is_none() {
-        tracing::info!(prefix = %prefix, run_dir = %run_dir.display(), "pipeline running");
-        println!("{}", shell::READY_LINE);
+        tracing::info!(prefix = %prefix, transport = args.transport.name(), run_dir = %run_dir.display(), "pipeline running");
+        println!("{READY_LINE}");
         let start = Instant::now();
         'run: loop {
             std::thread::sleep(Duration::from_millis(10));
-            if shell::terminating(&term) {
+            if process::terminating(&term) {
                 tracing::info!("termination requested, stopping");
                 break;
             }
@@ -411,49 +384,47 @@ pub fn up(args: &UpArgs) -> anyhow::Result<i32> {
             }
             for r in running.iter_mut() {
                 if let Ok(Some(st)) = r.child.try_wait() {
-                    let role = r.spec.role.clone();
+                    let name = r.spec.name.clone();
                     let window = Duration::from_secs_f64(cfg.supervision.restart_window_s);
                     r.restarts.retain(|t| t.elapsed() < window);
-                    let policy = cfg.supervision.policy(&role);
+                    let policy = r
+                        .spec
+                        .role
+                        .map_or(RestartPolicy::Never, |role| role.restart_policy(&cfg));
                     if policy == RestartPolicy::Never
                         || r.restarts.len() >= cfg.supervision.max_restarts as usize
                     {
                         failed = Some(format!(
-                            "{role} exited unexpectedly ({st}); policy {policy:?}, {} restart(s) in the window",
+                            "{name} exited unexpectedly ({st}); policy {policy:?}, {} restart(s) in the window",
                             r.restarts.len()
                         ));
                         break 'run;
                     }
                     tracing::error!(
-                        role = %role,
+                        process = %name,
                         status = %st,
                         restart = r.restarts.len() + 1,
                         max = cfg.supervision.max_restarts,
                         "process died: restarting it (motion stays stopped until the operator resets and engages)"
                     );
-                    ipc::remove_stale(&prefix);
-                    match spawn(
-                        &r.spec,
-                        &bin_dir,
-                        &config_path,
-                        &latency_dir,
-                        &ready_tx,
-                        true,
-                    ) {
+                    if iceoryx2 {
+                        ipc::remove_stale(&prefix);
+                    }
+                    match spawn(&r.spec, &config_path, &latency_dir, &ready_tx, true) {
                         Ok(c) => {
                             r.child = c;
                             r.restarts.push(Instant::now());
                         }
                         Err(e) => {
-                            failed = Some(format!("restart of {role} failed: {e:#}"));
+                            failed = Some(format!("restart of {name} failed: {e:#}"));
                             break 'run;
                         }
                     }
                 }
             }
             // Readiness lines of restarted processes.
-            while let Ok(role) = ready_rx.try_recv() {
-                tracing::info!(role = %role, "ready again");
+            while let Ok(name) = ready_rx.try_recv() {
+                tracing::info!(process = %name, "ready again");
             }
         }
     }
@@ -461,14 +432,16 @@ pub fn up(args: &UpArgs) -> anyhow::Result<i32> {
         tracing::error!("{f}");
     }
     let results = stop_all(&mut running);
-    let cleaned = ipc::remove_stale(&prefix);
-    if cleaned > 0 {
-        tracing::info!(cleaned, "removed resources of killed processes");
+    if iceoryx2 {
+        let cleaned = ipc::remove_stale(&prefix);
+        if cleaned > 0 {
+            tracing::info!(cleaned, "removed resources of killed processes");
+        }
     }
     let mut bad = failed.is_some();
-    for (role, code) in &results {
+    for (name, code) in &results {
         if *code != Some(0) {
-            tracing::error!(role = %role, code = ?code, "process did not exit cleanly");
+            tracing::error!(process = %name, code = ?code, "process did not exit cleanly");
             bad = true;
         }
     }
@@ -484,19 +457,14 @@ pub struct Pipeline {
 }
 
 impl Pipeline {
-    /// Starts `specs` in order (binaries next to this executable). On any failure the processes
-    /// already started are stopped and the error says which one failed.
+    /// Starts `specs` in order. On any failure the processes already started are stopped and
+    /// the error says which one failed.
     pub fn start(
         specs: &[ProcSpec],
         config_path: &Path,
         latency_dir: &Path,
         term: &std::sync::atomic::AtomicBool,
     ) -> anyhow::Result<Self> {
-        let bin_dir = std::env::current_exe()?
-            .parent()
-            .map(Path::to_path_buf)
-            .context("launcher has no directory")?;
-        ensure_binaries(&bin_dir, specs)?;
         std::fs::create_dir_all(latency_dir)
             .with_context(|| format!("latency dir {}", latency_dir.display()))?;
         let (ready_tx, ready_rx) = mpsc::channel::<String>();
@@ -504,38 +472,15 @@ impl Pipeline {
             running: Vec::new(),
         };
         for spec in specs {
-            let child = match spawn(spec, &bin_dir, config_path, latency_dir, &ready_tx, false) {
-                Ok(c) => c,
-                Err(e) => {
-                    p.stop();
-                    return Err(e);
-                }
-            };
-            p.running.push(Running {
-                spec: spec.clone(),
-                child,
-                restarts: Vec::new(),
-            });
-            let deadline = Instant::now() + Duration::from_secs(15);
-            let failure = loop {
-                if let Ok(role) = ready_rx.recv_timeout(Duration::from_millis(10))
-                    && role == spec.role
-                {
-                    break None;
-                }
-                if let Some(r) = p.running.last_mut()
-                    && let Ok(Some(st)) = r.child.try_wait()
-                {
-                    break Some(format!("{} exited during start-up ({st})", spec.role));
-                }
-                if Instant::now() > deadline {
-                    break Some(format!("{} did not become ready within 15 s", spec.role));
-                }
-                if term.load(std::sync::atomic::Ordering::Relaxed) {
-                    break Some("interrupted during start-up".into());
-                }
-            };
-            if let Some(f) = failure {
+            if let Err(f) = start_one(
+                spec,
+                config_path,
+                latency_dir,
+                &ready_tx,
+                &ready_rx,
+                term,
+                &mut p.running,
+            ) {
                 p.stop();
                 bail!("{f}");
             }
@@ -543,11 +488,11 @@ impl Pipeline {
         Ok(p)
     }
 
-    /// Role and process id of every process, in start order.
+    /// Name and process id of every process, in start order.
     pub fn pids(&self) -> Vec<(String, u32)> {
         self.running
             .iter()
-            .map(|r| (r.spec.role.clone(), r.child.id()))
+            .map(|r| (r.spec.name.clone(), r.child.id()))
             .collect()
     }
 
@@ -555,14 +500,14 @@ impl Pipeline {
     pub fn check(&mut self) -> Option<String> {
         for r in self.running.iter_mut() {
             if let Ok(Some(st)) = r.child.try_wait() {
-                return Some(format!("{} exited unexpectedly ({st})", r.spec.role));
+                return Some(format!("{} exited unexpectedly ({st})", r.spec.name));
             }
         }
         None
     }
 
     /// Stops every process (SIGTERM in the safe order of `microhand up`; SIGKILL after 3 s) and
-    /// returns each role's exit code.
+    /// returns each one's exit code.
     pub fn stop(&mut self) -> Vec<(String, Option<i32>)> {
         let results = stop_all(&mut self.running);
         self.running.clear();

@@ -33,6 +33,14 @@ pub enum ConfigError {
         /// The parser's message, with line and key.
         message: String,
     },
+    /// A `KEY=VALUE` override names no key or gives a value of the wrong type.
+    #[error("override `{key}`: {reason}")]
+    Override {
+        /// The dotted key.
+        key: String,
+        /// Why it is refused.
+        reason: String,
+    },
     /// A value that parses but is impossible or unsafe.
     #[error("config key `{key}`: {reason}")]
     Invalid {
@@ -416,26 +424,12 @@ pub struct Supervision {
     pub restart_window_s: f64,
 }
 
-impl Supervision {
-    /// The policy of a process role (`drive-sim-3` -> `drive_sim`).
-    pub fn policy(&self, role: &str) -> RestartPolicy {
-        match role {
-            "master" => self.master,
-            "teleop" => self.teleop,
-            "slave-ik" => self.slave_ik,
-            "tendon" => self.tendon,
-            "can-egress" => self.can_egress,
-            "watchdog" => self.watchdog,
-            r if r.starts_with("drive-sim") => self.drive_sim,
-            _ => RestartPolicy::Never,
-        }
-    }
-}
-
-/// The whole configuration.
+/// The configuration file as parsed (phase 1): structure, key names and types checked by serde,
+/// values not yet. Only [`RawConfig::validate`] turns it into a [`Config`], the type the rest
+/// of the program takes; a [`RawConfig`] is what a tool edits (typed) before validating again.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct Config {
+pub struct RawConfig {
     /// Master manipulator.
     pub master: MasterGeometry,
     /// Slave instrument manipulator.
@@ -466,6 +460,20 @@ pub struct Config {
     pub supervision: Supervision,
 }
 
+/// A validated configuration: every value and cross-field rule checked (phase 2). Read it as a
+/// [`RawConfig`] (it dereferences to one); to change it, take the raw form
+/// ([`Config::to_raw`]), edit it and validate again.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(transparent)]
+pub struct Config(RawConfig);
+
+impl core::ops::Deref for Config {
+    type Target = RawConfig;
+    fn deref(&self) -> &RawConfig {
+        &self.0
+    }
+}
+
 /// The axes of one arm's drives, in [`crate::sample::DRIVES_PER_ARM`] order.
 pub const DRIVE_AXES: [&str; 7] = ["theta1", "d", "l", "m1", "m2", "m3", "m4"];
 /// Arm names, index order.
@@ -488,8 +496,10 @@ pub fn drive_index(name: &str) -> Option<usize> {
     Some(a * DRIVE_AXES.len() + x)
 }
 
-impl Config {
-    /// Parses TOML text (phase 1): structure, key names and types only.
+const BUILT_IN: &str = "<built-in microhand-a.toml>";
+
+impl RawConfig {
+    /// Parses TOML text (phase 1).
     pub fn parse(text: &str, origin: &Path) -> Result<Self, ConfigError> {
         toml::from_str(text).map_err(|e| ConfigError::Parse {
             path: origin.to_path_buf(),
@@ -497,25 +507,91 @@ impl Config {
         })
     }
 
-    /// Reads, parses and validates a file, or the built-in default when `path` is `None`.
-    pub fn load(path: Option<&Path>) -> Result<Self, ConfigError> {
-        let cfg = match path {
-            None => Self::parse(DEFAULT_TOML, Path::new("<built-in microhand-a.toml>"))?,
+    /// Reads and parses a file, or the built-in default when `path` is `None`.
+    pub fn read(path: Option<&Path>) -> Result<Self, ConfigError> {
+        match path {
+            None => Self::parse(DEFAULT_TOML, Path::new(BUILT_IN)),
             Some(p) => {
                 let text = std::fs::read_to_string(p).map_err(|e| ConfigError::Io {
                     path: p.to_path_buf(),
                     message: e.to_string(),
                 })?;
-                Self::parse(&text, p)?
+                Self::parse(&text, p)
             }
-        };
-        cfg.validate()?;
-        Ok(cfg)
+        }
     }
 
-    /// The built-in default description, validated.
-    pub fn default_description() -> Result<Self, ConfigError> {
-        Self::load(None)
+    /// The built-in default, parsed.
+    pub fn built_in() -> Result<Self, ConfigError> {
+        Self::read(None)
+    }
+
+    /// Sets the dotted `key` (`watchdog.stage_timeout_us`, `can.bus`) to `value` in TOML syntax
+    /// (`3000`, `"event"`, `[0, 1]`; a bare word is taken as a string): the typed override of
+    /// `--set KEY=VALUE`. An unknown key or a value of the wrong type is refused with its name.
+    pub fn set(&mut self, key: &str, value: &str) -> Result<(), ConfigError> {
+        let bad = |reason: String| ConfigError::Override {
+            key: key.to_string(),
+            reason,
+        };
+        let parsed: toml::Value = match toml::from_str::<toml::Table>(&format!("v = {value}")) {
+            Ok(mut t) => t.remove("v").ok_or_else(|| bad("no value".into()))?,
+            Err(_) => toml::Value::String(value.to_string()),
+        };
+        let mut table = toml::Table::try_from(&*self).map_err(|e| bad(e.to_string()))?;
+        let mut parts: Vec<&str> = key.split('.').collect();
+        let last = parts
+            .pop()
+            .filter(|l| !l.is_empty())
+            .ok_or_else(|| bad("empty key".into()))?;
+        let mut t = &mut table;
+        for p in parts {
+            t = t
+                .get_mut(p)
+                .and_then(toml::Value::as_table_mut)
+                .ok_or_else(|| bad(format!("no section {p:?}")))?;
+        }
+        if !t.contains_key(last) {
+            return Err(bad("no such key".into()));
+        }
+        t.insert(last.to_string(), parsed);
+        let text = toml::to_string(&table).map_err(|e| bad(e.to_string()))?;
+        *self = Self::parse(&text, Path::new("<override>")).map_err(|e| bad(e.to_string()))?;
+        Ok(())
+    }
+
+    /// Applies `KEY=VALUE` overrides in order ([`RawConfig::set`]).
+    pub fn set_all<S: AsRef<str>>(&mut self, overrides: &[S]) -> Result<(), ConfigError> {
+        for o in overrides {
+            let o = o.as_ref();
+            let (k, v) = o.split_once('=').ok_or_else(|| ConfigError::Override {
+                key: o.to_string(),
+                reason: "expected KEY=VALUE".into(),
+            })?;
+            self.set(k.trim(), v.trim())?;
+        }
+        Ok(())
+    }
+
+    /// Phase 2: every section, then the rules that join sections. Returns the first problem,
+    /// naming its key, or the validated [`Config`].
+    pub fn validate(self) -> Result<Config, ConfigError> {
+        self.master.validate()?;
+        self.slave.validate()?;
+        self.limits.validate(&self.slave)?;
+        self.tendon.validate()?;
+        self.drivetrain.validate()?;
+        self.pipeline.validate()?;
+        self.master_acquisition.validate(&self.pipeline)?;
+        self.teleop.validate(&self.pipeline)?;
+        self.slave_ik.validate()?;
+        self.can.validate()?;
+        self.drive_slots()?;
+        self.drive_sim.validate()?;
+        self.stability.validate()?;
+        self.supervision.validate()?;
+        self.watchdog.validate(&self.pipeline)?;
+        Ok(Config(self))
     }
 
     /// Where each drive (global index, arm-major) sits on the buses.
@@ -558,94 +634,187 @@ impl Config {
         Ok(out)
     }
 
-    /// Phase 2: every value and cross-field rule. Returns the first problem, naming its key.
-    pub fn validate(&self) -> Result<(), ConfigError> {
-        let m = &self.master;
-        positive("master.l1_m", m.l1_m)?;
-        positive("master.l2_m", m.l2_m)?;
-        non_negative("master.l3_m", m.l3_m)?;
+    /// Cycle period in nanoseconds.
+    pub fn cycle_ns(&self) -> u64 {
+        u64::from(self.pipeline.cycle_period_us) * 1000
+    }
+}
+
+impl Config {
+    /// Reads, parses and validates a file, or the built-in default when `path` is `None`.
+    pub fn load(path: Option<&Path>) -> Result<Self, ConfigError> {
+        RawConfig::read(path)?.validate()
+    }
+
+    /// [`Config::load`] with `KEY=VALUE` overrides applied before validation.
+    pub fn load_with<S: AsRef<str>>(
+        path: Option<&Path>,
+        overrides: &[S],
+    ) -> Result<Self, ConfigError> {
+        let mut raw = RawConfig::read(path)?;
+        raw.set_all(overrides)?;
+        raw.validate()
+    }
+
+    /// The built-in default description, validated.
+    pub fn default_description() -> Result<Self, ConfigError> {
+        Self::load(None)
+    }
+
+    /// The raw form, to edit and validate again.
+    pub fn to_raw(&self) -> RawConfig {
+        self.0.clone()
+    }
+
+    /// This configuration with `edit` applied, validated again.
+    pub fn with(&self, edit: impl FnOnce(&mut RawConfig)) -> Result<Self, ConfigError> {
+        let mut raw = self.to_raw();
+        edit(&mut raw);
+        raw.validate()
+    }
+
+    /// Where each drive (global index, arm-major) sits on the buses (checked by validation).
+    pub fn drive_slots(&self) -> Result<[DriveSlot; crate::sample::DRIVES], ConfigError> {
+        self.0.drive_slots()
+    }
+
+    /// The description as JSON with the paper's symbols as keys (`microhand config show`).
+    pub fn to_paper_json(&self) -> serde_json::Value {
+        serde_json::json!({
+            "master": {
+                "l1": self.master.l1_m, "l2": self.master.l2_m, "l3": self.master.l3_m,
+                "q_min": self.master.q_min_rad, "q_max": self.master.q_max_rad,
+                "grip_range": self.master.grip_range_rad,
+            },
+            "slave": {"b": self.slave.b_m, "l4": self.slave.l4_m, "l5": self.slave.l5_m, "a": self.slave.a_m},
+            "tendon": {
+                "r": self.tendon.pulley_radius_m,
+                "rm": self.tendon.motor_pulley_radius_m,
+                "n": self.tendon.gear_ratio,
+                "residual_bound": self.tendon.residual_bound_m,
+            },
+            "limits": {
+                "q_min": self.limits.q_min, "q_max": self.limits.q_max,
+                "grip_min": self.limits.grip_min_rad, "grip_max": self.limits.grip_max_rad,
+                "rcm_min_distance": self.limits.rcm_min_distance_m,
+            },
+            "drivetrain": self.drivetrain,
+            "pipeline": self.pipeline,
+            "master_acquisition": self.master_acquisition,
+            "teleop": self.teleop,
+            "slave_ik": self.slave_ik,
+            "can": self.can,
+            "drive_sim": self.drive_sim,
+            "watchdog": self.watchdog,
+            "stability": self.stability,
+            "supervision": self.supervision,
+        })
+    }
+}
+
+impl MasterGeometry {
+    fn validate(&self) -> Result<(), ConfigError> {
+        in_range("master.l1_m", self.l1_m, 0.05, 1.0)?;
+        in_range("master.l2_m", self.l2_m, 0.05, 1.0)?;
+        in_range("master.l3_m", self.l3_m, 0.0, 1.0)?;
         ranges(
             "master.q_min_rad",
             "master.q_max_rad",
-            &m.q_min_rad,
-            &m.q_max_rad,
+            &self.q_min_rad,
+            &self.q_max_rad,
         )?;
-        range_pair("master.grip_range_rad", m.grip_range_rad)?;
+        range_pair("master.grip_range_rad", self.grip_range_rad)
+    }
+}
 
-        let s = &self.slave;
-        finite("slave.b_m", s.b_m)?;
-        positive("slave.l4_m", s.l4_m)?;
-        positive("slave.l5_m", s.l5_m)?;
-        positive("slave.a_m", s.a_m)?;
+impl SlaveGeometry {
+    fn validate(&self) -> Result<(), ConfigError> {
+        finite("slave.b_m", self.b_m)?;
+        positive("slave.l4_m", self.l4_m)?;
+        positive("slave.l5_m", self.l5_m)?;
+        positive("slave.a_m", self.a_m)
+    }
+}
 
-        let l = &self.limits;
-        ranges("limits.q_min", "limits.q_max", &l.q_min, &l.q_max)?;
-        for (i, (lo, hi)) in l.q_min.iter().zip(l.q_max.iter()).enumerate() {
-            if i != 2 && (*lo < -core::f64::consts::PI || *hi > core::f64::consts::PI) {
+impl SlaveLimits {
+    fn validate(&self, s: &SlaveGeometry) -> Result<(), ConfigError> {
+        use core::f64::consts::{FRAC_PI_2, PI};
+        ranges("limits.q_min", "limits.q_max", &self.q_min, &self.q_max)?;
+        for (i, (lo, hi)) in self.q_min.iter().zip(self.q_max.iter()).enumerate() {
+            if i != 2 && (*lo < -PI || *hi > PI) {
                 return Err(invalid(
                     format!("limits.q_min/q_max[{i}]"),
                     "rotary joint limits must lie within -pi..pi",
                 ));
             }
         }
-        if l.q_min[1] <= -core::f64::consts::FRAC_PI_2 || l.q_max[1] >= core::f64::consts::FRAC_PI_2
-        {
+        if self.q_min[1] <= -FRAC_PI_2 || self.q_max[1] >= FRAC_PI_2 {
             return Err(invalid(
                 "limits.q_min/q_max[1]",
                 "theta2 must stay inside -pi/2..pi/2 (eqs. 15-16 divide by cos theta2)",
             ));
         }
-        if l.q_min[4] <= -core::f64::consts::FRAC_PI_2 || l.q_max[4] >= core::f64::consts::FRAC_PI_2
-        {
+        if self.q_min[4] <= -FRAC_PI_2 || self.q_max[4] >= FRAC_PI_2 {
             return Err(invalid(
                 "limits.q_min/q_max[4]",
                 "pitch theta5 must stay strictly inside -pi/2..pi/2 (the IK of eq. 13 needs it)",
             ));
         }
-        positive("limits.rcm_min_distance_m", l.rcm_min_distance_m)?;
-        if s.l4_m + l.q_min[2] < l.rcm_min_distance_m {
+        positive("limits.rcm_min_distance_m", self.rcm_min_distance_m)?;
+        if s.l4_m + self.q_min[2] < self.rcm_min_distance_m {
             return Err(invalid(
                 "limits.q_min[2]",
                 format!(
                     "the shallowest insertion l4 + theta3_min = {:.4} m is closer to the RCM than \
                      limits.rcm_min_distance_m = {:.4} m",
-                    s.l4_m + l.q_min[2],
-                    l.rcm_min_distance_m
+                    s.l4_m + self.q_min[2],
+                    self.rcm_min_distance_m
                 ),
             ));
         }
-        non_negative("limits.grip_min_rad", l.grip_min_rad)?;
-        if !(l.grip_max_rad.is_finite() && l.grip_max_rad > l.grip_min_rad) {
+        non_negative("limits.grip_min_rad", self.grip_min_rad)?;
+        if !(self.grip_max_rad.is_finite() && self.grip_max_rad > self.grip_min_rad) {
             return Err(invalid(
                 "limits.grip_max_rad",
                 "must be finite and greater than limits.grip_min_rad",
             ));
         }
+        Ok(())
+    }
+}
 
-        let t = &self.tendon;
-        for (i, r) in t.pulley_radius_m.iter().enumerate() {
+impl TendonGeometry {
+    fn validate(&self) -> Result<(), ConfigError> {
+        for (i, r) in self.pulley_radius_m.iter().enumerate() {
             positive(&format!("tendon.pulley_radius_m[{i}]"), *r)?;
         }
         for i in 0..4 {
             positive(
                 &format!("tendon.motor_pulley_radius_m[{i}]"),
-                t.motor_pulley_radius_m[i],
+                self.motor_pulley_radius_m[i],
             )?;
-            positive(&format!("tendon.gear_ratio[{i}]"), t.gear_ratio[i])?;
+            positive(&format!("tendon.gear_ratio[{i}]"), self.gear_ratio[i])?;
         }
-        positive("tendon.residual_bound_m", t.residual_bound_m)?;
+        positive("tendon.residual_bound_m", self.residual_bound_m)
+    }
+}
 
-        let d = &self.drivetrain;
-        if d.encoder_counts_per_rev == 0 {
+impl DriveTrain {
+    fn validate(&self) -> Result<(), ConfigError> {
+        if self.encoder_counts_per_rev == 0 {
             return Err(invalid("drivetrain.encoder_counts_per_rev", "must be > 0"));
         }
-        positive("drivetrain.theta1_gear_ratio", d.theta1_gear_ratio)?;
-        positive("drivetrain.d_gear_ratio", d.d_gear_ratio)?;
-        positive("drivetrain.d_screw_lead_m", d.d_screw_lead_m)?;
-        positive("drivetrain.l_gear_ratio", d.l_gear_ratio)?;
-        positive("drivetrain.l_screw_lead_m", d.l_screw_lead_m)?;
+        positive("drivetrain.theta1_gear_ratio", self.theta1_gear_ratio)?;
+        positive("drivetrain.d_gear_ratio", self.d_gear_ratio)?;
+        positive("drivetrain.d_screw_lead_m", self.d_screw_lead_m)?;
+        positive("drivetrain.l_gear_ratio", self.l_gear_ratio)?;
+        positive("drivetrain.l_screw_lead_m", self.l_screw_lead_m)
+    }
+}
 
-        let p = &self.pipeline;
+impl Pipeline {
+    fn validate(&self) -> Result<(), ConfigError> {
+        let p = self;
         if !(125..=10_000).contains(&p.cycle_period_us) {
             return Err(invalid(
                 "pipeline.cycle_period_us",
@@ -664,17 +833,29 @@ impl Config {
                 "must be 1..=48 characters of letters, digits, '_' or '-'",
             ));
         }
-
         if p.realtime_priority > 98 {
             return Err(invalid(
                 "pipeline.realtime_priority",
                 "must be 0 (off) or 1..=98",
             ));
         }
-        if p.realtime_priority > 0 && p.realtime_priority + 6 * p.chain_priority_step > 98 {
+        // The watchdog runs WATCHDOG_PRIORITY_OFFSET above realtime_priority: no chain process
+        // may run at or above it (a busy stage would delay detection).
+        let chain_top = p.chain_priority_step * if p.egress_above_chain { 6 } else { 5 };
+        if p.realtime_priority > 0 && chain_top >= WATCHDOG_PRIORITY_OFFSET {
             return Err(invalid(
                 "pipeline.chain_priority_step",
-                "realtime_priority + 6 * chain_priority_step must be at most 98",
+                format!(
+                    "the chain would run {chain_top} above realtime_priority, at or above the \
+                     watchdog ({WATCHDOG_PRIORITY_OFFSET} above): the safety monitor must outrank \
+                     every stage it watches"
+                ),
+            ));
+        }
+        if p.realtime_priority > 0 && p.realtime_priority + WATCHDOG_PRIORITY_OFFSET > 98 {
+            return Err(invalid(
+                "pipeline.realtime_priority",
+                format!("the watchdog runs {WATCHDOG_PRIORITY_OFFSET} above it: at most 88"),
             ));
         }
         if !(-1..=10_000).contains(&p.cpu_wakeup_latency_us) {
@@ -719,8 +900,13 @@ impl Config {
                 }
             }
         }
+        Ok(())
+    }
+}
 
-        let ma = &self.master_acquisition;
+impl MasterAcquisition {
+    fn validate(&self, p: &Pipeline) -> Result<(), ConfigError> {
+        let ma = self;
         if ma.source == MasterSource::Replay && ma.replay_file.is_empty() {
             return Err(invalid(
                 "master_acquisition.replay_file",
@@ -739,8 +925,13 @@ impl Config {
                 "must be at least one cycle",
             ));
         }
+        Ok(())
+    }
+}
 
-        let te = &self.teleop;
+impl Teleop {
+    fn validate(&self, p: &Pipeline) -> Result<(), ConfigError> {
+        let te = self;
         range_pair("teleop.motion_scale_range", te.motion_scale_range)?;
         if te.motion_scale_range[0] <= 0.0 {
             return Err(invalid("teleop.motion_scale_range", "scales must be > 0"));
@@ -781,21 +972,29 @@ impl Config {
                 )?;
             }
         }
+        Ok(())
+    }
+}
 
-        let ik = &self.slave_ik;
-        for (i, v) in ik.rotary_velocity_limit_rad_s.iter().enumerate() {
+impl SlaveIk {
+    fn validate(&self) -> Result<(), ConfigError> {
+        for (i, v) in self.rotary_velocity_limit_rad_s.iter().enumerate() {
             positive(&format!("slave_ik.rotary_velocity_limit_rad_s[{i}]"), *v)?;
         }
         positive(
             "slave_ik.insertion_velocity_limit_m_s",
-            ik.insertion_velocity_limit_m_s,
+            self.insertion_velocity_limit_m_s,
         )?;
         positive(
             "slave_ik.grip_velocity_limit_rad_s",
-            ik.grip_velocity_limit_rad_s,
-        )?;
+            self.grip_velocity_limit_rad_s,
+        )
+    }
+}
 
-        let c = &self.can;
+impl Can {
+    fn validate(&self) -> Result<(), ConfigError> {
+        let c = self;
         if !(10_000..=1_000_000).contains(&c.bitrate_bit_s) {
             return Err(invalid(
                 "can.bitrate_bit_s",
@@ -828,9 +1027,13 @@ impl Config {
                 ));
             }
         }
-        self.drive_slots()?;
+        Ok(())
+    }
+}
 
-        let ds = &self.drive_sim;
+impl DriveSim {
+    fn validate(&self) -> Result<(), ConfigError> {
+        let ds = self;
         positive("drive_sim.inertia_kg_m2", ds.inertia_kg_m2)?;
         non_negative(
             "drive_sim.viscous_friction_n_m_s",
@@ -849,8 +1052,13 @@ impl Config {
         if ds.heartbeat_period_ms == 0 {
             return Err(invalid("drive_sim.heartbeat_period_ms", "must be > 0"));
         }
+        Ok(())
+    }
+}
 
-        let st = &self.stability;
+impl Stability {
+    fn validate(&self) -> Result<(), ConfigError> {
+        let st = self;
         positive("stability.master_mass_kg", st.master_mass_kg)?;
         non_negative("stability.master_damping_n_s_m", st.master_damping_n_s_m)?;
         positive("stability.slave_mass_kg", st.slave_mass_kg)?;
@@ -867,14 +1075,19 @@ impl Config {
         non_negative(
             "stability.delay_slave_to_master_s",
             st.delay_slave_to_master_s,
-        )?;
+        )
+    }
+}
 
-        positive(
-            "supervision.restart_window_s",
-            self.supervision.restart_window_s,
-        )?;
+impl Supervision {
+    fn validate(&self) -> Result<(), ConfigError> {
+        positive("supervision.restart_window_s", self.restart_window_s)
+    }
+}
 
-        let w = &self.watchdog;
+impl Watchdog {
+    fn validate(&self, p: &Pipeline) -> Result<(), ConfigError> {
+        let w = self;
         if w.period_us == 0 || w.period_us > p.cycle_period_us {
             return Err(invalid(
                 "watchdog.period_us",
@@ -901,46 +1114,18 @@ impl Config {
         }
         Ok(())
     }
-
-    /// Cycle period in nanoseconds.
-    pub fn cycle_ns(&self) -> u64 {
-        u64::from(self.pipeline.cycle_period_us) * 1000
-    }
-
-    /// The description as JSON with the paper's symbols as keys (`microhand config show`).
-    pub fn to_paper_json(&self) -> serde_json::Value {
-        serde_json::json!({
-            "master": {
-                "l1": self.master.l1_m, "l2": self.master.l2_m, "l3": self.master.l3_m,
-                "q_min": self.master.q_min_rad, "q_max": self.master.q_max_rad,
-                "grip_range": self.master.grip_range_rad,
-            },
-            "slave": {"b": self.slave.b_m, "l4": self.slave.l4_m, "l5": self.slave.l5_m, "a": self.slave.a_m},
-            "tendon": {
-                "r": self.tendon.pulley_radius_m,
-                "rm": self.tendon.motor_pulley_radius_m,
-                "n": self.tendon.gear_ratio,
-                "residual_bound": self.tendon.residual_bound_m,
-            },
-            "limits": {
-                "q_min": self.limits.q_min, "q_max": self.limits.q_max,
-                "grip_min": self.limits.grip_min_rad, "grip_max": self.limits.grip_max_rad,
-                "rcm_min_distance": self.limits.rcm_min_distance_m,
-            },
-            "drivetrain": self.drivetrain,
-            "pipeline": self.pipeline,
-            "master_acquisition": self.master_acquisition,
-            "teleop": self.teleop,
-            "slave_ik": self.slave_ik,
-            "can": self.can,
-            "drive_sim": self.drive_sim,
-            "watchdog": self.watchdog,
-            "stability": self.stability,
-            "supervision": self.supervision,
-        })
-    }
 }
 
+/// How far above `pipeline.realtime_priority` the watchdog runs (above every chain process).
+pub const WATCHDOG_PRIORITY_OFFSET: u32 = 10;
+
+fn in_range(key: &str, v: f64, lo: f64, hi: f64) -> Result<(), ConfigError> {
+    if v.is_finite() && v >= lo && v <= hi {
+        Ok(())
+    } else {
+        Err(invalid(key, format!("{v} is outside {lo}..={hi}")))
+    }
+}
 fn finite(key: &str, v: f64) -> Result<(), ConfigError> {
     if v.is_finite() {
         Ok(())
@@ -994,17 +1179,31 @@ fn ranges(kmin: &str, kmax: &str, lo: &[f64; 6], hi: &[f64; 6]) -> Result<(), Co
 mod tests {
     use super::*;
 
-    fn with(edit: impl Fn(&mut toml::Table)) -> Result<Config, ConfigError> {
+    /// The parser's refusals need keys that no typed value can express: edits of the parsed
+    /// table (never of the file's text).
+    fn with_table(edit: impl Fn(&mut toml::Table)) -> Result<Config, ConfigError> {
         let mut t: toml::Table = toml::from_str(DEFAULT_TOML).unwrap();
         edit(&mut t);
         let text = toml::to_string(&t).unwrap();
-        let cfg = Config::parse(&text, Path::new("test.toml"))?;
-        cfg.validate()?;
-        Ok(cfg)
+        RawConfig::parse(&text, Path::new("test.toml"))?.validate()
     }
 
     fn section<'a>(t: &'a mut toml::Table, name: &str) -> &'a mut toml::Table {
         t.get_mut(name).unwrap().as_table_mut().unwrap()
+    }
+
+    /// The default with a typed edit, validated.
+    fn typed(edit: impl FnOnce(&mut RawConfig)) -> Result<Config, ConfigError> {
+        let mut raw = RawConfig::built_in().unwrap();
+        edit(&mut raw);
+        raw.validate()
+    }
+
+    fn invalid_key(e: ConfigError) -> String {
+        match e {
+            ConfigError::Invalid { key, .. } => key,
+            other => panic!("expected Invalid, got {other}"),
+        }
     }
 
     #[test]
@@ -1023,7 +1222,7 @@ mod tests {
 
     #[test]
     fn unknown_key_is_refused_with_its_name() {
-        let e = with(|t| {
+        let e = with_table(|t| {
             section(t, "slave").insert("l6_m".into(), 0.1.into());
         })
         .unwrap_err();
@@ -1035,7 +1234,7 @@ mod tests {
 
     #[test]
     fn missing_key_is_refused_with_its_name() {
-        let e = with(|t| {
+        let e = with_table(|t| {
             section(t, "slave").remove("l4_m");
         })
         .unwrap_err();
@@ -1047,7 +1246,7 @@ mod tests {
 
     #[test]
     fn wrong_type_is_refused() {
-        let e = with(|t| {
+        let e = with_table(|t| {
             section(t, "slave").insert("l4_m".into(), "long".into());
         })
         .unwrap_err();
@@ -1057,113 +1256,134 @@ mod tests {
         );
     }
 
-    fn invalid_key(e: ConfigError) -> String {
-        match e {
-            ConfigError::Invalid { key, .. } => key,
-            other => panic!("expected Invalid, got {other}"),
+    #[test]
+    fn overrides_are_typed_and_refuse_unknown_keys() {
+        let mut raw = RawConfig::built_in().unwrap();
+        raw.set("watchdog.stage_timeout_us", "5000").unwrap();
+        raw.set("pipeline.wait_strategy", "event").unwrap();
+        raw.set("pipeline.chain_cpus", "[]").unwrap();
+        assert_eq!(raw.watchdog.stage_timeout_us, 5000);
+        assert_eq!(raw.pipeline.wait_strategy, WaitStrategy::Event);
+        assert!(raw.pipeline.chain_cpus.is_empty());
+        for (k, v) in [
+            ("watchdog.stage_timeout", "5000"),
+            ("nosection.key", "1"),
+            ("watchdog.stage_timeout_us", "\"soon\""),
+            ("pipeline.wait_strategy", "sometimes"),
+            ("", "1"),
+        ] {
+            let e = raw.set(k, v).unwrap_err();
+            assert!(matches!(e, ConfigError::Override { .. }), "{k}={v}: {e}");
         }
+        assert!(raw.set_all(&["watchdog.period_us"]).is_err(), "no =");
+        let cfg = Config::load_with(None, &["watchdog.latch_after_ms=40"]).unwrap();
+        assert_eq!(cfg.watchdog.latch_after_ms, 40);
+        // A validated config is changed only through its raw form, validated again.
+        let e = cfg.with(|r| r.watchdog.latch_after_ms = 1).unwrap_err();
+        assert_eq!(invalid_key(e), "watchdog.latch_after_ms");
     }
 
     #[test]
-    fn negative_length_is_refused() {
-        let e = with(|t| {
-            section(t, "slave").insert("l5_m".into(), (-0.01).into());
-        })
-        .unwrap_err();
+    fn values_outside_their_documented_ranges_are_refused() {
+        let e = typed(|r| r.slave.l5_m = -0.01).unwrap_err();
         assert_eq!(invalid_key(e), "slave.l5_m");
-        let e = with(|t| {
-            section(t, "master").insert("l1_m".into(), 0.0.into());
-        })
-        .unwrap_err();
+        let e = typed(|r| r.master.l1_m = 0.0).unwrap_err();
         assert_eq!(invalid_key(e), "master.l1_m");
+        let e = typed(|r| r.master.l1_m = 5.0).unwrap_err();
+        assert_eq!(invalid_key(e), "master.l1_m", "documented 0.05..1");
+        let e = typed(|r| r.master.l3_m = f64::NAN).unwrap_err();
+        assert_eq!(invalid_key(e), "master.l3_m");
     }
 
     #[test]
     fn min_above_max_is_refused() {
-        let e = with(|t| {
-            let l = section(t, "limits");
-            let mut q = l["q_min"].as_array().unwrap().clone();
-            q[3] = 3.0.into();
-            l.insert("q_min".into(), toml::Value::Array(q));
-        })
-        .unwrap_err();
+        let e = typed(|r| r.limits.q_min[3] = 3.0).unwrap_err();
         assert_eq!(invalid_key(e), "limits.q_min[3]");
-        let e = with(|t| {
-            section(t, "limits").insert("grip_max_rad".into(), (-0.1).into());
-        })
-        .unwrap_err();
+        let e = typed(|r| r.limits.grip_max_rad = -0.1).unwrap_err();
         assert_eq!(invalid_key(e), "limits.grip_max_rad");
     }
 
     #[test]
     fn insertion_too_close_to_rcm_is_refused() {
-        let e = with(|t| {
-            section(t, "limits").insert("rcm_min_distance_m".into(), 0.5.into());
-        })
-        .unwrap_err();
+        let e = typed(|r| r.limits.rcm_min_distance_m = 0.5).unwrap_err();
         assert_eq!(invalid_key(e), "limits.q_min[2]");
     }
 
     #[test]
     fn pipeline_and_service_values_are_checked() {
-        let cases: [(&str, &str, toml::Value, &str); 9] = [
+        type Edit = fn(&mut RawConfig);
+        let cases: [(Edit, &str); 13] = [
             (
-                "pipeline",
-                "cycle_period_us",
-                50.into(),
+                |r| r.pipeline.cycle_period_us = 50,
                 "pipeline.cycle_period_us",
             ),
             (
-                "pipeline",
-                "service_prefix",
-                "a/b".into(),
+                |r| r.pipeline.service_prefix = "a/b".into(),
                 "pipeline.service_prefix",
             ),
-            ("teleop", "motion_scale", 7.0.into(), "teleop.motion_scale"),
+            (|r| r.teleop.motion_scale = 7.0, "teleop.motion_scale"),
             (
-                "teleop",
-                "tremor_filter_cutoff_hz",
-                600.0.into(),
+                |r| r.teleop.tremor_filter_cutoff_hz = 600.0,
                 "teleop.tremor_filter_cutoff_hz",
             ),
-            ("can", "bus_load_budget", 1.5.into(), "can.bus_load_budget"),
+            (|r| r.can.bus_load_budget = 1.5, "can.bus_load_budget"),
+            (|r| r.can.bitrate_bit_s = 2_000_000, "can.bitrate_bit_s"),
             (
-                "can",
-                "bitrate_bit_s",
-                2_000_000.into(),
-                "can.bitrate_bit_s",
-            ),
-            (
-                "drive_sim",
-                "sync_timeout_cycles",
-                1.into(),
+                |r| r.drive_sim.sync_timeout_cycles = 1,
                 "drive_sim.sync_timeout_cycles",
             ),
             (
-                "watchdog",
-                "stage_timeout_us",
-                500.into(),
+                |r| r.watchdog.stage_timeout_us = 500,
                 "watchdog.stage_timeout_us",
             ),
+            (|r| r.watchdog.latch_after_ms = 2, "watchdog.latch_after_ms"),
             (
-                "slave_ik",
-                "insertion_velocity_limit_m_s",
-                (-1.0).into(),
+                |r| r.watchdog.resume_after_cycles = 0,
+                "watchdog.resume_after_cycles",
+            ),
+            (
+                |r| r.slave_ik.insertion_velocity_limit_m_s = -1.0,
                 "slave_ik.insertion_velocity_limit_m_s",
             ),
+            (
+                |r| r.slave_ik.insertion_velocity_limit_m_s = f64::INFINITY,
+                "slave_ik.insertion_velocity_limit_m_s",
+            ),
+            (
+                |r| r.pipeline.chain_priority_step = 2,
+                "pipeline.chain_priority_step",
+            ),
         ];
-        for (sec, key, val, want) in cases {
-            let e = with(|t| {
-                section(t, sec).insert(key.into(), val.clone());
-            })
-            .unwrap_err();
+        for (edit, want) in cases {
+            let e = typed(edit).unwrap_err();
             assert_eq!(invalid_key(e), want);
         }
     }
 
     #[test]
+    fn no_chain_process_may_reach_the_watchdog_priority() {
+        // step 1: chain top = +5 < +10 (valid); with the egress above the chain +6 (valid);
+        // step 2: +10 = the watchdog's: refused.
+        assert!(typed(|r| r.pipeline.egress_above_chain = true).is_ok());
+        let e = typed(|r| {
+            r.pipeline.chain_priority_step = 2;
+            r.pipeline.egress_above_chain = false;
+        })
+        .unwrap_err();
+        assert_eq!(invalid_key(e), "pipeline.chain_priority_step");
+        assert!(
+            typed(|r| {
+                r.pipeline.realtime_priority = 0;
+                r.pipeline.chain_priority_step = 5;
+            })
+            .is_ok(),
+            "no real-time priorities at all: nothing to order"
+        );
+    }
+
+    #[test]
     fn wrong_enum_value_is_refused() {
-        let e = with(|t| {
+        let e = with_table(|t| {
             section(t, "can").insert("backend".into(), "vcan-or-whatever".into());
         })
         .unwrap_err();
@@ -1172,21 +1392,10 @@ mod tests {
 
     #[test]
     fn drive_layout_is_checked() {
-        let e = with(|t| {
-            let c = section(t, "can");
-            let buses = c.get_mut("bus").unwrap().as_array_mut().unwrap();
-            let b0 = buses[0].as_table_mut().unwrap();
-            b0.insert(
-                "drives".into(),
-                toml::Value::Array(vec!["left.theta7".into()]),
-            );
-        })
-        .unwrap_err();
+        let e = typed(|r| r.can.bus[0].drives = vec!["left.theta7".into()]).unwrap_err();
         assert_eq!(invalid_key(e), "can.bus[0].drives[0]");
-        let e = with(|t| {
-            let c = section(t, "can");
-            let buses = c.get_mut("bus").unwrap().as_array_mut().unwrap();
-            buses.pop();
+        let e = typed(|r| {
+            r.can.bus.pop();
         })
         .unwrap_err();
         assert_eq!(invalid_key(e), "can.bus");
@@ -1205,7 +1414,7 @@ mod tests {
         // line dropped, never panics, and whatever parses and validates is a usable config.
         #[test]
         fn parser_never_panics_on_garbage(text in ".{0,400}") {
-            let _ = Config::parse(&text, Path::new("fuzz.toml")).map(|c| c.validate());
+            let _ = RawConfig::parse(&text, Path::new("fuzz.toml")).map(|c| c.validate());
         }
 
         #[test]
@@ -1213,9 +1422,9 @@ mod tests {
             let mut bytes = DEFAULT_TOML.as_bytes().to_vec();
             bytes[pos] = byte;
             if let Ok(text) = String::from_utf8(bytes) {
-                if let Ok(c) = Config::parse(&text, Path::new("fuzz.toml")) {
-                    if c.validate().is_ok() {
-                        proptest::prop_assert!(c.drive_slots().is_ok());
+                if let Ok(c) = RawConfig::parse(&text, Path::new("fuzz.toml")) {
+                    if let Ok(v) = c.validate() {
+                        proptest::prop_assert!(v.drive_slots().is_ok());
                     }
                 }
             }
@@ -1225,7 +1434,7 @@ mod tests {
                 .filter(|(i, _)| *i != drop_line)
                 .map(|(_, l)| format!("{l}\n"))
                 .collect();
-            let _ = Config::parse(&dropped, Path::new("fuzz.toml")).map(|c| c.validate());
+            let _ = RawConfig::parse(&dropped, Path::new("fuzz.toml")).map(|c| c.validate());
         }
     }
 

@@ -70,6 +70,40 @@ pub const COMMAND: TopicSpec = TopicSpec {
     buffer: 64,
 };
 
+/// A sample type's topic: where it is published unless a name is given (the sim buses and the
+/// per-process status topics are named per instance).
+pub trait OnTopic: crate::sample::Message {
+    /// The topic.
+    const TOPIC: TopicSpec;
+}
+
+macro_rules! on_topic {
+    ($($t:ty => $spec:expr),* $(,)?) => {$(
+        impl OnTopic for $t {
+            const TOPIC: TopicSpec = $spec;
+        }
+    )*};
+}
+on_topic!(
+    crate::sample::MasterSample => MASTER,
+    crate::sample::TargetSample => TARGET,
+    crate::sample::JointSample => JOINTS,
+    crate::sample::MotorSample => MOTORS,
+    crate::sample::FeedbackSample => FEEDBACK,
+    crate::sample::SafetySample => SAFETY,
+    crate::sample::UserCommand => COMMAND,
+    crate::sample::ProcessStatus => STATUS,
+);
+
+/// Per-process status ([`crate::sample::ProcessStatus`]), named `status/<role>`.
+pub const STATUS: TopicSpec = TopicSpec {
+    name: "status",
+    max_publishers: 1,
+    max_subscribers: 4,
+    history: 1,
+    buffer: 2,
+};
+
 /// Sim CAN bus `bus`, master -> drives ([`crate::sample::CanBatch`]).
 pub fn bus_tx_name(bus: usize) -> String {
     format!("bus/{bus}/tx")
@@ -88,6 +122,8 @@ pub const fn bus_spec(name: &'static str) -> TopicSpec {
         buffer: 8,
     }
 }
+/// The sim CAN bus topics (named [`bus_tx_name`], [`bus_rx_name`]).
+pub const BUS: TopicSpec = bus_spec("bus");
 /// Status of process `role` ([`crate::sample::ProcessStatus`]).
 pub fn status_name(role: &str) -> String {
     format!("status/{role}")
@@ -398,6 +434,11 @@ impl<T: ZeroCopySend + Debug + Copy + 'static> Reader<T> {
             last = Some(v);
         }
         Ok((last, skipped))
+    }
+
+    /// Whether a sample is queued (no copy, no syscall).
+    pub fn has_samples(&self) -> bool {
+        self.subscriber.has_samples().unwrap_or(false)
     }
 }
 

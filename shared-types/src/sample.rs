@@ -276,7 +276,7 @@ pub struct MotorSample {
 
 /// One drive's feedback, from its TPDO.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("microhand::DriveFeedback::v1")]
+#[type_name("microhand::DriveFeedback::v2")]
 #[repr(C)]
 pub struct DriveFeedback {
     /// Position actual value (0x6064), counts.
@@ -287,11 +287,15 @@ pub struct DriveFeedback {
     pub state: u8,
     /// 1 when a TPDO arrived this cycle.
     pub fresh: u8,
+    /// Error code of an EMCY the drive sent this cycle (0 = none or "error reset").
+    pub emcy_code: u16,
+    /// Padding.
+    pub _pad: u16,
 }
 
 /// CAN egress output: what the drives report.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("microhand::FeedbackSample::v1")]
+#[type_name("microhand::FeedbackSample::v2")]
 #[repr(C)]
 pub struct FeedbackSample {
     /// Header of the motor command this cycle answered.
@@ -450,6 +454,75 @@ pub struct ProcessStatus {
     pub _pad: u32,
 }
 
+/// A sample that travels on a topic: `#[repr(C)]` plain data ([`ZeroCopySend`], `Copy`), with the
+/// pipeline [`Header`] where it has one (the runtime stamps it and checks its sequence).
+///
+/// # Safety
+///
+/// An implementing type consists of integers and floats only (arrays and structs of them),
+/// with every padding byte an explicit field (the size asserts below check it), so that its
+/// bytes are all initialised and any byte pattern of its size is a valid value: a transport may
+/// send a sample as its bytes and read one back from bytes of the right length.
+pub unsafe trait Message:
+    ZeroCopySend + Copy + core::fmt::Debug + Default + 'static
+{
+    /// The pipeline header of a chain sample.
+    fn header(&self) -> Option<&Header> {
+        None
+    }
+    /// The pipeline header, mutable (for the publish stamp).
+    fn header_mut(&mut self) -> Option<&mut Header> {
+        None
+    }
+}
+
+macro_rules! message_with_header {
+    ($($t:ty),*) => {$(
+        // SAFETY: integers, floats and explicit padding only (see the size asserts).
+        unsafe impl Message for $t {
+            fn header(&self) -> Option<&Header> {
+                Some(&self.header)
+            }
+            fn header_mut(&mut self) -> Option<&mut Header> {
+                Some(&mut self.header)
+            }
+        }
+    )*};
+}
+message_with_header!(
+    MasterSample,
+    TargetSample,
+    JointSample,
+    MotorSample,
+    FeedbackSample,
+    CanBatch
+);
+// SAFETY: integers, floats and explicit padding only (see the size asserts).
+unsafe impl Message for SafetySample {}
+// SAFETY: as above.
+unsafe impl Message for UserCommand {}
+// SAFETY: as above.
+unsafe impl Message for ProcessStatus {}
+// SAFETY: no bytes at all. The trigger of a clock-paced stage (no input).
+unsafe impl Message for () {}
+
+/// The bytes of a sample.
+pub fn bytes_of<M: Message>(m: &M) -> &[u8] {
+    // SAFETY: `Message` guarantees every byte of `M` is initialised; the slice covers exactly
+    // the value and lives as long as the borrow.
+    unsafe { core::slice::from_raw_parts((m as *const M).cast::<u8>(), core::mem::size_of::<M>()) }
+}
+
+/// A sample from its bytes, if the length is right.
+pub fn from_bytes<M: Message>(b: &[u8]) -> Option<M> {
+    if b.len() != core::mem::size_of::<M>() {
+        return None;
+    }
+    // SAFETY: the length is that of `M`, and `Message` guarantees any byte pattern of that size
+    // is a valid `M`; `read_unaligned` needs no alignment.
+    Some(unsafe { core::ptr::read_unaligned(b.as_ptr().cast::<M>()) })
+}
+
 const _: () = assert!(core::mem::size_of::<Header>() == 64);
 const _: () = assert!(core::mem::size_of::<Pose>() == 96);
 const _: () = assert!(core::mem::size_of::<MasterArm>() == 160);
@@ -460,8 +533,8 @@ const _: () = assert!(core::mem::size_of::<JointArm>() == 112);
 const _: () = assert!(core::mem::size_of::<JointSample>() == 64 + 2 * 112);
 const _: () = assert!(core::mem::size_of::<MotorArm>() == 32 + 56 + 32 + 8);
 const _: () = assert!(core::mem::size_of::<MotorSample>() == 64 + 2 * 128);
-const _: () = assert!(core::mem::size_of::<DriveFeedback>() == 8);
-const _: () = assert!(core::mem::size_of::<FeedbackSample>() == 64 + 14 * 8 + 14 * 4 + 8);
+const _: () = assert!(core::mem::size_of::<DriveFeedback>() == 12);
+const _: () = assert!(core::mem::size_of::<FeedbackSample>() == 64 + 14 * 12 + 14 * 4 + 8);
 const _: () = assert!(core::mem::size_of::<SafetySample>() == 40);
 const _: () = assert!(core::mem::size_of::<UserCommand>() == 32);
 const _: () = assert!(core::mem::size_of::<RawCanFrame>() == 16);

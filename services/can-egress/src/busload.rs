@@ -156,7 +156,7 @@ mod tests {
 
     #[test]
     fn default_layout_passes_and_three_drives_fail() {
-        let mut cfg = Config::default_description().unwrap();
+        let cfg = Config::default_description().unwrap();
         let loads = check(&cfg).unwrap();
         assert_eq!(loads.len(), 7);
         assert!(
@@ -165,8 +165,12 @@ mod tests {
                 .all(|l| l.drives == 2 && (l.load - 0.515).abs() < 1e-9)
         );
 
-        let moved = cfg.can.bus[1].drives.pop().unwrap();
-        cfg.can.bus[0].drives.push(moved);
+        let cfg = cfg
+            .with(|r| {
+                let moved = r.can.bus[1].drives.pop().unwrap();
+                r.can.bus[0].drives.push(moved);
+            })
+            .unwrap();
         let e = check(&cfg).unwrap_err();
         let text = e.to_string();
         assert!(text.contains("can.bus[0] (mh0)"), "{text}");

@@ -38,6 +38,7 @@ pub mod cia402;
 pub mod dbc;
 pub mod frame;
 pub mod master;
+pub mod service;
 
 pub use frame::{CanFrame, FrameError, FrameList};
 pub use master::{Egress, EgressError, EgressInput, EgressOutput, Permit};

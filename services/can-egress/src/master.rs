@@ -181,6 +181,17 @@ pub struct EgressOutput {
     pub report: CycleReport,
 }
 
+impl Default for EgressOutput {
+    fn default() -> Self {
+        Self {
+            tx: [FrameList::new(); MAX_BUSES],
+            buses: 0,
+            feedback: FeedbackSample::default(),
+            report: blank_report(Phase::Enabling),
+        }
+    }
+}
+
 impl EgressOutput {
     /// Frames to send on bus `bus`, in order (empty for an unknown bus).
     pub fn tx(&self, bus: usize) -> &[CanFrame] {
@@ -328,6 +339,8 @@ pub struct Egress {
     /// The last accepted command passed the jump check (targets follow it).
     following: bool,
     fault_reset_pending: bool,
+    /// Release the drives after this step's frames (clean shutdown).
+    release_pending: bool,
     counters: Counters,
     out: EgressOutput,
 }
@@ -389,6 +402,7 @@ impl Egress {
             last_cmd_rx_ns: 0,
             following: false,
             fault_reset_pending: false,
+            release_pending: false,
             counters: Counters::default(),
             out: EgressOutput {
                 tx: [FrameList::new(); MAX_BUSES],
@@ -429,6 +443,14 @@ impl Egress {
         self.drives.map(|d| d.max_step)
     }
 
+    /// Clean shutdown: the next step ends with NMT "enter pre-operational" to every node of every
+    /// bus (CiA 301), after its quick stops and SYNC, so that the drives' SYNC watchdogs (active
+    /// in Operational only) do not fault them when this master stops on purpose. A master that
+    /// dies without it is detected by the drives as SYNC loss (fault, latched), as it must be.
+    pub fn release(&mut self) {
+        self.release_pending = true;
+    }
+
     /// Operator reset: on the next step every drive in Fault gets one rising edge of controlword
     /// bit 7 (0x80, CiA 402 transition 15), latched faults are cleared, and a [`Phase::Failed`]
     /// egress starts enabling again. Never called automatically.
@@ -441,8 +463,19 @@ impl Egress {
         (v != 0).then(|| usize::from(v - 1))
     }
 
-    /// One cycle. See the module docs for the behaviour.
+    /// One cycle. See the module docs for the behaviour. The output is kept inside the egress
+    /// ([`Egress::output`]); [`Egress::step_into`] writes it to the caller's buffer instead.
     pub fn step(&mut self, input: &EgressInput<'_>, now_ns: u64) -> &EgressOutput {
+        let mut out = core::mem::take(&mut self.out);
+        self.step_into(input, now_ns, &mut out);
+        self.out = out;
+        &self.out
+    }
+
+    /// One cycle, its output written to `out` (every field: the frames of each bus, the
+    /// feedback, the report). No IO, no clock, no allocation.
+    pub fn step_into(&mut self, input: &EgressInput<'_>, now_ns: u64, out: &mut EgressOutput) {
+        out.buses = self.buses;
         self.counters.cycles += 1;
         if self.phase_since_ns.is_none() {
             self.phase_since_ns = Some(now_ns);
@@ -591,13 +624,13 @@ impl Egress {
 
         // 5. Frames.
         let enabling = matches!(self.phase, Phase::Enabling | Phase::Reenabling);
-        for l in &mut self.out.tx[..self.buses] {
+        for l in &mut out.tx[..self.buses] {
             l.clear();
         }
         let mut overflow = 0u32;
         let mut quick_stop = false;
         for d in &self.drives {
-            let Some(list) = self.out.tx.get_mut(d.slot.bus) else {
+            let Some(list) = out.tx.get_mut(d.slot.bus) else {
                 continue;
             };
             if enabling && !d.operational {
@@ -608,7 +641,7 @@ impl Egress {
             }
         }
         for d in &self.drives {
-            let Some(list) = self.out.tx.get_mut(d.slot.bus) else {
+            let Some(list) = out.tx.get_mut(d.slot.bus) else {
                 continue;
             };
             if d.known {
@@ -620,8 +653,22 @@ impl Egress {
                 quick_stop |= d.controlword == CW_QUICK_STOP;
             }
         }
-        for l in &mut self.out.tx[..self.buses] {
+        for l in &mut out.tx[..self.buses] {
             overflow += u32::from(l.push(canopen::sync()).is_err());
+            if self.release_pending {
+                // After the last SYNC: every node leaves Operational, so a drive's SYNC
+                // watchdog does not fault it when the master stops on purpose.
+                overflow += u32::from(
+                    l.push(canopen::nmt(NmtCommand::EnterPreOperational, 0))
+                        .is_err(),
+                );
+            }
+        }
+        if self.release_pending {
+            self.release_pending = false;
+            for d in &mut self.drives {
+                d.operational = false;
+            }
         }
         report.tx_overflow = overflow;
         if quick_stop {
@@ -629,7 +676,7 @@ impl Egress {
         }
 
         // 6. Feedback.
-        let fb = &mut self.out.feedback;
+        let fb = &mut out.feedback;
         fb.header = self.last_cmd.map_or(Header::default(), |c| c.header);
         for (i, d) in self.drives.iter().enumerate() {
             fb.drives[i] = DriveFeedback {
@@ -641,6 +688,8 @@ impl Egress {
                     cia402::STATE_UNKNOWN
                 },
                 fresh: u8::from(d.fresh),
+                emcy_code: report.emcy[i].map_or(0, |e| e.error_code),
+                _pad: 0,
             };
             fb.sent_counts[i] = d.target;
         }
@@ -648,8 +697,7 @@ impl Egress {
         fb.all_enabled = u8::from(all_enabled);
         fb.quick_stop = u8::from(quick_stop);
         report.phase = self.phase;
-        self.out.report = report;
-        &self.out
+        out.report = report;
     }
 
     fn enter(&mut self, phase: Phase, now_ns: u64) {

@@ -34,6 +34,7 @@
 //!   0x8210).
 
 pub mod motor;
+pub mod service;
 
 use microhand_can::canopen::{
     self, DecodeError, ERROR_REGISTER_COMMUNICATION, ERROR_REGISTER_GENERIC, Emcy, Message,

@@ -20,6 +20,7 @@
 pub mod datagram;
 pub mod kinematics;
 pub mod replay;
+pub mod service;
 pub mod synthetic;
 
 use kinematics::{MasterError, MasterKinematics};

@@ -6,8 +6,12 @@
 
 use crate::actuators;
 use crate::kinematics::SlaveKinematics;
+use microhand_runtime::{Latest, Pacing, Role, StdIo, Topic, Transport};
 use microhand_types::config::{Config, SlaveGeometry};
-use microhand_types::sample::{ARMS, JointArm, JointSample, TargetSample, flags, stage};
+use microhand_types::sample::{
+    ARMS, DRIVES_PER_ARM, FeedbackSample, JointArm, JointSample, SafetySample, TargetSample, flags,
+    stage,
+};
 use microhand_types::screw::Rigid;
 
 /// Flags passed through from the teleop stage.
@@ -148,5 +152,136 @@ impl IkStage {
         }
         out.header = out.header.stamped(stage::SLAVE_IK, now_ns);
         out
+    }
+}
+
+/// Maps one arm's drive positions (encoder counts, [`DRIVES_PER_ARM`] order) back to joints
+/// theta1..theta6 and the grip, for seeding the stage from the drive feedback. Implemented by
+/// the tendon allocation's decoder (the inverse of eq. 27 and of the transmissions), which
+/// depends on this crate, not the other way round.
+pub trait JointDecoder {
+    /// Joints and grip of one arm, None when the counts do not decode (out of range).
+    fn joints(&self, counts: &[i32; DRIVES_PER_ARM]) -> Option<([f64; 6], f64)>;
+}
+
+/// The slave IK process's stage: [`IkStage`] with its seeding from the drive feedback.
+///
+/// Side inputs: the watchdog's safety state and the drive feedback. The stage is seeded from the
+/// measured joints at start and whenever the drives do not follow commands (motion not
+/// permitted and nothing moving: start, e-stop, quick stop), never in the middle of a motion.
+pub struct IkService<D> {
+    /// The pure IK stage.
+    pub ik: IkStage,
+    decoder: D,
+    permitted: bool,
+    logged_err: [u32; ARMS],
+}
+
+impl<D: JointDecoder> IkService<D> {
+    /// The stage of the configured slave, seeded through `decoder`.
+    pub fn new(cfg: &Config, decoder: D) -> Self {
+        Self {
+            ik: IkStage::new(cfg),
+            decoder,
+            permitted: false,
+            logged_err: [0; ARMS],
+        }
+    }
+}
+
+impl<D: JointDecoder> microhand_runtime::Stage for IkService<D> {
+    type Input = TargetSample;
+    type Side = (Latest<SafetySample>, Latest<FeedbackSample>);
+    type Output = JointSample;
+    type Io<T: Transport> = StdIo<T, Self>;
+
+    fn role(&self) -> Role {
+        Role::SlaveIk
+    }
+
+    fn pacing(&self) -> Pacing {
+        Pacing::EachInput
+    }
+
+    fn input_topic(&self) -> Option<Topic> {
+        Some(Topic::of::<TargetSample>())
+    }
+
+    fn output_topic(&self) -> Option<Topic> {
+        Some(Topic::of::<JointSample>())
+    }
+
+    fn prepare(&mut self, side: &Self::Side, _now_ns: u64) {
+        let (safety, feedback) = side;
+        if let Some(s) = safety.get() {
+            self.permitted = s.motion_permitted == 1;
+        }
+        let Some(fb) = feedback.get() else {
+            return;
+        };
+        if !fb.drives.iter().all(|d| d.fresh == 1) {
+            return;
+        }
+        for arm in 0..ARMS {
+            if self.ik.is_seeded(arm) && (self.permitted || fb.moving != 0) {
+                continue;
+            }
+            let mut c = [0i32; DRIVES_PER_ARM];
+            for (k, d) in fb.drives[arm * DRIVES_PER_ARM..(arm + 1) * DRIVES_PER_ARM]
+                .iter()
+                .enumerate()
+            {
+                c[k] = d.actual_counts;
+            }
+            if let Some((q, grip)) = self.decoder.joints(&c) {
+                self.ik.seed(arm, q, grip);
+            }
+        }
+    }
+
+    fn step(
+        &mut self,
+        input: Option<&TargetSample>,
+        _side: &Self::Side,
+        now_ns: u64,
+        out: &mut JointSample,
+    ) {
+        if let Some(t) = input {
+            *out = self.ik.step(t, now_ns);
+        }
+    }
+
+    fn after(&mut self, out: &JointSample, _now_ns: u64) {
+        for arm in 0..ARMS {
+            let a = &out.arms[arm];
+            let e = if a.flags & flags::INPUT_REJECTED != 0 {
+                a.error.max(1)
+            } else {
+                0
+            };
+            if e != self.logged_err[arm] {
+                if e != 0 {
+                    tracing::warn!(
+                        arm,
+                        code = a.error,
+                        "IK refused the target: holding the last good command"
+                    );
+                } else {
+                    tracing::info!(arm, "IK solving again");
+                }
+                self.logged_err[arm] = e;
+            }
+        }
+    }
+
+    fn errors(&self) -> u64 {
+        self.ik.failures
+    }
+
+    fn counters(&self) -> Vec<(String, u64)> {
+        vec![
+            ("ik.failures".into(), self.ik.failures),
+            ("ik.limited".into(), self.ik.limited),
+        ]
     }
 }

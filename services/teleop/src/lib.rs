@@ -24,9 +24,10 @@
 //! assert_eq!(t.motion_scale(), cfg.teleop.motion_scale);
 //! ```
 
+pub mod service;
 pub mod stability;
 
-use microhand_types::config::{Config, OrientationMode, Stability};
+use microhand_types::config::{Config, OrientationMode};
 use microhand_types::sample::{
     ARMS, MasterSample, Pose, SafetySample, TargetArm, TargetSample, flags, stage,
 };
@@ -49,9 +50,19 @@ pub enum TeleopError {
         /// Maximum.
         max: f64,
     },
-    /// A motion scale that breaks Llewellyn's criterion with the configured dynamics and delay.
+    /// A motion scale that breaks Llewellyn's criterion with the configured dynamics and delay
+    /// (checked at start with the analysis's details).
     #[error(transparent)]
     Unstable(#[from] stability::StabilityError),
+    /// A run-time motion scale above the largest absolutely stable one (computed once at start:
+    /// the criterion is monotone in Kp, so a request is a comparison).
+    #[error("motion scale {kp} breaks Llewellyn's criterion: the largest stable scale is {max:.4}")]
+    AboveStableScale {
+        /// Requested.
+        kp: f64,
+        /// The largest stable scale.
+        max: f64,
+    },
     /// The master pose in the sample is not finite (rejected, the arm holds).
     #[error("master pose is not finite")]
     NonFinite,
@@ -62,7 +73,7 @@ impl TeleopError {
     pub fn code(&self) -> u32 {
         match self {
             Self::ScaleOutOfRange { .. } => 301,
-            Self::Unstable(_) => 302,
+            Self::Unstable(_) | Self::AboveStableScale { .. } => 302,
             Self::NonFinite => 303,
         }
     }
@@ -151,7 +162,8 @@ pub struct Teleop {
     grip_range: [f64; 2],
     filtering: bool,
     dt_s: f64,
-    stability: Stability,
+    /// The largest absolutely stable motion scale, computed at construction.
+    max_stable_kp: f64,
     generation: Option<u32>,
     last_console_scale: f64,
     resync: bool,
@@ -183,6 +195,7 @@ impl Teleop {
     pub fn new(cfg: &Config) -> Result<Self, TeleopError> {
         let t = &cfg.teleop;
         stability::check_motion_scale(&cfg.stability, t.motion_scale)?;
+        let max_stable_kp = stability::max_stable_scale(&cfg.stability);
         let fs = 1e6 / f64::from(cfg.pipeline.cycle_period_us);
         let lp = LowPass::new(t.tremor_filter_cutoff_hz.max(1e-3), fs);
         let arm = |i: usize| Arm {
@@ -208,7 +221,7 @@ impl Teleop {
             grip_range: [cfg.limits.grip_min_rad, cfg.limits.grip_max_rad],
             filtering: t.tremor_filter_cutoff_hz > 0.0,
             dt_s: 1.0 / fs,
-            stability: cfg.stability,
+            max_stable_kp,
             generation: None,
             last_console_scale: 0.0,
             resync: true,
@@ -218,6 +231,11 @@ impl Teleop {
     /// The motion scale Kp in force.
     pub fn motion_scale(&self) -> f64 {
         self.kp
+    }
+
+    /// The largest absolutely stable motion scale (Llewellyn's criterion, eqs. 28-34).
+    pub fn max_stable_scale(&self) -> f64 {
+        self.max_stable_kp
     }
 
     /// Engagement state of `arm`.
@@ -258,7 +276,12 @@ impl Teleop {
                 max: self.kp_range[1],
             });
         }
-        stability::check_motion_scale(&self.stability, kp)?;
+        if kp > self.max_stable_kp {
+            return Err(TeleopError::AboveStableScale {
+                kp,
+                max: self.max_stable_kp,
+            });
+        }
         self.kp = kp;
         Ok(())
     }
@@ -292,7 +315,9 @@ impl Teleop {
             if s.motion_scale > 0.0 && s.motion_scale != self.last_console_scale {
                 self.last_console_scale = s.motion_scale;
                 let r = self.set_motion_scale(s.motion_scale).map_err(|e| match e {
-                    TeleopError::Unstable(_) => TeleopErrorKind::Unstable,
+                    TeleopError::Unstable(_) | TeleopError::AboveStableScale { .. } => {
+                        TeleopErrorKind::Unstable
+                    }
                     _ => TeleopErrorKind::OutOfRange,
                 });
                 ev.scale_change = Some((s.motion_scale, r));

@@ -49,9 +49,9 @@ fn run(
 }
 
 fn no_filter() -> Config {
-    let mut c = cfg();
-    c.teleop.tremor_filter_cutoff_hz = 0.0;
-    c
+    cfg()
+        .with(|r| r.teleop.tremor_filter_cutoff_hz = 0.0)
+        .unwrap()
 }
 
 #[test]
@@ -85,9 +85,12 @@ fn engagement_needs_a_clutch_release_and_does_not_jump() {
 
 #[test]
 fn increments_are_scaled_and_rotated_into_the_slave_frame() {
-    let mut c = no_filter();
     // Camera rolled 90 deg about z relative to the slave base.
-    c.teleop.endoscope_from_slave_rpy_rad[1] = [0.0, 0.0, core::f64::consts::FRAC_PI_2];
+    let c = no_filter()
+        .with(|r| {
+            r.teleop.endoscope_from_slave_rpy_rad[1] = [0.0, 0.0, core::f64::consts::FRAC_PI_2]
+        })
+        .unwrap();
     let kp = c.teleop.motion_scale;
     let mut t = Teleop::new(&c).unwrap();
     let s = safety(true, 0);
@@ -208,8 +211,9 @@ fn invalid_master_data_or_lost_permit_holds_until_the_operator_engages_again() {
 
 #[test]
 fn absolute_mode_waits_for_alignment_then_blends_without_a_jump() {
-    let mut c = no_filter();
-    c.teleop.orientation_mode = OrientationMode::Absolute;
+    let c = no_filter()
+        .with(|r| r.teleop.orientation_mode = OrientationMode::Absolute)
+        .unwrap();
     let mut t = Teleop::new(&c).unwrap();
     let s = safety(true, 0);
     t.observe_slave(1, &slave_home(), 0.2);
@@ -267,8 +271,7 @@ fn tremor_filter_attenuates_tremor_and_passes_slow_motion() {
 
 #[test]
 fn grip_follows_the_open_and_close_algorithm() {
-    let mut c = no_filter();
-    c.teleop.grip_amplitude = 2.0;
+    let c = no_filter().with(|r| r.teleop.grip_amplitude = 2.0).unwrap();
     let mut t = Teleop::new(&c).unwrap();
     let s = safety(true, 0);
     t.observe_slave(1, &slave_home(), 0.2);

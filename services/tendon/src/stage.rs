@@ -4,6 +4,7 @@
 //! flagged. [`FeedbackDecoder`] maps drive feedback back to joints (for the other stages' seeds).
 
 use crate::{TendonMap, Transmission, WristJoints};
+use microhand_runtime::{Pacing, Role, StdIo, Topic, Transport};
 use microhand_types::config::{Config, SlaveGeometry};
 use microhand_types::sample::{
     ARMS, DRIVES_PER_ARM, JointSample, MotorArm, MotorSample, flags, stage,
@@ -123,5 +124,90 @@ impl FeedbackDecoder {
         let (a, grip) = self.actuators(counts)?;
         let q = microhand_slave_ik::actuators::from_actuators(&self.geom, &a).ok()?;
         Some((q, grip))
+    }
+}
+
+impl microhand_slave_ik::stage::JointDecoder for FeedbackDecoder {
+    fn joints(&self, counts: &[i32; DRIVES_PER_ARM]) -> Option<([f64; 6], f64)> {
+        FeedbackDecoder::joints(self, counts)
+    }
+}
+
+/// The tendon allocation process's stage: [`TendonStage`] on every joint command.
+pub struct TendonService {
+    /// The pure allocation stage.
+    pub tendon: TendonStage,
+    logged_err: [u32; ARMS],
+}
+
+impl TendonService {
+    /// The stage for the configured wrist and drive train.
+    pub fn new(cfg: &Config) -> Result<Self, crate::TendonError> {
+        Ok(Self {
+            tendon: TendonStage::new(cfg)?,
+            logged_err: [0; ARMS],
+        })
+    }
+}
+
+impl microhand_runtime::Stage for TendonService {
+    type Input = JointSample;
+    type Side = ();
+    type Output = MotorSample;
+    type Io<T: Transport> = StdIo<T, Self>;
+
+    fn role(&self) -> Role {
+        Role::Tendon
+    }
+
+    fn pacing(&self) -> Pacing {
+        Pacing::EachInput
+    }
+
+    fn input_topic(&self) -> Option<Topic> {
+        Some(Topic::of::<JointSample>())
+    }
+
+    fn output_topic(&self) -> Option<Topic> {
+        Some(Topic::of::<MotorSample>())
+    }
+
+    fn step(
+        &mut self,
+        input: Option<&JointSample>,
+        _side: &(),
+        now_ns: u64,
+        out: &mut MotorSample,
+    ) {
+        if let Some(j) = input {
+            *out = self.tendon.step(j, now_ns);
+        }
+    }
+
+    fn after(&mut self, out: &MotorSample, _now_ns: u64) {
+        for arm in 0..ARMS {
+            let refused = out.arms[arm].flags & flags::TENDON_RESIDUAL != 0;
+            let e = if refused {
+                out.arms[arm].error.max(1)
+            } else {
+                0
+            };
+            if e != self.logged_err[arm] && refused {
+                tracing::warn!(
+                    arm,
+                    code = e,
+                    "tendon allocation refused: holding the last targets"
+                );
+            }
+            self.logged_err[arm] = e;
+        }
+    }
+
+    fn errors(&self) -> u64 {
+        self.tendon.failures
+    }
+
+    fn counters(&self) -> Vec<(String, u64)> {
+        vec![("tendon.failures".into(), self.tendon.failures)]
     }
 }

@@ -22,6 +22,9 @@
 //! assert_eq!(s.motion_permitted, 1);
 //! ```
 
+pub mod observe;
+pub mod service;
+
 use microhand_types::config::Config;
 use microhand_types::sample::{SafetySample, UserCommand, command, mode, reason};
 

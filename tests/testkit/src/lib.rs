@@ -57,15 +57,33 @@ impl TestEnv {
     }
 
     /// The default config with watchdog deadlines wide enough that a stall of this shared VM (up
-    /// to tens of ms, see shared/design/iceoryx2-notes.md) does not latch an e-stop in the
-    /// middle of a behaviour test, written as `tolerant.toml`; the fault tests use the default
-    /// deadlines.
+    /// to tens of ms, see shared/design/iceoryx2-notes.md) does not stop a behaviour test,
+    /// written as `tolerant.toml` (typed edits, never text edits); the fault tests use the
+    /// default deadlines.
     pub fn tolerant_config(&self) -> PathBuf {
-        let text = include_str!("../../../config/microhand-a.toml")
-            .replace("stage_timeout_us = 3000 ", "stage_timeout_us = 50000 ")
-            .replace("permit_max_age_cycles = 2 ", "permit_max_age_cycles = 50 ")
-            .replace("sync_timeout_cycles = 5 ", "sync_timeout_cycles = 50 ");
-        self.write("tolerant.toml", &text)
+        self.config_with("tolerant.toml", |r| {
+            r.watchdog.stage_timeout_us = 50_000;
+            r.watchdog.latch_after_ms = 500;
+            r.can.permit_max_age_cycles = 50;
+            r.drive_sim.sync_timeout_cycles = 600;
+        })
+    }
+
+    /// The default config with `edit` applied, validated and written as `name` in the test
+    /// directory.
+    pub fn config_with(
+        &self,
+        name: &str,
+        edit: impl FnOnce(&mut microhand_types::config::RawConfig),
+    ) -> PathBuf {
+        let mut raw = microhand_types::config::RawConfig::built_in()
+            .unwrap_or_else(|e| panic!("built-in config: {e}"));
+        edit(&mut raw);
+        let cfg = raw
+            .validate()
+            .unwrap_or_else(|e| panic!("test config {name}: {e}"));
+        let text = toml::to_string(&cfg).unwrap_or_else(|e| panic!("serialise {name}: {e}"));
+        self.write(name, &text)
     }
 
     /// Asserts that no iceoryx2 node or service of this test's prefix is left behind.

@@ -638,11 +638,18 @@ fn foreign_frames_are_ignored() {
 
 #[test]
 fn config_errors_are_typed() {
-    let mut cfg = Config::default_description().unwrap();
-    let moved = cfg.can.bus[1].drives.pop().unwrap();
-    cfg.can.bus[0].drives.push(moved);
+    let cfg = Config::default_description()
+        .unwrap()
+        .with(|r| {
+            let moved = r.can.bus[1].drives.pop().unwrap();
+            r.can.bus[0].drives.push(moved);
+        })
+        .unwrap();
     assert!(matches!(Egress::new(&cfg), Err(EgressError::BusLoad(_))));
-    let mut cfg = Config::default_description().unwrap();
-    cfg.can.bus[0].drives.clear();
-    assert!(matches!(Egress::new(&cfg), Err(EgressError::Config(_))));
+    // A drive on no bus never reaches the egress: validation refuses the configuration.
+    let e = Config::default_description()
+        .unwrap()
+        .with(|r| r.can.bus[0].drives.clear())
+        .unwrap_err();
+    assert!(e.to_string().contains("can.bus"), "{e}");
 }

@@ -1,0 +1,159 @@
+//! The teleop mapping process's stage: [`Teleop`] on every master sample, with the slave's
+//! measured pose from the drive feedback for holding and engagement.
+
+use crate::{Engage, Events, Teleop, TeleopError, TeleopErrorKind};
+use microhand_runtime::{Emit, Latest, Pacing, Role, StdIo, Topic, Transport};
+use microhand_slave_ik::kinematics::SlaveKinematics;
+use microhand_tendon::stage::FeedbackDecoder;
+use microhand_types::config::Config;
+use microhand_types::sample::{
+    ARMS, DRIVES_PER_ARM, FeedbackSample, MasterSample, Pose, SafetySample, TargetSample,
+};
+
+/// A step's output: the targets, what changed, and the engagement states before the step.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct TeleopOut {
+    /// The published targets.
+    pub target: TargetSample,
+    /// Engagement and scale events of the step.
+    pub events: Events,
+    /// Engagement states before the step.
+    pub before: [Option<Engage>; ARMS],
+    /// Engagement states after the step.
+    pub after: [Option<Engage>; ARMS],
+}
+
+impl Emit for TeleopOut {
+    type Msg = TargetSample;
+    fn message(&mut self) -> Option<&mut TargetSample> {
+        Some(&mut self.target)
+    }
+}
+
+/// The teleop process's stage.
+pub struct TeleopService {
+    /// The pure mapping.
+    pub teleop: Teleop,
+    decoder: FeedbackDecoder,
+    kin: SlaveKinematics,
+}
+
+impl TeleopService {
+    /// The stage for the configured frames, scale and mode.
+    pub fn new(cfg: &Config) -> Result<Self, TeleopServiceError> {
+        Ok(Self {
+            teleop: Teleop::new(cfg)?,
+            decoder: FeedbackDecoder::new(cfg)?,
+            kin: SlaveKinematics::new(&cfg.slave, &cfg.limits),
+        })
+    }
+}
+
+/// Why the teleop stage cannot be built. Reaction: the process does not start.
+#[derive(Debug, thiserror::Error)]
+pub enum TeleopServiceError {
+    /// The mapping (a start scale that breaks the stability criterion).
+    #[error(transparent)]
+    Teleop(#[from] TeleopError),
+    /// The feedback decoder (the tendon map).
+    #[error(transparent)]
+    Tendon(#[from] microhand_tendon::TendonError),
+}
+
+impl microhand_runtime::Stage for TeleopService {
+    type Input = MasterSample;
+    type Side = (Latest<SafetySample>, Latest<FeedbackSample>);
+    type Output = TeleopOut;
+    type Io<T: Transport> = StdIo<T, Self>;
+
+    fn role(&self) -> Role {
+        Role::Teleop
+    }
+
+    fn pacing(&self) -> Pacing {
+        Pacing::EachInput
+    }
+
+    fn input_topic(&self) -> Option<Topic> {
+        Some(Topic::of::<MasterSample>())
+    }
+
+    fn output_topic(&self) -> Option<Topic> {
+        Some(Topic::of::<TargetSample>())
+    }
+
+    /// The slave's measured pose from the newest drive feedback (needs no master sample: in the
+    /// poll window it is done before the sample arrives).
+    fn prepare(&mut self, side: &Self::Side, _now_ns: u64) {
+        let Some(fb) = side.1.get() else {
+            return;
+        };
+        if !fb.drives.iter().all(|d| d.fresh == 1) {
+            return;
+        }
+        for arm in 0..ARMS {
+            let mut c = [0i32; DRIVES_PER_ARM];
+            for (k, d) in fb.drives[arm * DRIVES_PER_ARM..(arm + 1) * DRIVES_PER_ARM]
+                .iter()
+                .enumerate()
+            {
+                c[k] = d.actual_counts;
+            }
+            if let Some((q, grip)) = self.decoder.joints(&c) {
+                let g = self.kin.fk(&q);
+                self.teleop
+                    .observe_slave(arm, &Pose::from_parts(&g.r, &g.p), grip);
+            }
+        }
+    }
+
+    fn step(
+        &mut self,
+        input: Option<&MasterSample>,
+        side: &Self::Side,
+        now_ns: u64,
+        out: &mut TeleopOut,
+    ) {
+        let Some(m) = input else {
+            return;
+        };
+        out.before = [Some(self.teleop.state(0)), Some(self.teleop.state(1))];
+        let (t, ev) = self.teleop.step(m, side.0.get(), now_ns);
+        out.target = t;
+        out.events = ev;
+        out.after = [Some(self.teleop.state(0)), Some(self.teleop.state(1))];
+    }
+
+    fn after(&mut self, out: &TeleopOut, _now_ns: u64) {
+        let ev = &out.events;
+        for arm in 0..ARMS {
+            if ev.engaged[arm] {
+                tracing::info!(arm, "engaged");
+            }
+            if ev.disengaged[arm] {
+                tracing::info!(arm, "disengaged: holding");
+            }
+            if out.before[arm] != out.after[arm] {
+                tracing::debug!(arm, from = ?out.before[arm], to = ?out.after[arm], "engage state");
+            }
+        }
+        if let Some((k, r)) = ev.scale_change {
+            match r {
+                Ok(()) => tracing::info!(scale = k, "motion scale changed"),
+                Err(TeleopErrorKind::OutOfRange) => {
+                    tracing::warn!(
+                        scale = k,
+                        kept = self.teleop.motion_scale(),
+                        "motion scale refused: outside teleop.motion_scale_range"
+                    )
+                }
+                Err(TeleopErrorKind::Unstable) => tracing::warn!(
+                    scale = k,
+                    max_stable = self.teleop.max_stable_scale(),
+                    kept = self.teleop.motion_scale(),
+                    "motion scale refused: it breaks Llewellyn's criterion"
+                ),
+            }
+        }
+    }
+}

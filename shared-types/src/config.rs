@@ -432,6 +432,325 @@ impl Supervision {
     }
 }
 
+/// Endoscope holder (paper Figure 7): four active joints about the incision as a remote centre
+/// of motion. q1 pivot yaw and q2 pivot pitch about the RCM, q3 insertion along the scope axis,
+/// q4 roll of the scope about its own axis (`microhand_slave_ik::endoscope` has the frames).
+/// Lengths in m, angles in rad.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Endoscope {
+    /// The remote centre of motion (the incision) in the holder's base frame B, m (each
+    /// coordinate within +-1 m).
+    pub rcm_position_m: [f64; 3],
+    /// Distance from the RCM to the scope tip (the camera) along the shaft at q3 = 0, m (> 0).
+    pub scope_length_m: f64,
+    /// Physical length of the scope shaft, m: the deepest tip (scope_length_m + insertion max)
+    /// must stay below it, or the holder would be pushed into the trocar.
+    pub shaft_length_m: f64,
+    /// Viewing angle: the tilt of the optical axis from the shaft, rad (0..=70 deg; 0 or 30 deg
+    /// laparoscopes are common).
+    pub viewing_angle_rad: f64,
+    /// q1 pivot yaw range [min, max], rad (strictly inside -90..90 deg).
+    pub yaw_range_rad: [f64; 2],
+    /// q2 pivot pitch range [min, max], rad (strictly inside -90..90 deg).
+    pub pitch_range_rad: [f64; 2],
+    /// q3 insertion range [min, max], m (the tip is scope_length_m + q3 beyond the RCM).
+    pub insertion_range_m: [f64; 2],
+    /// q4 roll range [min, max], rad (within -180..180 deg).
+    pub roll_range_rad: [f64; 2],
+    /// The tip must stay at least this far beyond the RCM (inside the trocar the view is lost), m.
+    pub rcm_min_distance_m: f64,
+    /// Velocity limit of q1, rad/s (> 0).
+    pub yaw_velocity_limit_rad_s: f64,
+    /// Velocity limit of q2, rad/s (> 0).
+    pub pitch_velocity_limit_rad_s: f64,
+    /// Velocity limit of q3, m/s (> 0).
+    pub insertion_velocity_limit_m_s: f64,
+    /// Velocity limit of q4, rad/s (> 0).
+    pub roll_velocity_limit_rad_s: f64,
+    /// Encoder counts per motor revolution (after quadrature), all four drives (> 0).
+    pub encoder_counts_per_rev: u32,
+    /// Gear ratio of the q1 drive, motor rad per joint rad (> 0).
+    pub yaw_gear_ratio: f64,
+    /// Gear ratio of the q2 drive, motor rad per joint rad (> 0).
+    pub pitch_gear_ratio: f64,
+    /// Gear ratio of the q3 drive, motor revolutions per lead-screw revolution (> 0).
+    pub insertion_gear_ratio: f64,
+    /// Lead of the q3 screw, m per screw revolution (> 0).
+    pub insertion_screw_lead_m: f64,
+    /// Gear ratio of the q4 drive (at the scope), motor rad per joint rad (> 0).
+    pub roll_gear_ratio: f64,
+}
+
+impl Endoscope {
+    /// Largest viewing angle accepted, rad (70 deg, the most oblique laparoscopes in use).
+    pub const MAX_VIEWING_ANGLE_RAD: f64 = 70.0 * core::f64::consts::PI / 180.0;
+
+    /// Lower joint limits [q1, q2, q3, q4] (rad, rad, m, rad).
+    pub fn q_min(&self) -> [f64; 4] {
+        [
+            self.yaw_range_rad[0],
+            self.pitch_range_rad[0],
+            self.insertion_range_m[0],
+            self.roll_range_rad[0],
+        ]
+    }
+
+    /// Upper joint limits [q1, q2, q3, q4] (rad, rad, m, rad).
+    pub fn q_max(&self) -> [f64; 4] {
+        [
+            self.yaw_range_rad[1],
+            self.pitch_range_rad[1],
+            self.insertion_range_m[1],
+            self.roll_range_rad[1],
+        ]
+    }
+
+    /// Velocity limits [q1, q2, q3, q4] (rad/s, rad/s, m/s, rad/s).
+    pub fn velocity_limits(&self) -> [f64; 4] {
+        [
+            self.yaw_velocity_limit_rad_s,
+            self.pitch_velocity_limit_rad_s,
+            self.insertion_velocity_limit_m_s,
+            self.roll_velocity_limit_rad_s,
+        ]
+    }
+
+    /// Checks every key (names the failing one, `endoscope.<key>`).
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        use core::f64::consts::{FRAC_PI_2, PI};
+        for (k, v) in self.rcm_position_m.iter().enumerate() {
+            finite(&format!("endoscope.rcm_position_m[{k}]"), *v)?;
+            if v.abs() > 1.0 {
+                return Err(invalid(
+                    format!("endoscope.rcm_position_m[{k}]"),
+                    format!("{v} m is more than 1 m from the holder's base (mm typed as m?)"),
+                ));
+            }
+        }
+        positive("endoscope.scope_length_m", self.scope_length_m)?;
+        positive("endoscope.shaft_length_m", self.shaft_length_m)?;
+        let va = self.viewing_angle_rad;
+        if !(va.is_finite() && (0.0..=Self::MAX_VIEWING_ANGLE_RAD).contains(&va)) {
+            return Err(invalid(
+                "endoscope.viewing_angle_rad",
+                format!("{va} must be 0..=1.2217 rad (0..=70 deg)"),
+            ));
+        }
+        for (key, r) in [
+            ("yaw_range_rad", self.yaw_range_rad),
+            ("pitch_range_rad", self.pitch_range_rad),
+        ] {
+            range_pair(&format!("endoscope.{key}"), r)?;
+            if r[0] <= -FRAC_PI_2 || r[1] >= FRAC_PI_2 {
+                return Err(invalid(
+                    format!("endoscope.{key}"),
+                    "the pivots must stay strictly inside -pi/2..pi/2 (the IK's unique branch)",
+                ));
+            }
+        }
+        range_pair("endoscope.insertion_range_m", self.insertion_range_m)?;
+        range_pair("endoscope.roll_range_rad", self.roll_range_rad)?;
+        if self.roll_range_rad[0] < -PI || self.roll_range_rad[1] > PI {
+            return Err(invalid(
+                "endoscope.roll_range_rad",
+                "must lie within -pi..pi",
+            ));
+        }
+        positive("endoscope.rcm_min_distance_m", self.rcm_min_distance_m)?;
+        let shallowest = self.scope_length_m + self.insertion_range_m[0];
+        if shallowest < self.rcm_min_distance_m {
+            return Err(invalid(
+                "endoscope.insertion_range_m",
+                format!(
+                    "the shallowest tip scope_length_m + min = {shallowest:.4} m is closer to \
+                     the RCM than endoscope.rcm_min_distance_m = {:.4} m",
+                    self.rcm_min_distance_m
+                ),
+            ));
+        }
+        let deepest = self.scope_length_m + self.insertion_range_m[1];
+        if deepest >= self.shaft_length_m {
+            return Err(invalid(
+                "endoscope.insertion_range_m",
+                format!(
+                    "the deepest tip scope_length_m + max = {deepest:.4} m is not shorter than \
+                     the shaft (endoscope.shaft_length_m = {:.4} m)",
+                    self.shaft_length_m
+                ),
+            ));
+        }
+        positive(
+            "endoscope.yaw_velocity_limit_rad_s",
+            self.yaw_velocity_limit_rad_s,
+        )?;
+        positive(
+            "endoscope.pitch_velocity_limit_rad_s",
+            self.pitch_velocity_limit_rad_s,
+        )?;
+        positive(
+            "endoscope.insertion_velocity_limit_m_s",
+            self.insertion_velocity_limit_m_s,
+        )?;
+        positive(
+            "endoscope.roll_velocity_limit_rad_s",
+            self.roll_velocity_limit_rad_s,
+        )?;
+        if self.encoder_counts_per_rev == 0 {
+            return Err(invalid("endoscope.encoder_counts_per_rev", "must be > 0"));
+        }
+        positive("endoscope.yaw_gear_ratio", self.yaw_gear_ratio)?;
+        positive("endoscope.pitch_gear_ratio", self.pitch_gear_ratio)?;
+        positive("endoscope.insertion_gear_ratio", self.insertion_gear_ratio)?;
+        positive(
+            "endoscope.insertion_screw_lead_m",
+            self.insertion_screw_lead_m,
+        )?;
+        positive("endoscope.roll_gear_ratio", self.roll_gear_ratio)?;
+        Ok(())
+    }
+}
+
+/// Where each arm's base frame is in one patient-side frame W (the registration of the set-up
+/// joints): position of the base origin in W, m, and its orientation as roll-pitch-yaw about the
+/// fixed x, y, z axes of W (R = Rz(yaw) Ry(pitch) Rx(roll)), rad. Arms: `[left, right]`
+/// instrument base frames S_i and the endoscope holder's base frame B.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Registration {
+    /// Origin of S_i in W, `[left, right]`, m (each coordinate within +-3 m).
+    pub instrument_base_position_m: [[f64; 3]; 2],
+    /// Orientation of S_i in W, `[left, right]`, rpy, rad (each within -pi..pi).
+    pub instrument_base_rpy_rad: [[f64; 3]; 2],
+    /// Origin of the endoscope base B in W, m (each coordinate within +-3 m).
+    pub endoscope_base_position_m: [f64; 3],
+    /// Orientation of B in W, rpy, rad (each within -pi..pi).
+    pub endoscope_base_rpy_rad: [f64; 3],
+}
+
+impl Registration {
+    /// Largest coordinate of a base origin accepted, m: an arm further from the patient frame
+    /// is a unit slip (mm typed as m), not a set-up.
+    pub const MAX_OFFSET_M: f64 = 3.0;
+
+    /// Checks every key (names the failing one, `registration.<key>[..]`).
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let pos = |key: String, v: f64| -> Result<(), ConfigError> {
+            finite(&key, v)?;
+            if v.abs() > Self::MAX_OFFSET_M {
+                return Err(invalid(
+                    key,
+                    format!("{v} m is more than 3 m from the patient frame (mm typed as m?)"),
+                ));
+            }
+            Ok(())
+        };
+        let ang = |key: String, v: f64| -> Result<(), ConfigError> {
+            finite(&key, v)?;
+            if v.abs() > core::f64::consts::PI {
+                return Err(invalid(
+                    key,
+                    format!("{v} rad is outside -pi..pi (degrees typed as radians?)"),
+                ));
+            }
+            Ok(())
+        };
+        for arm in 0..2 {
+            for k in 0..3 {
+                pos(
+                    format!("registration.instrument_base_position_m[{arm}][{k}]"),
+                    self.instrument_base_position_m[arm][k],
+                )?;
+                ang(
+                    format!("registration.instrument_base_rpy_rad[{arm}][{k}]"),
+                    self.instrument_base_rpy_rad[arm][k],
+                )?;
+            }
+        }
+        for k in 0..3 {
+            pos(
+                format!("registration.endoscope_base_position_m[{k}]"),
+                self.endoscope_base_position_m[k],
+            )?;
+            ang(
+                format!("registration.endoscope_base_rpy_rad[{k}]"),
+                self.endoscope_base_rpy_rad[k],
+            )?;
+        }
+        Ok(())
+    }
+}
+
+/// Camera-control mode (both instrument arms hold; both hands move the endoscope so that the
+/// image follows them): scales and the console geometry the mapping needs.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraControl {
+    /// Pan: camera rotation per metre of motion of the hands' midpoint on the monitor, rad/m
+    /// (0 < v <= 20).
+    pub pan_scale_rad_per_m: f64,
+    /// Zoom: insertion per metre of change of the distance between the hands, m/m (0 < v <= 5).
+    pub zoom_scale_m_per_m: f64,
+    /// Roll: image rotation per radian the line between the hands turns, rad/rad (0 < v <= 2).
+    pub roll_scale_rad_per_rad: f64,
+    /// Closest the hands may be on the monitor plane for the line between them to define a
+    /// roll, m (0.01..=0.5).
+    pub min_hand_separation_m: f64,
+    /// Origin of each master's base frame M_i in the monitor frame D, `[left, right]`, m (each
+    /// coordinate within +-3 m): with `teleop.monitor_from_master_rpy_rad` it puts both hands
+    /// in one frame.
+    pub master_base_in_monitor_m: [[f64; 3]; 2],
+}
+
+impl CameraControl {
+    /// Checks every key (names the failing one, `camera_control.<key>`).
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let bounded = |key: &str, v: f64, max: f64| -> Result<(), ConfigError> {
+            positive(key, v)?;
+            if v > max {
+                return Err(invalid(key, format!("{v} is above {max}")));
+            }
+            Ok(())
+        };
+        bounded(
+            "camera_control.pan_scale_rad_per_m",
+            self.pan_scale_rad_per_m,
+            20.0,
+        )?;
+        bounded(
+            "camera_control.zoom_scale_m_per_m",
+            self.zoom_scale_m_per_m,
+            5.0,
+        )?;
+        bounded(
+            "camera_control.roll_scale_rad_per_rad",
+            self.roll_scale_rad_per_rad,
+            2.0,
+        )?;
+        let sep = self.min_hand_separation_m;
+        if !(sep.is_finite() && (0.01..=0.5).contains(&sep)) {
+            return Err(invalid(
+                "camera_control.min_hand_separation_m",
+                format!("{sep} must be 0.01..=0.5 m"),
+            ));
+        }
+        for arm in 0..2 {
+            for k in 0..3 {
+                let key = format!("camera_control.master_base_in_monitor_m[{arm}][{k}]");
+                let v = self.master_base_in_monitor_m[arm][k];
+                finite(&key, v)?;
+                if v.abs() > Registration::MAX_OFFSET_M {
+                    return Err(invalid(
+                        key,
+                        format!("{v} m is more than 3 m from the monitor"),
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
 /// The whole configuration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -464,6 +783,12 @@ pub struct Config {
     pub stability: Stability,
     /// Restart policies of the launcher.
     pub supervision: Supervision,
+    /// Endoscope holder: geometry, limits, drives.
+    pub endoscope: Endoscope,
+    /// Arm base frames in the patient-side frame W.
+    pub registration: Registration,
+    /// Camera-control mode mapping.
+    pub camera_control: CameraControl,
 }
 
 /// The axes of one arm's drives, in [`crate::sample::DRIVES_PER_ARM`] order.
@@ -899,6 +1224,9 @@ impl Config {
         if !(1..=100_000).contains(&w.max_holds_per_min) {
             return Err(invalid("watchdog.max_holds_per_min", "must be 1..=100000"));
         }
+        self.endoscope.validate()?;
+        self.registration.validate()?;
+        self.camera_control.validate()?;
         Ok(())
     }
 
@@ -937,6 +1265,9 @@ impl Config {
             "watchdog": self.watchdog,
             "stability": self.stability,
             "supervision": self.supervision,
+            "endoscope": self.endoscope,
+            "registration": self.registration,
+            "camera_control": self.camera_control,
         })
     }
 }
@@ -1227,6 +1558,280 @@ mod tests {
                 .collect();
             let _ = Config::parse(&dropped, Path::new("fuzz.toml")).map(|c| c.validate());
         }
+    }
+
+    fn arr(v: &[f64]) -> toml::Value {
+        toml::Value::Array(v.iter().map(|x| (*x).into()).collect())
+    }
+
+    /// `[[a, b, c], [d, e, f]]` with entry `[arm][k]` replaced by `v`.
+    fn nested(t: &toml::Table, key: &str, arm: usize, k: usize, v: f64) -> toml::Value {
+        let mut outer = t[key].as_array().unwrap().clone();
+        let mut inner = outer[arm].as_array().unwrap().clone();
+        inner[k] = v.into();
+        outer[arm] = toml::Value::Array(inner);
+        toml::Value::Array(outer)
+    }
+
+    #[test]
+    fn endoscope_values_are_checked() {
+        let cases: Vec<(&str, toml::Value, &str)> = vec![
+            ("scope_length_m", 0.0.into(), "endoscope.scope_length_m"),
+            ("shaft_length_m", (-0.3).into(), "endoscope.shaft_length_m"),
+            // Degrees typed as radians, and a negative angle.
+            (
+                "viewing_angle_rad",
+                30.0.into(),
+                "endoscope.viewing_angle_rad",
+            ),
+            (
+                "viewing_angle_rad",
+                (-0.1).into(),
+                "endoscope.viewing_angle_rad",
+            ),
+            (
+                "viewing_angle_rad",
+                f64::NAN.into(),
+                "endoscope.viewing_angle_rad",
+            ),
+            (
+                "yaw_range_rad",
+                arr(&[-1.6, 1.0]),
+                "endoscope.yaw_range_rad",
+            ),
+            (
+                "pitch_range_rad",
+                arr(&[0.5, -0.5]),
+                "endoscope.pitch_range_rad",
+            ),
+            (
+                "pitch_range_rad",
+                arr(&[-0.5, 1.6]),
+                "endoscope.pitch_range_rad",
+            ),
+            // The shallowest tip (0.10 - 0.08 m) inside the 0.04 m trocar margin.
+            (
+                "insertion_range_m",
+                arr(&[-0.08, 0.1]),
+                "endoscope.insertion_range_m",
+            ),
+            // The deepest tip (0.10 + 0.25 m) beyond the 0.30 m shaft.
+            (
+                "insertion_range_m",
+                arr(&[-0.05, 0.25]),
+                "endoscope.insertion_range_m",
+            ),
+            (
+                "roll_range_rad",
+                arr(&[-3.5, 3.0]),
+                "endoscope.roll_range_rad",
+            ),
+            (
+                "rcm_min_distance_m",
+                (-0.01).into(),
+                "endoscope.rcm_min_distance_m",
+            ),
+            (
+                "rcm_position_m",
+                arr(&[0.0, 2.0, 0.0]),
+                "endoscope.rcm_position_m[1]",
+            ),
+            (
+                "yaw_velocity_limit_rad_s",
+                0.0.into(),
+                "endoscope.yaw_velocity_limit_rad_s",
+            ),
+            (
+                "pitch_velocity_limit_rad_s",
+                f64::INFINITY.into(),
+                "endoscope.pitch_velocity_limit_rad_s",
+            ),
+            (
+                "insertion_velocity_limit_m_s",
+                (-0.05).into(),
+                "endoscope.insertion_velocity_limit_m_s",
+            ),
+            (
+                "roll_velocity_limit_rad_s",
+                f64::NAN.into(),
+                "endoscope.roll_velocity_limit_rad_s",
+            ),
+            (
+                "encoder_counts_per_rev",
+                0.into(),
+                "endoscope.encoder_counts_per_rev",
+            ),
+            ("yaw_gear_ratio", 0.0.into(), "endoscope.yaw_gear_ratio"),
+            (
+                "pitch_gear_ratio",
+                (-1.0).into(),
+                "endoscope.pitch_gear_ratio",
+            ),
+            (
+                "insertion_gear_ratio",
+                0.0.into(),
+                "endoscope.insertion_gear_ratio",
+            ),
+            (
+                "insertion_screw_lead_m",
+                0.0.into(),
+                "endoscope.insertion_screw_lead_m",
+            ),
+            (
+                "roll_gear_ratio",
+                f64::NAN.into(),
+                "endoscope.roll_gear_ratio",
+            ),
+        ];
+        for (key, val, want) in cases {
+            let e = with(|t| {
+                section(t, "endoscope").insert(key.into(), val.clone());
+            })
+            .unwrap_err();
+            assert_eq!(invalid_key(e), want, "{key} = {val}");
+        }
+    }
+
+    #[test]
+    fn registration_values_are_checked() {
+        let e = with(|t| {
+            let r = section(t, "registration");
+            let v = nested(r, "instrument_base_rpy_rad", 1, 2, 90.0);
+            r.insert("instrument_base_rpy_rad".into(), v);
+        })
+        .unwrap_err();
+        assert_eq!(invalid_key(e), "registration.instrument_base_rpy_rad[1][2]");
+        let e = with(|t| {
+            let r = section(t, "registration");
+            let v = nested(r, "instrument_base_position_m", 0, 1, f64::NAN);
+            r.insert("instrument_base_position_m".into(), v);
+        })
+        .unwrap_err();
+        assert_eq!(
+            invalid_key(e),
+            "registration.instrument_base_position_m[0][1]"
+        );
+        // Millimetres typed as metres.
+        let e = with(|t| {
+            section(t, "registration")
+                .insert("endoscope_base_position_m".into(), arr(&[-100.0, 0.0, 0.0]));
+        })
+        .unwrap_err();
+        assert_eq!(invalid_key(e), "registration.endoscope_base_position_m[0]");
+        let e = with(|t| {
+            section(t, "registration")
+                .insert("endoscope_base_rpy_rad".into(), arr(&[60.0, 0.0, 0.0]));
+        })
+        .unwrap_err();
+        assert_eq!(invalid_key(e), "registration.endoscope_base_rpy_rad[0]");
+    }
+
+    #[test]
+    fn camera_control_values_are_checked() {
+        let cases: Vec<(&str, toml::Value, &str)> = vec![
+            (
+                "pan_scale_rad_per_m",
+                0.0.into(),
+                "camera_control.pan_scale_rad_per_m",
+            ),
+            (
+                "pan_scale_rad_per_m",
+                50.0.into(),
+                "camera_control.pan_scale_rad_per_m",
+            ),
+            (
+                "zoom_scale_m_per_m",
+                (-0.5).into(),
+                "camera_control.zoom_scale_m_per_m",
+            ),
+            (
+                "roll_scale_rad_per_rad",
+                f64::NAN.into(),
+                "camera_control.roll_scale_rad_per_rad",
+            ),
+            (
+                "min_hand_separation_m",
+                0.0.into(),
+                "camera_control.min_hand_separation_m",
+            ),
+            (
+                "min_hand_separation_m",
+                2.0.into(),
+                "camera_control.min_hand_separation_m",
+            ),
+        ];
+        for (key, val, want) in cases {
+            let e = with(|t| {
+                section(t, "camera_control").insert(key.into(), val.clone());
+            })
+            .unwrap_err();
+            assert_eq!(invalid_key(e), want, "{key} = {val}");
+        }
+        let e = with(|t| {
+            let c = section(t, "camera_control");
+            let v = nested(c, "master_base_in_monitor_m", 1, 0, f64::INFINITY);
+            c.insert("master_base_in_monitor_m".into(), v);
+        })
+        .unwrap_err();
+        assert_eq!(
+            invalid_key(e),
+            "camera_control.master_base_in_monitor_m[1][0]"
+        );
+    }
+
+    #[test]
+    fn new_sections_refuse_unknown_and_missing_keys() {
+        let e = with(|t| {
+            section(t, "endoscope").insert("scope_lenght_m".into(), 0.1.into());
+        })
+        .unwrap_err();
+        assert!(
+            matches!(&e, ConfigError::Parse { message, .. } if message.contains("scope_lenght_m")),
+            "{e}"
+        );
+        let e = with(|t| {
+            section(t, "camera_control").remove("pan_scale_rad_per_m");
+        })
+        .unwrap_err();
+        assert!(
+            matches!(&e, ConfigError::Parse { message, .. } if message.contains("pan_scale_rad_per_m")),
+            "{e}"
+        );
+        let e = with(|t| {
+            t.remove("registration");
+        })
+        .unwrap_err();
+        assert!(
+            matches!(&e, ConfigError::Parse { message, .. } if message.contains("registration")),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn endoscope_limits_in_joint_order() {
+        let e = Config::default_description().unwrap().endoscope;
+        let (lo, hi) = (e.q_min(), e.q_max());
+        assert_eq!(
+            lo,
+            [
+                e.yaw_range_rad[0],
+                e.pitch_range_rad[0],
+                e.insertion_range_m[0],
+                e.roll_range_rad[0]
+            ]
+        );
+        assert_eq!(hi[2], e.insertion_range_m[1]);
+        assert_eq!(e.velocity_limits()[2], e.insertion_velocity_limit_m_s);
+        let v = Config::default_description().unwrap().to_paper_json();
+        assert!(v["endoscope"]["scope_length_m"].is_f64());
+        assert_eq!(
+            v["registration"]["instrument_base_rpy_rad"]
+                .as_array()
+                .unwrap()
+                .len(),
+            2
+        );
+        assert!(v["camera_control"]["pan_scale_rad_per_m"].is_f64());
     }
 
     #[test]

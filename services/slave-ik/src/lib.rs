@@ -6,7 +6,9 @@
 //! * [`kinematics`]: [`SlaveKinematics`] (FK, IK, joint checks) and [`IkError`];
 //! * [`subproblems`]: Paden-Kahan subproblems 1-3 (Murray, Li & Sastry), reusable;
 //! * [`actuators`]: joints <-> [theta1, d, l, theta4, theta5, theta6] (eqs. 15-16);
-//! * [`stage`]: the service's pure per-cycle stage (IK, velocity limits, hold on error).
+//! * [`stage`]: the service's pure per-cycle stage (IK, velocity limits, hold on error);
+//! * [`endoscope`]: the endoscope holder (Figure 7): FK, IK, view IK about its RCM, and its
+//!   drive transmissions.
 //!
 //! Units: metres and radians (theta3, d, l in m). All per-cycle functions are allocation-free,
 //! never panic and never return NaN: bad input is an error whose `code()` goes into the sample's
@@ -23,6 +25,7 @@
 //! ```
 
 pub mod actuators;
+pub mod endoscope;
 pub mod kinematics;
 pub mod stage;
 pub mod subproblems;

@@ -696,6 +696,10 @@ pub struct CameraControl {
     /// Closest the hands may be on the monitor plane for the line between them to define a
     /// roll, m (0.01..=0.5).
     pub min_hand_separation_m: f64,
+    /// The view point the image rolls about: the scene point on the optical axis this far
+    /// beyond the lens stays at the image centre while the image turns, m (0..=0.3; 0 = roll
+    /// about the shaft only; no effect with a 0 deg scope).
+    pub view_point_distance_m: f64,
     /// Origin of each master's base frame M_i in the monitor frame D, `[left, right]`, m (each
     /// coordinate within +-3 m): with `teleop.monitor_from_master_rpy_rad` it puts both hands
     /// in one frame.
@@ -732,6 +736,13 @@ impl CameraControl {
             return Err(invalid(
                 "camera_control.min_hand_separation_m",
                 format!("{sep} must be 0.01..=0.5 m"),
+            ));
+        }
+        let vp = self.view_point_distance_m;
+        if !(vp.is_finite() && (0.0..=0.3).contains(&vp)) {
+            return Err(invalid(
+                "camera_control.view_point_distance_m",
+                format!("{vp} must be 0..=0.3 m"),
             ));
         }
         for arm in 0..2 {
@@ -1758,6 +1769,16 @@ mod tests {
                 "min_hand_separation_m",
                 2.0.into(),
                 "camera_control.min_hand_separation_m",
+            ),
+            (
+                "view_point_distance_m",
+                (-0.01).into(),
+                "camera_control.view_point_distance_m",
+            ),
+            (
+                "view_point_distance_m",
+                80.0.into(),
+                "camera_control.view_point_distance_m",
             ),
         ];
         for (key, val, want) in cases {

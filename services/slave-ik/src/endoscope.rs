@@ -206,6 +206,11 @@ impl EndoscopeKinematics {
         self.shaft_e
     }
 
+    /// Distance from the RCM to the tip (the lens) at insertion `q[2]`: L + q3, m.
+    pub fn depth(&self, q: &[f64; 4]) -> f64 {
+        self.length + q[2]
+    }
+
     /// Lower and upper joint limits [q1, q2, q3, q4] (rad, rad, m, rad).
     pub fn limits(&self) -> ([f64; 4], [f64; 4]) {
         (self.q_min, self.q_max)
@@ -258,7 +263,7 @@ impl EndoscopeKinematics {
         if q.iter().any(|v| !v.is_finite()) {
             return Err(EndoscopeError::NonFinite);
         }
-        let depth = self.length + q[2];
+        let depth = self.depth(q);
         if depth < self.rcm_min {
             return Err(EndoscopeError::TooCloseToRcm {
                 distance_m: depth,

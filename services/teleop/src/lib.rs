@@ -1,7 +1,9 @@
 //! Teleoperation mapping: the intuitive control of eqs. 25-26 with motion scaling, the clutch,
 //! engagement without jumps, the open-and-close algorithm for the grip, and an optional tremor
 //! low-pass filter on the master motion. [`stability`] holds the two-port analysis (eqs. 28-37)
-//! used to refuse a motion scale that would make the loop potentially unstable.
+//! used to refuse a motion scale that would make the loop potentially unstable. [`camera`] holds
+//! the per-cycle R_ES from the registration and the endoscope joints, and the camera-control
+//! mode mapping.
 //!
 //! Eq. 26, per arm i (E endoscope, S slave base, D monitor, M master base, H handle, T tool):
 //! `R_ST = R_ES^-1 R_DM R_MH` and `P_ST,i = P_ST,i-1 + Kp l R_ES^-1 R_DM dP_MH,i`.
@@ -24,6 +26,7 @@
 //! assert_eq!(t.motion_scale(), cfg.teleop.motion_scale);
 //! ```
 
+pub mod camera;
 pub mod stability;
 
 use microhand_types::config::{Config, OrientationMode, Stability};

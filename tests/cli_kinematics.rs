@@ -157,3 +157,101 @@ fn config_file_is_used() {
         v[0]
     );
 }
+
+/// The default holder's zero-configuration rotation Rx(-phi), phi = the default
+/// `endoscope.viewing_angle_rad` (a 30 deg scope).
+fn endoscope_zero_rotation() -> [[f64; 3]; 3] {
+    let phi = microhand_types::config::Config::default_description()
+        .unwrap()
+        .endoscope
+        .viewing_angle_rad;
+    let (s, c) = phi.sin_cos();
+    [[1.0, 0.0, 0.0], [0.0, c, s], [0.0, -s, c]]
+}
+
+fn pose_line(r: [[f64; 3]; 3], p: [f64; 3]) -> String {
+    let row = |i: usize| json!([r[i][0], r[i][1], r[i][2], p[i]]);
+    format!(
+        "{}\n",
+        json!({"pose": [row(0), row(1), row(2), [0.0, 0.0, 0.0, 1.0]]})
+    )
+}
+
+#[test]
+fn endoscope_fk_zero_configuration() {
+    let out = kinematics("endoscope-fk", "{\"q\": [0, 0, 0, 0]}\n");
+    let pose = &out[0]["pose"];
+    // g_BE(0) = [Rx(-phi), c + L z_B] with c = (0.10, 0, 0), L = 0.10 m.
+    let r = endoscope_zero_rotation();
+    let p = [0.10, 0.0, 0.10];
+    for i in 0..3 {
+        let want = [r[i][0], r[i][1], r[i][2], p[i]];
+        assert!(close(&numbers(&pose[i]), &want, 1e-12), "{pose}");
+    }
+    assert_eq!(numbers(&pose[3]), [0.0, 0.0, 0.0, 1.0], "{pose}");
+}
+
+#[test]
+fn endoscope_ik_inverts_endoscope_fk() {
+    let q = [0.3, -0.4, 0.06, -2.0];
+    let fk = kinematics("endoscope-fk", &format!("{}\n", json!({ "q": q })));
+    let pose = fk[0]["pose"].clone();
+    let input = format!(
+        "{}\n{}\n",
+        json!({"pose": pose, "near": q}),
+        json!({ "pose": pose })
+    );
+    let out = kinematics("endoscope-ik", &input);
+    assert_eq!(out.len(), 2);
+    for v in &out {
+        assert!(close(&numbers(&v["q"]), &q, 1e-9), "{v}");
+    }
+}
+
+#[test]
+fn endoscope_refusals_have_their_kinds_and_the_next_line_is_processed() {
+    let r0 = endoscope_zero_rotation();
+    let c = [0.10, 0.0, 0.0];
+    let cases = [
+        // The lens 2 cm beyond the RCM: inside the 4 cm trocar margin.
+        (pose_line(r0, [c[0], 0.0, 0.02]), "too_close_to_rcm"),
+        // 10 cm behind the RCM: outside the body.
+        (pose_line(r0, [c[0], 0.0, -0.10]), "wrong_side_of_rcm"),
+        // The zero orientation with the tip 1 cm to the side: the scope would have to bend.
+        (pose_line(r0, [c[0] + 0.01, 0.0, 0.10]), "shaft_misaligned"),
+        (
+            pose_line([[2.0, 0.0, 0.0], r0[1], r0[2]], [c[0], 0.0, 0.10]),
+            "not_orthonormal",
+        ),
+        // 0.30 m deep: insertion beyond its 0.15 m range.
+        (pose_line(r0, [c[0], 0.0, 0.30]), "outside_limits"),
+    ];
+    let mut input = String::new();
+    for (line, _) in &cases {
+        input.push_str(line);
+    }
+    input.push_str("{\"q\": [0, 0, 0, 0]}\n");
+    input.push_str(&pose_line(r0, [c[0], 0.0, 0.10]));
+    let out = kinematics("endoscope-ik", &input);
+    assert_eq!(out.len(), cases.len() + 2, "{out:?}");
+    for (i, (_, want)) in cases.iter().enumerate() {
+        assert_eq!(out[i]["error"]["kind"], *want, "{}", out[i]);
+        assert!(
+            out[i]["error"]["message"]
+                .as_str()
+                .is_some_and(|m| !m.is_empty())
+        );
+    }
+    assert_eq!(out[cases.len()]["error"]["kind"], "bad_input");
+    assert!(
+        close(&numbers(&out[cases.len() + 1]["q"]), &[0.0; 4], 1e-12),
+        "{}",
+        out[cases.len() + 1]
+    );
+    let fk = kinematics(
+        "endoscope-fk",
+        "{\"q\": [0, 1.2, 0, 0]}\n{\"q\": [0, 0, 0, 0]}\n",
+    );
+    assert_eq!(fk[0]["error"]["kind"], "outside_limits");
+    assert!(fk[1]["pose"].is_array());
+}

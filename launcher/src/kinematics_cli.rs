@@ -12,16 +12,19 @@
 //! | `actuators` | `{"q": [..]}` | `{"actuators": [theta1, d, l, theta4, theta5, theta6]}` (eqs. 15-16) |
 //! | `tendons` | `{"roll": r, "pitch": p, "yaw": y, "grip": g}` | `{"tendons": [s1..s8], "motors": [m1..m4], "residual": [4]}` (eq. 27) |
 //! | `tendons-inverse` | `{"motors": [m1..m4]}` | `{"roll": .., "pitch": .., "yaw": .., "grip": ..}` |
+//! | `endoscope-fk` | `{"q": [q1, q2, q3 (m), q4]}` | `{"pose": ..}`: g_BE, the camera frame in the holder's base |
+//! | `endoscope-ik` | `{"pose": .., "near": [4 numbers, optional, default 0]}` | `{"q": [..]}` |
 //!
-//! The joint inputs of `master-fk`, `slave-fk`, `actuators` and `tendons` are checked against the
-//! configured limits as the pipeline checks them. A bad line gives
+//! The joint inputs of `master-fk`, `slave-fk`, `actuators`, `tendons` and `endoscope-fk` are
+//! checked against the configured limits as the pipeline checks them. A bad line gives
 //! `{"error": {"kind": "<kind>", "message": ".."}}` and the next line is still processed; kinds:
 //! `bad_json` (not JSON or not UTF-8), `bad_input` (wrong shape, unknown key, pose bottom row not
 //! [0, 0, 0, 1]), and the kinematics errors `non_finite`, `not_orthonormal`, `too_close_to_rcm`,
 //! `degenerate_wrist`, `outside_limits`, `no_solution`, `residual`, `invalid_geometry`,
-//! `singular`, `out_of_range`.
+//! `singular`, `out_of_range`, and for the endoscope `wrong_side_of_rcm` and `shaft_misaligned`.
 
 use microhand_master::kinematics::{MasterError, MasterKinematics};
+use microhand_slave_ik::endoscope::{EndoscopeError, EndoscopeKinematics};
 use microhand_slave_ik::{ActuatorError, IkError, SlaveKinematics, actuators};
 use microhand_tendon::{TendonError, TendonMap, WristJoints};
 use microhand_types::config::Config;
@@ -47,6 +50,10 @@ pub enum Tool {
     Tendons,
     /// Motors back to wrist joints: `{"motors"}` -> `{"roll","pitch","yaw","grip"}`.
     TendonsInverse,
+    /// Endoscope holder forward kinematics: `{"q": [q1, q2, q3, q4]}` -> `{"pose"}` (g_BE).
+    EndoscopeFk,
+    /// Endoscope holder inverse kinematics: `{"pose", "near"?}` -> `{"q"}`.
+    EndoscopeIk,
 }
 
 /// One refused line: the `kind` and a human-readable message.
@@ -84,6 +91,20 @@ impl From<IkError> for LineError {
             IkError::DegenerateWrist => "degenerate_wrist",
             IkError::OutsideLimits { .. } => "outside_limits",
             IkError::NoSolution => "no_solution",
+        };
+        Self::new(kind, e.to_string())
+    }
+}
+
+impl From<EndoscopeError> for LineError {
+    fn from(e: EndoscopeError) -> Self {
+        let kind = match e {
+            EndoscopeError::NonFinite => "non_finite",
+            EndoscopeError::NotOrthonormal { .. } => "not_orthonormal",
+            EndoscopeError::TooCloseToRcm { .. } => "too_close_to_rcm",
+            EndoscopeError::WrongSideOfRcm { .. } => "wrong_side_of_rcm",
+            EndoscopeError::ShaftMisaligned { .. } => "shaft_misaligned",
+            EndoscopeError::OutsideLimits { .. } => "outside_limits",
         };
         Self::new(kind, e.to_string())
     }
@@ -129,6 +150,20 @@ struct IkIn {
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
+struct EndoscopeJointsIn {
+    q: [f64; 4],
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct EndoscopeIkIn {
+    pose: [[f64; 4]; 4],
+    #[serde(default)]
+    near: Option<[f64; 4]>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
 struct WristIn {
     roll: f64,
     pitch: f64,
@@ -147,6 +182,7 @@ struct Maps<'a> {
     cfg: &'a Config,
     master: MasterKinematics,
     slave: SlaveKinematics,
+    endoscope: EndoscopeKinematics,
     tendon: Option<TendonMap>,
 }
 
@@ -228,6 +264,17 @@ impl Maps<'_> {
                 let w = self.tendon_map()?.inverse(&i.motors)?;
                 Ok(json!({"roll": w.roll, "pitch": w.pitch, "yaw": w.yaw, "grip": w.grip}))
             }
+            Tool::EndoscopeFk => {
+                let i: EndoscopeJointsIn = parse(v)?;
+                self.endoscope.check_joints(&i.q)?;
+                Ok(pose_json(&self.endoscope.fk(&i.q)))
+            }
+            Tool::EndoscopeIk => {
+                let i: EndoscopeIkIn = parse(v)?;
+                let target = pose_from(&i.pose)?;
+                let q = self.endoscope.ik(&target, &i.near.unwrap_or([0.0; 4]))?;
+                Ok(json!({ "q": q }))
+            }
         }
     }
 
@@ -268,9 +315,9 @@ impl Maps<'_> {
     }
 }
 
-/// Runs `tool` (the map of eqs. 1-5, 6-10, 11-21, 15-16 or 27, see the module table) over every
-/// line of `input` (JSON Lines), writing one JSON line per non-blank input line to `out`: the
-/// result, or `{"error": {"kind", "message"}}` for a refused line.
+/// Runs `tool` (the map of eqs. 1-5, 6-10, 11-21, 15-16, 27 or the endoscope holder's, see the
+/// module table) over every line of `input` (JSON Lines), writing one JSON line per non-blank
+/// input line to `out`: the result, or `{"error": {"kind", "message"}}` for a refused line.
 /// `cfg`: the validated configuration whose geometry and limits are used. Only I/O errors (and
 /// a tendon geometry that cannot be factored, for the tendon tools) end the run.
 pub fn run(
@@ -290,6 +337,7 @@ pub fn run(
         cfg,
         master: MasterKinematics::new(&cfg.master),
         slave: SlaveKinematics::new(&cfg.slave, &cfg.limits),
+        endoscope: EndoscopeKinematics::new(&cfg.endoscope),
         tendon,
     };
     let mut buf = Vec::new();
@@ -473,6 +521,31 @@ mod tests {
     }
 
     #[test]
+    fn endoscope_fk_ik_round_trip_and_error_kinds() {
+        let c = cfg();
+        let q = [0.3, -0.2, 0.05, 1.1];
+        let fk = lines(Tool::EndoscopeFk, &format!("{}\n", json!({ "q": q })));
+        let pose = fk[0]["pose"].clone();
+        let ik = lines(Tool::EndoscopeIk, &format!("{}\n", json!({ "pose": pose })));
+        let got: Vec<f64> = serde_json::from_value(ik[0]["q"].clone()).unwrap();
+        assert!(
+            got.iter().zip(q).all(|(a, b)| (a - b).abs() < 1e-9),
+            "{}",
+            ik[0]
+        );
+        // Zero configuration: the tip on z_B, L beyond the RCM.
+        let z = lines(Tool::EndoscopeFk, "{\"q\": [0, 0, 0, 0]}\n");
+        let tip_z = c.endoscope.rcm_position_m[2] + c.endoscope.scope_length_m;
+        assert!((z[0]["pose"][2][3].as_f64().unwrap() - tip_z).abs() < 1e-15);
+        let v = lines(
+            Tool::EndoscopeFk,
+            "{\"q\": [0, 0, 1.0, 0]}\n{\"q\": [0, 0, 0]}\n",
+        );
+        assert_eq!(kind(&v[0]), "outside_limits");
+        assert_eq!(kind(&v[1]), "bad_input");
+    }
+
+    #[test]
     fn tendon_limits_and_tool_names() {
         let v = lines(
             Tool::Tendons,
@@ -493,7 +566,9 @@ mod tests {
                 "slave-ik",
                 "actuators",
                 "tendons",
-                "tendons-inverse"
+                "tendons-inverse",
+                "endoscope-fk",
+                "endoscope-ik"
             ]
         );
     }

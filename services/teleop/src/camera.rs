@@ -216,6 +216,13 @@ impl CameraFrames {
     pub fn map(&self, q: &[f64; 4], arm: usize) -> Result<Matrix3<f64>, CameraError> {
         Ok(self.r_es(q, arm)?.transpose() * self.r_dm[arm])
     }
+
+    /// [`Self::map`] of both arms `[left, right]` with one endoscope FK: what teleop needs each
+    /// cycle. R_ES,i^-1 R_DM,i = R_WS,i^T R_WE R_DM,i. Per-cycle, allocation-free.
+    pub fn maps(&self, q: &[f64; 4]) -> Result<[Matrix3<f64>; ARMS], CameraError> {
+        let r_we = self.g_we(q)?.r;
+        Ok([0, 1].map(|i| self.g_ws[i].r.transpose() * r_we * self.r_dm[i]))
+    }
 }
 
 /// The hands seen on the monitor plane.

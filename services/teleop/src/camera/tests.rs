@@ -442,6 +442,7 @@ fn g_es_is_the_slave_base_seen_from_the_camera() {
         // eq. 26's map is R_ES^-1 R_DM.
         let r_dm = rpy(c.teleop.monitor_from_master_rpy_rad[arm]);
         assert!(max_abs(&(f.map(&q, arm).unwrap() - g.r.transpose() * r_dm)) < 1e-15);
+        assert!(max_abs(&(f.maps(&q).unwrap()[arm] - g.r.transpose() * r_dm)) < 1e-12);
     }
     // The registered ports are where the TOML says: 9 cm either side of the camera port.
     let port = |arm: usize| {
@@ -456,6 +457,11 @@ fn g_es_is_the_slave_base_seen_from_the_camera() {
         rpy(reg.endoscope_base_rpy_rad) * kin.rcm() + Vector3::from(reg.endoscope_base_position_m);
     assert!(endo_port.amax() < 1e-12);
     assert_eq!(f.g_es(&q, 2), Err(CameraError::NoSuchArm { arm: 2 }));
+    assert_eq!(f.map(&q, 2), Err(CameraError::NoSuchArm { arm: 2 }));
+    assert_eq!(
+        f.maps(&[f64::NAN, 0.0, 0.0, 0.0]),
+        Err(CameraError::NonFinite)
+    );
     assert_eq!(
         f.g_es(&[0.0, 0.0, f64::INFINITY, 0.0], 0),
         Err(CameraError::NonFinite)

@@ -40,7 +40,8 @@
 //! each such step is a rigid rotation of the scope about the RCM, which it keeps by construction.
 //! The camera turns about the RCM, not about its lens, so a pan also translates the view (in the
 //! same image direction: the content moves further, never the other way). Zoom moves the tip
-//! along the shaft (with an oblique scope the content also slides toward the image bottom).
+//! along the shaft (with an oblique scope the content also slides along the image's y axis,
+//! toward the bottom when zooming in).
 //!
 //! Roll. An oblique scope cannot turn about its own optical axis while its shaft stays in the
 //! RCM: a roll of the scope about its shaft (q4) sweeps the view around a cone, a rotation about
@@ -68,7 +69,7 @@
 //! // default of eq. 26 (R_ES = I).
 //! let frames = CameraFrames::new(&cfg);
 //! let r_es = frames.r_es(&[0.0; 4], 0).unwrap();
-//! assert!((r_es - nalgebra::Matrix3::identity()).amax() < 1e-4);
+//! assert!((r_es - nalgebra::Matrix3::identity()).amax() < 1e-12);
 //! // Camera control: enter at the measured joints, then the hands move apart: zoom in.
 //! let mut cc = CameraControl::new(&cfg);
 //! let hands = [Vector3::new(0.2, -0.25, 0.0), Vector3::new(0.2, -0.25, 0.0)];

@@ -9,6 +9,8 @@
 //! Units: metres, radians, seconds; times are `CLOCK_MONOTONIC` nanoseconds.
 
 use iceoryx2::prelude::ZeroCopySend;
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
 
 /// Number of master/slave arm pairs (left = 0, right = 1).
 pub const ARMS: usize = 2;
@@ -41,7 +43,9 @@ pub mod stage {
 }
 
 /// Common header of every pipeline sample.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Serialize, Deserialize, JsonSchema,
+)]
 #[type_name("microhand::Header::v1")]
 #[repr(C)]
 pub struct Header {
@@ -73,7 +77,7 @@ impl Header {
 }
 
 /// A rigid pose: rotation (row-major 3x3) and position in metres.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Serialize, Deserialize, JsonSchema)]
 #[type_name("microhand::Pose::v1")]
 #[repr(C)]
 pub struct Pose {
@@ -161,7 +165,9 @@ pub mod flags {
 }
 
 /// One master manipulator's reading.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Serialize, Deserialize, JsonSchema,
+)]
 #[type_name("microhand::MasterArm::v1")]
 #[repr(C)]
 pub struct MasterArm {
@@ -178,7 +184,9 @@ pub struct MasterArm {
 }
 
 /// Master acquisition output: both masters at one acquisition instant.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Serialize, Deserialize, JsonSchema,
+)]
 #[type_name("microhand::MasterSample::v1")]
 #[repr(C)]
 pub struct MasterSample {
@@ -189,7 +197,9 @@ pub struct MasterSample {
 }
 
 /// One arm's desired slave tool pose.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Serialize, Deserialize, JsonSchema,
+)]
 #[type_name("microhand::TargetArm::v1")]
 #[repr(C)]
 pub struct TargetArm {
@@ -204,7 +214,9 @@ pub struct TargetArm {
 }
 
 /// Teleop mapping output.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Serialize, Deserialize, JsonSchema,
+)]
 #[type_name("microhand::TargetSample::v1")]
 #[repr(C)]
 pub struct TargetSample {
@@ -217,7 +229,9 @@ pub struct TargetSample {
 }
 
 /// One arm's joint command.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Serialize, Deserialize, JsonSchema,
+)]
 #[type_name("microhand::JointArm::v1")]
 #[repr(C)]
 pub struct JointArm {
@@ -234,7 +248,9 @@ pub struct JointArm {
 }
 
 /// Slave IK output.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Serialize, Deserialize, JsonSchema,
+)]
 #[type_name("microhand::JointSample::v1")]
 #[repr(C)]
 pub struct JointSample {
@@ -245,13 +261,16 @@ pub struct JointSample {
 }
 
 /// One arm's drive targets.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Serialize, Deserialize, JsonSchema,
+)]
 #[type_name("microhand::MotorArm::v1")]
 #[repr(C)]
 pub struct MotorArm {
     /// Target positions of the arm's drives in encoder counts, [`DRIVES_PER_ARM`] order.
     pub target_counts: [i32; DRIVES_PER_ARM],
     /// Padding (keeps the f64 fields aligned).
+    #[serde(skip)]
     pub _pad: u32,
     /// Motor shaft angles, rad, same order.
     pub motor_rad: [f64; DRIVES_PER_ARM],
@@ -264,7 +283,9 @@ pub struct MotorArm {
 }
 
 /// Tendon allocation output.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Serialize, Deserialize, JsonSchema,
+)]
 #[type_name("microhand::MotorSample::v1")]
 #[repr(C)]
 pub struct MotorSample {
@@ -275,7 +296,9 @@ pub struct MotorSample {
 }
 
 /// One drive's feedback, from its TPDO.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Serialize, Deserialize, JsonSchema,
+)]
 #[type_name("microhand::DriveFeedback::v1")]
 #[repr(C)]
 pub struct DriveFeedback {
@@ -290,7 +313,9 @@ pub struct DriveFeedback {
 }
 
 /// CAN egress output: what the drives report.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Serialize, Deserialize, JsonSchema,
+)]
 #[type_name("microhand::FeedbackSample::v1")]
 #[repr(C)]
 pub struct FeedbackSample {
@@ -307,6 +332,7 @@ pub struct FeedbackSample {
     /// 1 when a quick stop was commanded this cycle.
     pub quick_stop: u8,
     /// Padding.
+    #[serde(skip)]
     pub _pad: [u8; 5],
 }
 
@@ -341,7 +367,9 @@ pub mod reason {
 }
 
 /// The watchdog's safety state, the only source of "motion permitted".
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Serialize, Deserialize, JsonSchema,
+)]
 #[type_name("microhand::SafetySample::v1")]
 #[repr(C)]
 pub struct SafetySample {
@@ -364,6 +392,7 @@ pub struct SafetySample {
     /// Generation counter: incremented on every reset, so consumers know engagement is required.
     pub generation: u32,
     /// Padding.
+    #[serde(skip)]
     pub _pad: u32,
 }
 
@@ -382,7 +411,9 @@ pub mod command {
 }
 
 /// A redundant operator command (HMI button, pedal, console).
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Serialize, Deserialize, JsonSchema,
+)]
 #[type_name("microhand::UserCommand::v1")]
 #[repr(C)]
 pub struct UserCommand {
@@ -399,7 +430,9 @@ pub struct UserCommand {
 }
 
 /// A classic CAN frame in shared memory (sim bus).
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Serialize, Deserialize, JsonSchema,
+)]
 #[type_name("microhand::RawCanFrame::v1")]
 #[repr(C)]
 pub struct RawCanFrame {
@@ -408,6 +441,7 @@ pub struct RawCanFrame {
     /// Data length 0..=8.
     pub len: u8,
     /// Padding.
+    #[serde(skip)]
     pub _pad: [u8; 3],
     /// Payload.
     pub data: [u8; 8],
@@ -417,7 +451,7 @@ pub struct RawCanFrame {
 pub const CAN_BATCH_FRAMES: usize = 32;
 
 /// The frames one side put on one bus in one cycle (sim backend).
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, JsonSchema)]
 #[type_name("microhand::CanBatch::v1")]
 #[repr(C)]
 pub struct CanBatch {
@@ -427,12 +461,15 @@ pub struct CanBatch {
     pub bus: u32,
     /// Number of valid frames.
     pub count: u32,
-    /// Frames, in bus order.
+    /// Frames, in bus order (serialised: only the `count` valid ones).
+    #[schemars(with = "Vec<RawCanFrame>", length(max = 32))]
     pub frames: [RawCanFrame; CAN_BATCH_FRAMES],
 }
 
 /// Liveness/progress report of one process, for `microhand status` and the watchdog.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Serialize, Deserialize, JsonSchema,
+)]
 #[type_name("microhand::ProcessStatus::v1")]
 #[repr(C)]
 pub struct ProcessStatus {
@@ -447,7 +484,54 @@ pub struct ProcessStatus {
     /// Process id.
     pub pid: u32,
     /// Padding.
+    #[serde(skip)]
     pub _pad: u32,
+}
+
+/// Serialised as `{header, bus, count, frames}` with only the `count` valid frames (the unused
+/// slots of the fixed array are not data).
+impl Serialize for CanBatch {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::SerializeStruct;
+        let n = (self.count as usize).min(CAN_BATCH_FRAMES);
+        let mut st = s.serialize_struct("CanBatch", 4)?;
+        st.serialize_field("header", &self.header)?;
+        st.serialize_field("bus", &self.bus)?;
+        st.serialize_field("count", &self.count)?;
+        st.serialize_field("frames", &self.frames[..n])?;
+        st.end()
+    }
+}
+
+/// The inverse of the `Serialize` impl: refuses a `count` that differs from the number of
+/// frames or exceeds [`CAN_BATCH_FRAMES`].
+impl<'de> Deserialize<'de> for CanBatch {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(deny_unknown_fields)]
+        struct Wire {
+            header: Header,
+            bus: u32,
+            count: u32,
+            frames: Vec<RawCanFrame>,
+        }
+        let w = Wire::deserialize(d)?;
+        if w.frames.len() > CAN_BATCH_FRAMES || w.frames.len() != w.count as usize {
+            return Err(serde::de::Error::custom(format!(
+                "CanBatch: count {} with {} frames (at most {CAN_BATCH_FRAMES})",
+                w.count,
+                w.frames.len()
+            )));
+        }
+        let mut b = CanBatch {
+            header: w.header,
+            bus: w.bus,
+            count: w.count,
+            ..CanBatch::default()
+        };
+        b.frames[..w.frames.len()].copy_from_slice(&w.frames);
+        Ok(b)
+    }
 }
 
 const _: () = assert!(core::mem::size_of::<Header>() == 64);

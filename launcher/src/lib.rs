@@ -3,6 +3,7 @@
 //! * [`shell`]: what every service binary shares (arguments, logging, signals, readiness, status);
 //! * [`supervisor`]: `microhand up`, starting, watching and stopping the pipeline;
 //! * [`console`]: `microhand status` and `microhand cmd`;
+//! * [`record`]: `microhand record` (the flight recorder) and `microhand export`;
 //! * [`kinematics_cli`], [`stability_cli`]: the offline tools.
 
 pub mod bench;
@@ -10,6 +11,7 @@ pub mod chaos;
 pub mod console;
 pub mod experiment;
 pub mod kinematics_cli;
+pub mod record;
 pub mod shell;
 pub mod stability_cli;
 pub mod supervisor;

@@ -45,6 +45,10 @@ enum Cmd {
         #[arg(required = true, num_args = 1..=2)]
         words: Vec<String>,
     },
+    /// Flight recorder: every topic of a running pipeline into an MCAP file (Foxglove, mcap tools).
+    Record(microhand::record::RecordArgs),
+    /// Export a recording as CSV, one file per channel.
+    Export(microhand::record::ExportArgs),
     /// Fault injection on a running pipeline: kill and freeze each process, measure detection.
     Chaos(microhand::chaos::ChaosArgs),
     /// Experiments of the paper on the real pipeline (tracking response: Table 1, Figure 15).
@@ -137,6 +141,15 @@ fn run(cli: Cli) -> anyhow::Result<u8> {
             } else {
                 1
             })
+        }
+        Cmd::Record(args) => {
+            let cfg = load(&args.config, &args.prefix)?;
+            let ok = microhand::record::record(&args, &cfg, &mut stdout.lock())?;
+            Ok(if ok { 0 } else { 1 })
+        }
+        Cmd::Export(args) => {
+            let ok = microhand::record::export_csv(&args, &mut stdout.lock())?;
+            Ok(if ok { 0 } else { 1 })
         }
         Cmd::Chaos(args) => {
             let cfg = load(&args.config, &args.prefix)?;

@@ -432,6 +432,26 @@ impl Supervision {
     }
 }
 
+/// Flight recorder (`microhand record`): subscribes to every topic without a wake-up, at
+/// normal priority, and writes an MCAP file.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Recorder {
+    /// Chunk period, ms (10..=10000): a chunk holds less than this much data, and is closed this
+    /// long after its first message when no more come; a killed recorder loses at most this.
+    pub chunk_duration_ms: u32,
+    /// Queue between the polling loop and the writer thread, samples (64..=1048576; about 28
+    /// samples per cycle at 1 kHz with the default buses). A full queue drops, never blocks.
+    pub queue_capacity_samples: u32,
+    /// The recorder drains every subscriber this often, µs (100..=pipeline.cycle_period_us x 4:
+    /// a subscriber holds 8 samples, 2 ms of the watchdog's 4 kHz safety topic).
+    pub poll_period_us: u32,
+    /// zstd compression level of the chunks (1..=19).
+    pub zstd_level: u32,
+    /// `fdatasync` after every chunk: the file survives a power loss, not only a killed recorder.
+    pub sync_every_chunk: bool,
+}
+
 /// The whole configuration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -464,6 +484,8 @@ pub struct Config {
     pub stability: Stability,
     /// Restart policies of the launcher.
     pub supervision: Supervision,
+    /// Flight recorder.
+    pub recorder: Recorder,
 }
 
 /// The axes of one arm's drives, in [`crate::sample::DRIVES_PER_ARM`] order.
@@ -899,6 +921,26 @@ impl Config {
         if !(1..=100_000).contains(&w.max_holds_per_min) {
             return Err(invalid("watchdog.max_holds_per_min", "must be 1..=100000"));
         }
+
+        let r = &self.recorder;
+        if !(10..=10_000).contains(&r.chunk_duration_ms) {
+            return Err(invalid("recorder.chunk_duration_ms", "must be 10..=10000"));
+        }
+        if !(64..=1_048_576).contains(&r.queue_capacity_samples) {
+            return Err(invalid(
+                "recorder.queue_capacity_samples",
+                "must be 64..=1048576",
+            ));
+        }
+        if r.poll_period_us < 100 || r.poll_period_us > 4 * p.cycle_period_us {
+            return Err(invalid(
+                "recorder.poll_period_us",
+                "must be 100..=4 x pipeline.cycle_period_us (a subscriber holds 8 samples)",
+            ));
+        }
+        if !(1..=19).contains(&r.zstd_level) {
+            return Err(invalid("recorder.zstd_level", "must be 1..=19"));
+        }
         Ok(())
     }
 
@@ -937,6 +979,7 @@ impl Config {
             "watchdog": self.watchdog,
             "stability": self.stability,
             "supervision": self.supervision,
+            "recorder": self.recorder,
         })
     }
 }
@@ -1062,6 +1105,32 @@ mod tests {
             ConfigError::Invalid { key, .. } => key,
             other => panic!("expected Invalid, got {other}"),
         }
+    }
+
+    #[test]
+    fn recorder_values_out_of_range_are_refused_by_key() {
+        for (key, bad) in [
+            ("chunk_duration_ms", 5i64),
+            ("chunk_duration_ms", 10_001),
+            ("queue_capacity_samples", 63),
+            ("poll_period_us", 99),
+            ("poll_period_us", 4001),
+            ("zstd_level", 0),
+            ("zstd_level", 20),
+        ] {
+            let e = with(|t| {
+                section(t, "recorder").insert(key.into(), bad.into());
+            })
+            .unwrap_err();
+            assert_eq!(invalid_key(e), format!("recorder.{key}"), "{key} = {bad}");
+        }
+        let e = with(|t| {
+            section(t, "recorder").insert("chunk_size_mb".into(), 1.into());
+        })
+        .unwrap_err();
+        assert!(
+            matches!(&e, ConfigError::Parse { message, .. } if message.contains("chunk_size_mb"))
+        );
     }
 
     #[test]

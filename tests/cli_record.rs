@@ -1,0 +1,190 @@
+//! `microhand record` against topics this test publishes (no pipeline is started), then
+//! `microhand export`: every published sample is recorded or counted lost, the file is finished
+//! on SIGINT, and the CSV holds the values.
+
+use microhand_recorder::messages::{self, ArmMessage};
+use microhand_recorder::reader;
+use microhand_testkit::{Proc, TestEnv};
+use microhand_types::ipc::{self, Outlet, TopicSpec};
+use microhand_types::sample::{
+    CanBatch, Header, MasterArm, MasterSample, ProcessStatus, SafetySample, UserCommand, stage,
+};
+use microhand_types::time::{monotonic_ns, sleep_until_ns};
+use std::process::Command;
+use std::time::Duration;
+
+const STATUS: TopicSpec = TopicSpec {
+    name: "status",
+    max_publishers: 1,
+    max_subscribers: 4,
+    history: 1,
+    buffer: 2,
+};
+
+/// The `received` and `lost` columns of a topic's line in the recorder's report.
+fn counts(stdout: &str, topic: &str) -> (u64, u64, u64) {
+    let line = stdout
+        .lines()
+        .find(|l| l.split_whitespace().next() == Some(topic))
+        .unwrap_or_else(|| panic!("no line for {topic} in\n{stdout}"));
+    let w: Vec<u64> = line
+        .split_whitespace()
+        .skip(1)
+        .map(|x| x.parse().unwrap())
+        .collect();
+    (w[0], w[1], w[3])
+}
+
+#[test]
+fn record_captures_published_topics_and_finishes_on_sigint() {
+    let t = TestEnv::new("clirecord");
+    let out = t.path("run.mcap");
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_microhand"));
+    cmd.args(["record", "--prefix", &t.prefix, "--out"])
+        .arg(&out);
+    let mut rec = Proc::spawn(cmd, None);
+    rec.wait_for_stdout("microhand-ready", Duration::from_secs(60));
+
+    let n = 300u64;
+    {
+        let node = ipc::node(&t.prefix, "publisher").unwrap();
+        let master = Outlet::<MasterSample>::open(&node, &t.prefix, &ipc::MASTER, None).unwrap();
+        let safety = Outlet::<SafetySample>::open(&node, &t.prefix, &ipc::SAFETY, None).unwrap();
+        let command = Outlet::<UserCommand>::open(&node, &t.prefix, &ipc::COMMAND, None).unwrap();
+        let tx0 = Outlet::<CanBatch>::open(
+            &node,
+            &t.prefix,
+            &ipc::bus_spec("bus"),
+            Some(&ipc::bus_tx_name(0)),
+        )
+        .unwrap();
+        let status = Outlet::<ProcessStatus>::open(
+            &node,
+            &t.prefix,
+            &STATUS,
+            Some(&ipc::status_name("master")),
+        )
+        .unwrap();
+        let start = monotonic_ns();
+        for k in 1..=n {
+            // Paced like the pipeline (1 kHz), so that a polling recorder keeps up.
+            sleep_until_ns(start + k * 1_000_000);
+            let now = monotonic_ns();
+            let mut m = MasterSample {
+                header: Header::new(k, now).stamped(stage::MASTER, now + 1),
+                ..MasterSample::default()
+            };
+            m.arms[1].q_rad[3] = 0.001 * k as f64;
+            master.send(m).unwrap();
+            safety
+                .send(SafetySample {
+                    seq: k,
+                    t_ns: now,
+                    ..SafetySample::default()
+                })
+                .unwrap();
+            let mut b = CanBatch {
+                header: m.header.stamped(stage::EGRESS, now + 2),
+                count: 1,
+                ..CanBatch::default()
+            };
+            b.frames[0].id = 0x80;
+            tx0.send(b).unwrap();
+            if k % 100 == 0 {
+                command
+                    .send(UserCommand {
+                        seq: k,
+                        t_ns: now,
+                        kind: 3,
+                        value: 1.0,
+                        source: 9,
+                    })
+                    .unwrap();
+                status
+                    .send(ProcessStatus {
+                        cycles: k,
+                        t_ns: now,
+                        ..ProcessStatus::default()
+                    })
+                    .unwrap();
+            }
+        }
+        rec.signal(libc::SIGINT);
+        rec.assert_success(Duration::from_secs(60));
+    }
+    let stdout = rec.stdout();
+
+    let file = reader::read_all(&out).unwrap_or_else(|e| rec.fail(&format!("read: {e}")));
+    assert!(file.end.finished(), "SIGINT must finish the file");
+    let (_, meta) = file
+        .metadata
+        .iter()
+        .find(|(n, _)| n == "microhand.recording")
+        .unwrap();
+    assert_eq!(meta["service_prefix"], t.prefix);
+    // Every channel of the pipeline exists, published to or not.
+    for topic in [
+        "/master/left",
+        "/feedback/right",
+        "/can/mh6/rx",
+        "/status/watchdog",
+        "/command",
+    ] {
+        assert!(file.channel_id(topic).is_some(), "{topic}");
+    }
+    // Each published sample is in the file or counted lost (a host stall can overflow a
+    // subscriber's 8 samples); the file holds what the report says.
+    for topic in ["/master/left", "/master/right", "/safety", "/can/mh0/tx"] {
+        let (written, received, lost) = counts(&stdout, topic);
+        assert_eq!(file.on(topic).len() as u64, written, "{topic}\n{stdout}");
+        assert_eq!(received, written, "{topic}: nothing dropped\n{stdout}");
+        assert_eq!(received + lost, n, "{topic}: received + lost\n{stdout}");
+        assert!(received > n / 2, "{topic}: {received} of {n}\n{stdout}");
+    }
+    assert_eq!(
+        file.on("/command").len(),
+        3,
+        "a 64-deep queue loses no command"
+    );
+    assert!(!file.on("/status/master").is_empty());
+    assert!(file.on("/joints/left").is_empty());
+    let last = file.on("/master/right").last().copied().unwrap();
+    let m: ArmMessage<MasterArm> = messages::decode(&last.data).unwrap();
+    assert_eq!(
+        m.header.seq, n,
+        "the final drain after SIGINT keeps the newest samples"
+    );
+    assert_eq!(m.arm.q_rad[3], 0.001 * n as f64);
+
+    // Export: one CSV per channel, the values in their columns.
+    let csv_dir = t.path("csv");
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_microhand"));
+    cmd.arg("export").arg(&out).arg("--csv").arg(&csv_dir);
+    let (st, so, se) = microhand_testkit::run(cmd, None, Duration::from_secs(60));
+    assert!(st.success(), "export: {st}\n{so}\n{se}");
+    let text = std::fs::read_to_string(csv_dir.join("master_right.csv")).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let seq_col = header.iter().position(|h| *h == "header.seq").unwrap();
+    let q_col = header.iter().position(|h| *h == "arm.q_rad.3").unwrap();
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows.len(), file.on("/master/right").len());
+    let row = rows.last().unwrap();
+    assert_eq!(row[seq_col], n.to_string());
+    assert_eq!(row[q_col].parse::<f64>().unwrap(), 0.001 * n as f64);
+    t.assert_no_ipc_left();
+}
+
+#[test]
+fn record_refuses_to_overwrite_a_file() {
+    let t = TestEnv::new("clirecordexists");
+    let out = t.write("old.mcap", "keep me");
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_microhand"));
+    cmd.args(["record", "--prefix", &t.prefix, "--duration", "1", "--out"])
+        .arg(&out);
+    let (st, so, se) = microhand_testkit::run(cmd, None, Duration::from_secs(60));
+    assert!(!st.success(), "{so}\n{se}");
+    assert!(se.contains("old.mcap"), "{se}");
+    assert_eq!(std::fs::read_to_string(&out).unwrap(), "keep me");
+    t.assert_no_ipc_left();
+}

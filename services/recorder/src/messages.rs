@@ -20,13 +20,13 @@
 //!
 //! ```
 //! use microhand_recorder::messages::{self, Kind, SplitSample};
-//! use microhand_types::sample::MasterSample;
+//! use microhand_types::sample::{MasterArm, MasterSample};
 //! let mut s = MasterSample::default();
 //! s.header.seq = 7;
 //! s.arms[1].q_rad[0] = 0.25;
 //! let mut buf = Vec::new();
 //! messages::encode(&messages::Sample::Master(s), 1, &mut buf).unwrap();
-//! let right: messages::ArmMessage<_> = messages::decode(&buf).unwrap();
+//! let right: messages::ArmMessage<MasterArm> = messages::decode(&buf).unwrap();
 //! assert_eq!(right.arm.q_rad[0], 0.25);
 //! let left = s.part(0);
 //! assert_eq!(MasterSample::join([left, right]).unwrap(), s);

@@ -2,6 +2,9 @@
 //! `microhand export`: every published sample is recorded or counted lost, the file is finished
 //! on SIGINT, and the CSV holds the values.
 
+// Test helpers report failures by panicking.
+#![allow(clippy::panic, clippy::unwrap_used, clippy::expect_used)]
+
 use microhand_recorder::messages::{self, ArmMessage};
 use microhand_recorder::reader;
 use microhand_testkit::{Proc, TestEnv};

@@ -2,6 +2,9 @@
 //! chunk: the child writes a paced synthetic pipeline (`microhand-recorder-synth --paced`),
 //! prints its progress after every chunk, and is killed after the fifth.
 
+// Test helpers report failures by panicking.
+#![allow(clippy::panic, clippy::unwrap_used, clippy::expect_used)]
+
 use microhand_recorder::messages::Kind;
 use microhand_recorder::reader::{self, End};
 use microhand_testkit::{Proc, TestEnv};

@@ -5,6 +5,9 @@
 //! else `target/mcap-venv/bin/python3` of the workspace. Without either, or without the `mcap`
 //! package in it, the test FAILS with the command that sets it up: it never passes silently.
 
+// Test helpers report failures by panicking.
+#![allow(clippy::panic, clippy::unwrap_used, clippy::expect_used)]
+
 use microhand_recorder::synthetic::{PERIOD_NS, Synthetic};
 use microhand_recorder::writer::{self, WriterOptions};
 use microhand_testkit::TestEnv;

@@ -4,6 +4,7 @@
 //!   runtime's, `microhand-runtime`; their computation the service libraries');
 //! * [`supervisor`]: `microhand up`, starting, watching and stopping the pipeline;
 //! * [`console`]: `microhand status` and `microhand cmd`;
+//! * [`record`]: `microhand record` (the flight recorder) and `microhand export`;
 //! * [`kinematics_cli`], [`stability_cli`]: the offline tools.
 
 pub mod bench;
@@ -11,6 +12,7 @@ pub mod chaos;
 pub mod console;
 pub mod experiment;
 pub mod kinematics_cli;
+pub mod record;
 pub mod service;
 pub mod stability_cli;
 pub mod supervisor;

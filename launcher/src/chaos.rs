@@ -184,13 +184,7 @@ impl Observer {
     }
 
     fn pid_of(&self, role: &str) -> Option<(u32, u64)> {
-        let spec = ipc::TopicSpec {
-            name: "status",
-            max_publishers: 1,
-            max_subscribers: 4,
-            history: 1,
-            buffer: 2,
-        };
+        let spec = ipc::STATUS;
         let inlet = Inlet::<ProcessStatus>::open(
             &self.node,
             &self.prefix,

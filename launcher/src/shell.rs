@@ -281,13 +281,7 @@ impl StatusReporter {
         role: &str,
     ) -> anyhow::Result<Self> {
         let name = ipc::status_name(role);
-        let spec = ipc::TopicSpec {
-            name: "status",
-            max_publishers: 1,
-            max_subscribers: 4,
-            history: 1,
-            buffer: 2,
-        };
+        let spec = ipc::STATUS;
         Ok(Self {
             outlet: Outlet::open(node, prefix, &spec, Some(&name))?,
             status: ProcessStatus {

@@ -256,8 +256,12 @@ pub struct Teleop {
     pub engage_orientation_tolerance_rad: f64,
     /// Amplitude factor of the open-and-close algorithm (slave grip = factor x master grip).
     pub grip_amplitude: f64,
+    /// Smallest and largest amplitude factor accepted at run time (operator console).
+    pub grip_amplitude_range: [f64; 2],
     /// Tremor low-pass cutoff on the master motion, Hz (0 = off).
     pub tremor_filter_cutoff_hz: f64,
+    /// Smallest and largest tremor cutoff accepted at run time, Hz (0 = off is always accepted).
+    pub tremor_filter_cutoff_range_hz: [f64; 2],
     /// R_ES per arm: rotation of the slave base frame S seen from the endoscope frame E,
     /// as roll-pitch-yaw (x, y, z fixed axes), rad.
     pub endoscope_from_slave_rpy_rad: [[f64; 3]; 2],
@@ -760,13 +764,44 @@ impl Config {
             "teleop.engage_orientation_tolerance_rad",
             te.engage_orientation_tolerance_rad,
         )?;
+        range_pair("teleop.grip_amplitude_range", te.grip_amplitude_range)?;
+        if te.grip_amplitude_range[0] <= 0.0 {
+            return Err(invalid(
+                "teleop.grip_amplitude_range",
+                "amplitude factors must be > 0",
+            ));
+        }
         positive("teleop.grip_amplitude", te.grip_amplitude)?;
-        non_negative("teleop.tremor_filter_cutoff_hz", te.tremor_filter_cutoff_hz)?;
+        if !(te.grip_amplitude >= te.grip_amplitude_range[0]
+            && te.grip_amplitude <= te.grip_amplitude_range[1])
+        {
+            return Err(invalid(
+                "teleop.grip_amplitude",
+                format!(
+                    "{} is outside teleop.grip_amplitude_range {:?}",
+                    te.grip_amplitude, te.grip_amplitude_range
+                ),
+            ));
+        }
         let nyquist = 0.5e6 / f64::from(p.cycle_period_us);
-        if te.tremor_filter_cutoff_hz >= nyquist {
+        let cut = te.tremor_filter_cutoff_range_hz;
+        range_pair("teleop.tremor_filter_cutoff_range_hz", cut)?;
+        if cut[0] <= 0.0 || cut[1] >= nyquist {
+            return Err(invalid(
+                "teleop.tremor_filter_cutoff_range_hz",
+                format!("cutoffs must be > 0 and below the Nyquist frequency {nyquist} Hz"),
+            ));
+        }
+        non_negative("teleop.tremor_filter_cutoff_hz", te.tremor_filter_cutoff_hz)?;
+        if te.tremor_filter_cutoff_hz != 0.0
+            && !(te.tremor_filter_cutoff_hz >= cut[0] && te.tremor_filter_cutoff_hz <= cut[1])
+        {
             return Err(invalid(
                 "teleop.tremor_filter_cutoff_hz",
-                format!("must be below the Nyquist frequency {nyquist} Hz"),
+                format!(
+                    "{} Hz is neither 0 (off) nor within teleop.tremor_filter_cutoff_range_hz {cut:?}",
+                    te.tremor_filter_cutoff_hz
+                ),
             ));
         }
         for arm in 0..2 {

@@ -38,11 +38,17 @@ pub struct TopicSpec {
     pub buffer: usize,
 }
 
+/// Subscribers a pipeline edge accepts: its consumers in the pipeline (at most 3), plus the
+/// observers that attach to a running pipeline (`microhand console`, several at once; `microhand
+/// cmd`; tests). A publisher delivers only to connected subscribers, so a higher limit costs it
+/// nothing per cycle.
+pub const MAX_OBSERVERS: usize = 16;
+
 const fn edge(name: &'static str, history: usize) -> TopicSpec {
     TopicSpec {
         name,
         max_publishers: 1,
-        max_subscribers: 6,
+        max_subscribers: MAX_OBSERVERS,
         history,
         buffer: 8,
     }
@@ -68,6 +74,26 @@ pub const COMMAND: TopicSpec = TopicSpec {
     max_subscribers: 4,
     history: 0,
     buffer: 64,
+};
+
+/// Watchdog -> consoles ([`crate::sample::CommandAck`]): one acknowledgement per command
+/// handled. Consumers poll it (a [`Reader`], no wake-up); a deep queue so that a console
+/// reading at 20 Hz sees every acknowledgement of a burst.
+pub const COMMAND_ACK: TopicSpec = TopicSpec {
+    name: "command-ack",
+    max_publishers: 1,
+    max_subscribers: MAX_OBSERVERS,
+    history: 0,
+    buffer: 64,
+};
+/// Every process's liveness report ([`crate::sample::ProcessStatus`]) under
+/// [`status_name`]`(role)`: the latest report is kept for late joiners.
+pub const STATUS: TopicSpec = TopicSpec {
+    name: "status",
+    max_publishers: 1,
+    max_subscribers: MAX_OBSERVERS,
+    history: 1,
+    buffer: 2,
 };
 
 /// Sim CAN bus `bus`, master -> drives ([`crate::sample::CanBatch`]).

@@ -340,9 +340,31 @@ pub mod reason {
     ];
 }
 
-/// The watchdog's safety state, the only source of "motion permitted".
+/// Orientation engage modes carried in [`SafetySample::orientation_mode`] and the value of an
+/// [`command::ORIENTATION`] command (the config's `teleop.orientation_mode`).
+pub mod orientation {
+    /// Follow only once the master orientation is within tolerance of the slave's (eq. 26).
+    pub const ABSOLUTE: u8 = 0;
+    /// Capture the master-slave orientation offset at engagement.
+    pub const RELATIVE: u8 = 1;
+}
+
+/// Which run-time parameters an operator set ([`SafetySample::params`] bits); a parameter whose
+/// bit is clear keeps the value the teleop stage has (the configured one after start).
+pub mod param {
+    /// [`super::SafetySample::grip_amplitude`] is set.
+    pub const GRIP_AMPLITUDE: u8 = 1 << 0;
+    /// [`super::SafetySample::tremor_cutoff_hz`] is set (0 Hz = filter off).
+    pub const TREMOR_CUTOFF: u8 = 1 << 1;
+    /// [`super::SafetySample::orientation_mode`] is set.
+    pub const ORIENTATION: u8 = 1 << 2;
+}
+
+/// The watchdog's safety state, the only source of "motion permitted", and the operator's
+/// run-time parameters (the consoles' commands go through the watchdog, so they reach the
+/// pipeline on the one sample every stage already reads).
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
-#[type_name("microhand::SafetySample::v1")]
+#[type_name("microhand::SafetySample::v2")]
 #[repr(C)]
 pub struct SafetySample {
     /// Watchdog cycle number.
@@ -351,6 +373,12 @@ pub struct SafetySample {
     pub t_ns: u64,
     /// Motion scale Kp commanded by the operator console (0 = keep the configured one).
     pub motion_scale: f64,
+    /// Open-and-close amplitude factor set by an operator (valid when [`param::GRIP_AMPLITUDE`]
+    /// is set in `params`), within `teleop.grip_amplitude_range`.
+    pub grip_amplitude: f64,
+    /// Tremor filter cutoff set by an operator, Hz, 0 = off (valid when
+    /// [`param::TREMOR_CUTOFF`] is set), within `teleop.tremor_filter_cutoff_range_hz`.
+    pub tremor_cutoff_hz: f64,
     /// [`reason`] bits of the latched e-stop (0 = not latched).
     pub reason: u32,
     /// 1 = motion permitted.
@@ -363,8 +391,13 @@ pub struct SafetySample {
     pub console_clutch: u8,
     /// Generation counter: incremented on every reset, so consumers know engagement is required.
     pub generation: u32,
+    /// Orientation engage mode set by an operator ([`orientation`]; valid when
+    /// [`param::ORIENTATION`] is set).
+    pub orientation_mode: u8,
+    /// [`param`] bits: which run-time parameters an operator set.
+    pub params: u8,
     /// Padding.
-    pub _pad: u32,
+    pub _pad: [u8; 2],
 }
 
 /// Kinds of operator command ([`UserCommand::kind`]).
@@ -379,6 +412,33 @@ pub mod command {
     pub const SCALE: u32 = 4;
     /// Mode: value = [`super::mode`].
     pub const MODE: u32 = 5;
+    /// Open-and-close amplitude factor: value (within `teleop.grip_amplitude_range`).
+    pub const GRIP_AMPLITUDE: u32 = 6;
+    /// Tremor filter cutoff: value in Hz, 0 = off (else within
+    /// `teleop.tremor_filter_cutoff_range_hz`).
+    pub const TREMOR_CUTOFF: u32 = 7;
+    /// Orientation engage mode: value = [`super::orientation`]; only while no arm is engaged.
+    pub const ORIENTATION: u32 = 8;
+    /// Names, by kind (index = kind; 0 is no kind).
+    pub const NAMES: [&str; 9] = [
+        "?",
+        "estop",
+        "reset",
+        "clutch",
+        "scale",
+        "mode",
+        "grip",
+        "tremor",
+        "orientation",
+    ];
+
+    /// The name of a command kind (`"?"` for an unknown one).
+    pub fn name(kind: u32) -> &'static str {
+        NAMES
+            .get(usize::try_from(kind).unwrap_or(0))
+            .copied()
+            .unwrap_or("?")
+    }
 }
 
 /// A redundant operator command (HMI button, pedal, console).
@@ -396,6 +456,31 @@ pub struct UserCommand {
     pub kind: u32,
     /// Sender id (process id of the console).
     pub source: u32,
+}
+
+/// The watchdog's answer to one [`UserCommand`]: published for every command it handles, so
+/// that the sender (and every other console) sees whether it was applied and why not.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("microhand::CommandAck::v1")]
+#[repr(C)]
+pub struct CommandAck {
+    /// The command's sequence number ([`UserCommand::seq`]).
+    pub seq: u64,
+    /// When the watchdog handled it, `CLOCK_MONOTONIC` ns.
+    pub t_ns: u64,
+    /// The command's value.
+    pub value: f64,
+    /// The command's source ([`UserCommand::source`]).
+    pub source: u32,
+    /// The command's [`command`] kind.
+    pub kind: u32,
+    /// Reason code: what was done, or why it was refused (text table: the watchdog library's
+    /// `AckCode`).
+    pub reason: u32,
+    /// 1 = accepted and applied, 0 = refused (nothing changed).
+    pub accepted: u8,
+    /// Padding.
+    pub _pad: [u8; 3],
 }
 
 /// A classic CAN frame in shared memory (sim bus).
@@ -462,7 +547,8 @@ const _: () = assert!(core::mem::size_of::<MotorArm>() == 32 + 56 + 32 + 8);
 const _: () = assert!(core::mem::size_of::<MotorSample>() == 64 + 2 * 128);
 const _: () = assert!(core::mem::size_of::<DriveFeedback>() == 8);
 const _: () = assert!(core::mem::size_of::<FeedbackSample>() == 64 + 14 * 8 + 14 * 4 + 8);
-const _: () = assert!(core::mem::size_of::<SafetySample>() == 40);
+const _: () = assert!(core::mem::size_of::<SafetySample>() == 56);
+const _: () = assert!(core::mem::size_of::<CommandAck>() == 40);
 const _: () = assert!(core::mem::size_of::<UserCommand>() == 32);
 const _: () = assert!(core::mem::size_of::<RawCanFrame>() == 16);
 const _: () = assert!(core::mem::size_of::<CanBatch>() == 64 + 8 + 32 * 16);
@@ -479,6 +565,15 @@ mod tests {
         assert_eq!(h.t_acquire_ns, 1000);
         assert_eq!(h.t_stage_ns[stage::TELEOP], 1500);
         assert_eq!(h.stamped(99, 1).t_stage_ns, h.t_stage_ns);
+    }
+
+    #[test]
+    fn command_names_cover_every_kind() {
+        assert_eq!(command::name(command::ESTOP), "estop");
+        assert_eq!(command::name(command::ORIENTATION), "orientation");
+        assert_eq!(command::name(0), "?");
+        assert_eq!(command::name(99), "?");
+        assert_eq!(command::name(u32::MAX), "?");
     }
 
     #[test]

@@ -15,7 +15,14 @@
 //!   in `relative` mode the orientation offset is captured too; in `absolute` mode the arm engages
 //!   only when the master orientation is within tolerance of the slave's, and the remaining
 //!   offset is blended out over [`ABSOLUTE_BLEND_S`] so the slave never jumps;
-//! * a change of motion scale changes only future increments (no jump).
+//! * a change of motion scale changes only future increments (no jump);
+//! * the other run-time parameters come from the operator consoles through the watchdog's
+//!   [`SafetySample`] ([`microhand_types::sample::param`] bits) and never make the slave jump: a
+//!   new grip amplitude is reached at [`GRIP_AMPLITUDE_RATE_PER_S`]; a new tremor cutoff
+//!   restarts the filter from its current output (switching it off re-captures the master
+//!   reference, so the filter's lag is not added as a step); an orientation-mode change is
+//!   refused while an arm is engaged or aligning (the watchdog refuses such a command; if one
+//!   arrives in the cycle an arm engages, it is reported and applied at the next disengagement).
 //!
 //! ```
 //! use microhand_teleop::Teleop;
@@ -28,13 +35,19 @@ pub mod stability;
 
 use microhand_types::config::{Config, OrientationMode, Stability};
 use microhand_types::sample::{
-    ARMS, MasterSample, Pose, SafetySample, TargetArm, TargetSample, flags, stage,
+    ARMS, MasterSample, Pose, SafetySample, TargetArm, TargetSample, flags, orientation, param,
+    stage,
 };
 use microhand_types::screw::{rotation_angle, rpy};
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 
 /// Time over which an absolute-mode residual orientation offset is blended out, s.
 pub const ABSOLUTE_BLEND_S: f64 = 0.5;
+
+/// Fastest change of the grip amplitude factor in force after a run-time change, per second:
+/// with the master grip at most 80 deg (1.4 rad), the jaw moves at most 1.4 rad/s because of it,
+/// well under `slave_ik.grip_velocity_limit_rad_s`.
+pub const GRIP_AMPLITUDE_RATE_PER_S: f64 = 1.0;
 
 /// Errors of the teleop mapping. Reaction: the arm holds its last target (no motion).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -55,6 +68,32 @@ pub enum TeleopError {
     /// The master pose in the sample is not finite (rejected, the arm holds).
     #[error("master pose is not finite")]
     NonFinite,
+    /// A run-time grip amplitude factor outside `teleop.grip_amplitude_range` (refused, the old
+    /// factor stays).
+    #[error("grip amplitude {value} is outside the accepted range {min}..{max}")]
+    GripOutOfRange {
+        /// Requested.
+        value: f64,
+        /// Minimum.
+        min: f64,
+        /// Maximum.
+        max: f64,
+    },
+    /// A run-time tremor cutoff neither 0 (off) nor within `teleop.tremor_filter_cutoff_range_hz`
+    /// (refused, the old cutoff stays).
+    #[error("tremor cutoff {hz} Hz is neither 0 (off) nor within {min}..{max} Hz")]
+    TremorOutOfRange {
+        /// Requested, Hz.
+        hz: f64,
+        /// Minimum, Hz.
+        min: f64,
+        /// Maximum, Hz.
+        max: f64,
+    },
+    /// An orientation-mode change while an arm is engaged or aligning (refused now; the shell's
+    /// request is applied at the next disengagement, see the module docs).
+    #[error("orientation mode changes only while no arm is engaged")]
+    OrientationWhileEngaged,
 }
 
 impl TeleopError {
@@ -64,6 +103,9 @@ impl TeleopError {
             Self::ScaleOutOfRange { .. } => 301,
             Self::Unstable(_) => 302,
             Self::NonFinite => 303,
+            Self::GripOutOfRange { .. } => 304,
+            Self::TremorOutOfRange { .. } => 305,
+            Self::OrientationWhileEngaged => 306,
         }
     }
 }
@@ -137,6 +179,8 @@ struct Arm {
     blend_left_s: f64,
     filter: [LowPass; 3],
     grip_rad: f64,
+    /// The tremor filter changed: re-anchor the filter (or the reference) at the next step.
+    recapture: bool,
 }
 
 /// The pure teleop mapping stage.
@@ -148,13 +192,29 @@ pub struct Teleop {
     mode: OrientationMode,
     tolerance_rad: f64,
     grip_amplitude: f64,
+    grip_amplitude_target: f64,
+    grip_amplitude_range: [f64; 2],
     grip_range: [f64; 2],
     filtering: bool,
+    cutoff_hz: f64,
+    cutoff_range_hz: [f64; 2],
+    fs_hz: f64,
+    pending_mode: Option<OrientationMode>,
+    last_request: Requests,
     dt_s: f64,
     stability: Stability,
     generation: Option<u32>,
     last_console_scale: f64,
     resync: bool,
+}
+
+/// The operator's parameter requests last seen in a [`SafetySample`] (a request is acted on
+/// once, when it changes).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+struct Requests {
+    grip_amplitude: Option<f64>,
+    tremor_cutoff_hz: Option<f64>,
+    orientation: Option<u8>,
 }
 
 /// What happened in a step that the shell should log (state changes only, no allocation).
@@ -166,15 +226,34 @@ pub struct Events {
     pub disengaged: [bool; ARMS],
     /// A run-time scale request and its outcome.
     pub scale_change: Option<(f64, Result<(), TeleopErrorKind>)>,
+    /// A run-time grip amplitude request and its outcome.
+    pub grip_change: Option<(f64, Result<(), TeleopErrorKind>)>,
+    /// A run-time tremor cutoff request (Hz, 0 = off) and its outcome.
+    pub tremor_change: Option<(f64, Result<(), TeleopErrorKind>)>,
+    /// An orientation-mode request and its outcome (`Err(Engaged)`: applied at the next
+    /// disengagement, reported again with `Ok` then).
+    pub orientation_change: Option<(OrientationMode, Result<(), TeleopErrorKind>)>,
 }
 
-/// Copyable kind of a refused scale, for [`Events`].
+/// Copyable kind of a refused run-time parameter, for [`Events`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum TeleopErrorKind {
     /// Outside the range.
     OutOfRange,
     /// Breaks the stability criterion.
     Unstable,
+    /// An arm is engaged (orientation mode).
+    Engaged,
+}
+
+impl TeleopErrorKind {
+    fn of(e: &TeleopError) -> Self {
+        match e {
+            TeleopError::Unstable(_) => Self::Unstable,
+            TeleopError::OrientationWhileEngaged => Self::Engaged,
+            _ => Self::OutOfRange,
+        }
+    }
 }
 
 impl Teleop {
@@ -197,6 +276,7 @@ impl Teleop {
             blend_left_s: 0.0,
             filter: [lp; 3],
             grip_rad: 0.0,
+            recapture: false,
         };
         Ok(Self {
             arms: [arm(0), arm(1)],
@@ -205,8 +285,15 @@ impl Teleop {
             mode: t.orientation_mode,
             tolerance_rad: t.engage_orientation_tolerance_rad,
             grip_amplitude: t.grip_amplitude,
+            grip_amplitude_target: t.grip_amplitude,
+            grip_amplitude_range: t.grip_amplitude_range,
             grip_range: [cfg.limits.grip_min_rad, cfg.limits.grip_max_rad],
             filtering: t.tremor_filter_cutoff_hz > 0.0,
+            cutoff_hz: t.tremor_filter_cutoff_hz,
+            cutoff_range_hz: t.tremor_filter_cutoff_range_hz,
+            fs_hz: fs,
+            pending_mode: None,
+            last_request: Requests::default(),
             dt_s: 1.0 / fs,
             stability: cfg.stability,
             generation: None,
@@ -263,6 +350,108 @@ impl Teleop {
         Ok(())
     }
 
+    /// The grip amplitude factor in force (it moves towards a new request at
+    /// [`GRIP_AMPLITUDE_RATE_PER_S`]).
+    pub fn grip_amplitude(&self) -> f64 {
+        self.grip_amplitude
+    }
+
+    /// The tremor filter cutoff in force, Hz (0 = off).
+    pub fn tremor_cutoff_hz(&self) -> f64 {
+        self.cutoff_hz
+    }
+
+    /// The orientation engage mode in force.
+    pub fn orientation_mode(&self) -> OrientationMode {
+        self.mode
+    }
+
+    /// Requests a new open-and-close amplitude factor. Refused outside
+    /// `teleop.grip_amplitude_range` (the old factor stays); accepted, the factor in force moves
+    /// to it at [`GRIP_AMPLITUDE_RATE_PER_S`], so the jaw never jumps.
+    pub fn set_grip_amplitude(&mut self, value: f64) -> Result<(), TeleopError> {
+        let [min, max] = self.grip_amplitude_range;
+        if !(value.is_finite() && value >= min && value <= max) {
+            return Err(TeleopError::GripOutOfRange { value, min, max });
+        }
+        self.grip_amplitude_target = value;
+        Ok(())
+    }
+
+    /// Requests a new tremor filter cutoff, Hz (0 = off). Refused unless 0 or within
+    /// `teleop.tremor_filter_cutoff_range_hz`. The filter restarts from its current output, so
+    /// the slave does not jump (see the module docs).
+    pub fn set_tremor_cutoff(&mut self, hz: f64) -> Result<(), TeleopError> {
+        let [min, max] = self.cutoff_range_hz;
+        if !(hz == 0.0 || (hz.is_finite() && hz >= min && hz <= max)) {
+            return Err(TeleopError::TremorOutOfRange { hz, min, max });
+        }
+        if hz == self.cutoff_hz {
+            return Ok(());
+        }
+        let lp = LowPass::new(hz.max(1e-3), self.fs_hz);
+        for a in &mut self.arms {
+            // The state is re-anchored at the next step (Arm::recapture).
+            a.filter = [lp; 3];
+            a.recapture = true;
+        }
+        self.cutoff_hz = hz;
+        self.filtering = hz > 0.0;
+        Ok(())
+    }
+
+    /// Sets the orientation engage mode. Refused while an arm is engaged or aligning: the
+    /// mode decides how the orientation is captured at engagement, so it may change only
+    /// between engagements.
+    pub fn set_orientation_mode(&mut self, mode: OrientationMode) -> Result<(), TeleopError> {
+        if self
+            .arms
+            .iter()
+            .any(|a| matches!(a.state, Engage::Engaged | Engage::Aligning))
+        {
+            return Err(TeleopError::OrientationWhileEngaged);
+        }
+        self.mode = mode;
+        Ok(())
+    }
+
+    /// Acts on the operator's parameter requests of the safety sample (each once, when it
+    /// changes) and on a deferred orientation change.
+    fn apply_requests(&mut self, s: &SafetySample, ev: &mut Events) {
+        let req = Requests {
+            grip_amplitude: (s.params & param::GRIP_AMPLITUDE != 0).then_some(s.grip_amplitude),
+            tremor_cutoff_hz: (s.params & param::TREMOR_CUTOFF != 0).then_some(s.tremor_cutoff_hz),
+            orientation: (s.params & param::ORIENTATION != 0).then_some(s.orientation_mode),
+        };
+        let last = self.last_request;
+        // A request whose bit is cleared (a restarted watchdog) keeps the value in force.
+        if let Some(v) = req.grip_amplitude
+            && last.grip_amplitude != Some(v)
+        {
+            let r = self.set_grip_amplitude(v);
+            ev.grip_change = Some((v, r.map_err(|e| TeleopErrorKind::of(&e))));
+        }
+        if let Some(v) = req.tremor_cutoff_hz
+            && last.tremor_cutoff_hz != Some(v)
+        {
+            let r = self.set_tremor_cutoff(v);
+            ev.tremor_change = Some((v, r.map_err(|e| TeleopErrorKind::of(&e))));
+        }
+        if let Some(v) = req.orientation
+            && last.orientation != Some(v)
+        {
+            let m = if v == orientation::ABSOLUTE {
+                OrientationMode::Absolute
+            } else {
+                OrientationMode::Relative
+            };
+            let r = self.set_orientation_mode(m);
+            self.pending_mode = r.is_err().then_some(m);
+            ev.orientation_change = Some((m, r.map_err(|e| TeleopErrorKind::of(&e))));
+        }
+        self.last_request = req;
+    }
+
     fn disengage(a: &mut Arm, armed: bool, ev: &mut bool) {
         if a.state == Engage::Engaged || a.state == Engage::Aligning {
             *ev = a.state == Engage::Engaged;
@@ -297,7 +486,18 @@ impl Teleop {
                 });
                 ev.scale_change = Some((s.motion_scale, r));
             }
+            self.apply_requests(s, &mut ev);
         }
+        if let Some(m) = self.pending_mode
+            && self.set_orientation_mode(m).is_ok()
+        {
+            self.pending_mode = None;
+            ev.orientation_change = Some((m, Ok(())));
+        }
+        // The amplitude in force moves towards the request without a jump.
+        let step = GRIP_AMPLITUDE_RATE_PER_S * self.dt_s;
+        self.grip_amplitude +=
+            (self.grip_amplitude_target - self.grip_amplitude).clamp(-step, step);
         self.resync = !permitted;
         let mut out = TargetSample {
             header: master.header,
@@ -344,6 +544,7 @@ impl Teleop {
                 if a.state == Engage::Engaged && !was_engaged {
                     // Just engaged: capture references (no jump).
                     ev.engaged[i] = true;
+                    a.recapture = false;
                     let p = m.pose.position();
                     for k in 0..3 {
                         a.filter[k].reset(p[k]);
@@ -366,6 +567,19 @@ impl Teleop {
                 }
                 if a.state == Engage::Engaged {
                     let raw = m.pose.position();
+                    if a.recapture {
+                        // The tremor filter changed while engaged: a new filter starts from
+                        // the last filtered position; without a filter the reference moves to
+                        // the raw position (the old filter's lag is dropped, not stepped in).
+                        a.recapture = false;
+                        if self.filtering {
+                            for k in 0..3 {
+                                a.filter[k].reset(a.last_master_p[k]);
+                            }
+                        } else {
+                            a.last_master_p = raw;
+                        }
+                    }
                     let p = if self.filtering {
                         Vector3::new(
                             a.filter[0].step(raw.x),

@@ -111,6 +111,26 @@ fn main() -> anyhow::Result<()> {
                     }
                 }
             }
+            for (what, change) in [
+                ("grip amplitude", ev.grip_change),
+                ("tremor cutoff Hz", ev.tremor_change),
+            ] {
+                match change {
+                    Some((v, Ok(()))) => tracing::info!(value = v, "{what} changed"),
+                    Some((v, Err(e))) => {
+                        errors += 1;
+                        tracing::warn!(value = v, reason = ?e, "{what} refused")
+                    }
+                    None => {}
+                }
+            }
+            match ev.orientation_change {
+                Some((m, Ok(()))) => tracing::info!(mode = ?m, "orientation mode changed"),
+                Some((m, Err(e))) => {
+                    tracing::warn!(mode = ?m, reason = ?e, "orientation mode change deferred to the next disengagement")
+                }
+                None => {}
+            }
             status.cycle(now, errors);
         }
         waiter.done(&master);

@@ -1,5 +1,5 @@
 use super::*;
-use microhand_types::sample::{Header, MasterArm};
+use microhand_types::sample::{Header, MasterArm, orientation, param};
 
 fn cfg() -> Config {
     Config::default_description().unwrap()
@@ -279,4 +279,179 @@ fn grip_follows_the_open_and_close_algorithm() {
         (out.arms[1].grip_rad - 0.6).abs() < 1e-12,
         "amplitude factor 2 on 0.3 rad"
     );
+}
+
+/// Steps once with the master at `p` (identity orientation, clutch released).
+fn one(t: &mut Teleop, seq: &mut u64, p: [f64; 3], s: &SafetySample) -> (TargetSample, Events) {
+    *seq += 1;
+    t.step(&master(*seq, p, Matrix3::identity(), false), Some(s), *seq)
+}
+
+/// An engaged right arm (press, then release).
+fn engaged(c: &Config) -> (Teleop, u64) {
+    let mut t = Teleop::new(c).unwrap();
+    t.observe_slave(1, &slave_home(), 0.2);
+    let mut seq = 0;
+    let s = safety(true, 0);
+    run(&mut t, &mut seq, 2, [0.2, -0.25, 0.0], true, &s);
+    let out = run(&mut t, &mut seq, 1, [0.2, -0.25, 0.0], false, &s);
+    assert_ne!(out.arms[1].flags & flags::ENGAGED, 0);
+    (t, seq)
+}
+
+#[test]
+fn a_grip_amplitude_change_ramps_without_a_jump_and_a_bad_one_is_refused() {
+    let c = no_filter();
+    let (mut t, mut seq) = engaged(&c);
+    let mut s = safety(true, 0);
+    // Master grip 0.3 rad (see `master`), amplitude 1.0 -> 2.0: the jaw goes 0.3 -> 0.6 rad.
+    s.params = param::GRIP_AMPLITUDE;
+    s.grip_amplitude = 2.0;
+    let (first, ev) = one(&mut t, &mut seq, [0.2, -0.25, 0.0], &s);
+    assert_eq!(ev.grip_change, Some((2.0, Ok(()))));
+    let dt = 1e-3;
+    let max_step = GRIP_AMPLITUDE_RATE_PER_S * dt * 0.3 + 1e-12;
+    let mut prev = first.arms[1].grip_rad;
+    assert!((prev - 0.3).abs() <= max_step, "first step {prev}");
+    for _ in 0..1500 {
+        let (o, ev) = one(&mut t, &mut seq, [0.2, -0.25, 0.0], &s);
+        assert_eq!(ev.grip_change, None, "a request is acted on once");
+        let g = o.arms[1].grip_rad;
+        assert!((g - prev).abs() <= max_step, "jaw step {} rad", g - prev);
+        prev = g;
+    }
+    assert!((prev - 0.6).abs() < 1e-9, "reached {prev}");
+    assert_eq!(t.grip_amplitude(), 2.0);
+    // Out of range (and NaN): refused, the factor stays.
+    for bad in [c.teleop.grip_amplitude_range[1] + 0.5, f64::NAN] {
+        s.grip_amplitude = bad;
+        let (_, ev) = one(&mut t, &mut seq, [0.2, -0.25, 0.0], &s);
+        assert!(matches!(
+            ev.grip_change,
+            Some((_, Err(TeleopErrorKind::OutOfRange)))
+        ));
+        assert_eq!(t.grip_amplitude(), 2.0);
+        assert!(t.set_grip_amplitude(bad).is_err());
+    }
+}
+
+#[test]
+fn a_tremor_cutoff_change_while_moving_makes_no_jump() {
+    let c = cfg(); // filter on, 8 Hz
+    let (mut t, mut seq) = engaged(&c);
+    let mut s = safety(true, 0);
+    // The master moves at a constant 0.1 m/s along x.
+    let mut x = 0.2;
+    let mut last = None;
+    let mut steady: f64 = 0.0;
+    let mut step_at = |t: &mut Teleop, seq: &mut u64, s: &SafetySample, x: &mut f64| {
+        *x += 1e-4;
+        let (o, ev) = one(t, seq, [*x, -0.25, 0.0], s);
+        let p = o.arms[1].pose.position();
+        let d = last.map_or(0.0, |l: Vector3<f64>| (p - l).norm());
+        last = Some(p);
+        (d, ev)
+    };
+    for _ in 0..500 {
+        steady = step_at(&mut t, &mut seq, &s, &mut x).0;
+    }
+    let kp = c.teleop.motion_scale;
+    assert!((steady - kp * 1e-4).abs() < 1e-6, "steady step {steady}");
+    // 8 Hz -> 3 Hz -> off -> 12 Hz, each while moving: no step above the steady one (plus the
+    // few % overshoot of a filter restarted at rest catching up with the ramp). Without the
+    // re-anchoring, switching off would step in the old filter's lag (~1.4 mm here).
+    for (hz, want) in [(3.0, 3.0), (0.0, 0.0), (12.0, 12.0)] {
+        s.params = param::TREMOR_CUTOFF;
+        s.tremor_cutoff_hz = hz;
+        let (d, ev) = step_at(&mut t, &mut seq, &s, &mut x);
+        assert_eq!(ev.tremor_change, Some((hz, Ok(()))));
+        assert_eq!(t.tremor_cutoff_hz(), want);
+        assert!(d <= steady * 1.1, "{hz} Hz: step {d} > steady {steady}");
+        for _ in 0..300 {
+            let (d, _) = step_at(&mut t, &mut seq, &s, &mut x);
+            assert!(d <= steady * 1.1, "{hz} Hz: step {d} after the change");
+        }
+    }
+    // Below the range, above it, NaN: refused, the cutoff stays.
+    for bad in [0.5, 500.0, f64::NAN] {
+        s.tremor_cutoff_hz = bad;
+        let (_, ev) = step_at(&mut t, &mut seq, &s, &mut x);
+        assert!(matches!(
+            ev.tremor_change,
+            Some((_, Err(TeleopErrorKind::OutOfRange)))
+        ));
+        assert_eq!(t.tremor_cutoff_hz(), 12.0);
+    }
+}
+
+#[test]
+fn an_orientation_mode_change_waits_until_no_arm_is_engaged() {
+    let c = no_filter();
+    let (mut t, mut seq) = engaged(&c);
+    assert_eq!(t.orientation_mode(), OrientationMode::Relative);
+    assert_eq!(
+        t.set_orientation_mode(OrientationMode::Absolute),
+        Err(TeleopError::OrientationWhileEngaged)
+    );
+    let mut s = safety(true, 0);
+    s.params = param::ORIENTATION;
+    s.orientation_mode = orientation::ABSOLUTE;
+    let (o, ev) = one(&mut t, &mut seq, [0.2, -0.25, 0.0], &s);
+    assert_eq!(
+        ev.orientation_change,
+        Some((OrientationMode::Absolute, Err(TeleopErrorKind::Engaged)))
+    );
+    assert_ne!(o.arms[1].flags & flags::ENGAGED, 0, "the arm stays engaged");
+    assert_eq!(t.orientation_mode(), OrientationMode::Relative);
+    // Clutch pressed: disengaged, the change applies; the next engagement is absolute.
+    seq += 1;
+    let (_, ev) = t.step(
+        &master(seq, [0.2, -0.25, 0.0], Matrix3::identity(), true),
+        Some(&s),
+        seq,
+    );
+    assert_eq!(ev.orientation_change, None, "applied from the next step");
+    seq += 1;
+    let (_, ev) = t.step(
+        &master(seq, [0.2, -0.25, 0.0], Matrix3::identity(), true),
+        Some(&s),
+        seq,
+    );
+    assert_eq!(
+        ev.orientation_change,
+        Some((OrientationMode::Absolute, Ok(())))
+    );
+    assert_eq!(t.orientation_mode(), OrientationMode::Absolute);
+    // While holding, a change applies at once.
+    s.orientation_mode = orientation::RELATIVE;
+    seq += 1;
+    let (_, ev) = t.step(
+        &master(seq, [0.2, -0.25, 0.0], Matrix3::identity(), true),
+        Some(&s),
+        seq,
+    );
+    assert_eq!(
+        ev.orientation_change,
+        Some((OrientationMode::Relative, Ok(())))
+    );
+    assert_eq!(t.orientation_mode(), OrientationMode::Relative);
+}
+
+#[test]
+fn parameters_cleared_by_a_restarted_watchdog_keep_the_values_in_force() {
+    let c = no_filter();
+    let (mut t, mut seq) = engaged(&c);
+    let mut s = safety(true, 0);
+    s.params = param::GRIP_AMPLITUDE | param::TREMOR_CUTOFF;
+    s.grip_amplitude = 1.5;
+    s.tremor_cutoff_hz = 5.0;
+    one(&mut t, &mut seq, [0.2, -0.25, 0.0], &s);
+    let restarted = safety(true, 0);
+    let (_, ev) = one(&mut t, &mut seq, [0.2, -0.25, 0.0], &restarted);
+    assert_eq!((ev.grip_change, ev.tremor_change), (None, None));
+    assert_eq!(t.tremor_cutoff_hz(), 5.0);
+    for _ in 0..1000 {
+        one(&mut t, &mut seq, [0.2, -0.25, 0.0], &restarted);
+    }
+    assert_eq!(t.grip_amplitude(), 1.5);
 }

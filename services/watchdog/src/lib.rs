@@ -11,7 +11,15 @@
 //!   generation, and the teleop stage then requires the operator to engage again;
 //! * a clutch from any console holds the slave, whatever the master's pedal says;
 //! * `mode hold` from any console stops motion until that console sets `mode teleop`;
-//! * the motion scale in force is the smallest one any console asked for.
+//! * the motion scale in force is the smallest one any console asked for (and one that breaks
+//!   Llewellyn's criterion, `microhand stability`, is refused);
+//! * the other run-time parameters (grip amplitude, tremor cutoff, orientation mode) are
+//!   settings, not overrides: the last accepted request from any console is in force; an
+//!   orientation-mode change is refused while an arm is engaged (it would rotate the mapping
+//!   under the surgeon's hand).
+//!
+//! Every command gets an [`Outcome`] with an [`AckCode`] (what was done, or why not), which the
+//! shell publishes as a [`CommandAck`] ([`Outcome::ack`]) so that the sender can show it.
 //!
 //! ```
 //! use microhand_watchdog::{Watchdog, Observation, STAGES};
@@ -23,7 +31,9 @@
 //! ```
 
 use microhand_types::config::Config;
-use microhand_types::sample::{SafetySample, UserCommand, command, mode, reason};
+use microhand_types::sample::{
+    CommandAck, SafetySample, UserCommand, command, mode, orientation, param, reason,
+};
 
 /// Number of watched stages.
 pub const STAGES: usize = 5;
@@ -41,6 +51,8 @@ pub struct Observation {
     pub dead: [bool; STAGES],
     /// A drive reported a fault or EMCY, or its feedback is stale.
     pub drive_fault: bool,
+    /// An arm is engaged (the teleop stage's latest targets): orientation-mode changes wait.
+    pub engaged: bool,
 }
 
 /// A state change to log (no allocation in the cycle).
@@ -54,13 +66,189 @@ pub struct Transition {
     pub permitted: Option<bool>,
 }
 
+/// What the watchdog did with an operator command: the reason code of a [`CommandAck`]. Codes
+/// below [`AckCode::FIRST_REFUSAL`] are accepted commands, the others refusals (nothing changed;
+/// the safety reaction of a refusal is none: the state stays as it was).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum AckCode {
+    /// E-stop latched (never refused).
+    EstopLatched = 1,
+    /// Latched e-stop cleared; the generation moved on, so the operator must engage again.
+    ResetDone = 2,
+    /// This console holds the clutch.
+    ClutchOn = 3,
+    /// This console released its clutch.
+    ClutchOff = 4,
+    /// Motion scale request recorded (the smallest request of all consoles is in force).
+    ScaleRequested = 5,
+    /// This console holds the system in mode hold.
+    ModeHold = 6,
+    /// This console no longer holds (mode teleop).
+    ModeTeleop = 7,
+    /// Grip amplitude factor in force.
+    GripSet = 8,
+    /// Tremor filter cutoff in force (0 = off).
+    TremorSet = 9,
+    /// Orientation engage mode in force from the next engagement.
+    OrientationSet = 10,
+    /// The command table is full (at most [`MAX_SOURCES`] consoles with requests).
+    TooManySources = 100,
+    /// A sequence number not above the source's last one (a replay or reordering).
+    DuplicateOrOutOfOrder = 101,
+    /// `reset` while nothing is latched.
+    NothingToReset = 102,
+    /// `reset` while the cause of the latch persists.
+    FaultPersists = 103,
+    /// Clutch value other than 0 or 1.
+    BadClutchValue = 104,
+    /// Motion scale not finite or outside `teleop.motion_scale_range`.
+    ScaleOutOfRange = 105,
+    /// Motion scale that breaks Llewellyn's absolute stability criterion (eqs. 28-37).
+    ScaleUnstable = 106,
+    /// Mode value other than teleop or hold.
+    UnknownMode = 107,
+    /// A command kind this watchdog does not know.
+    UnknownKind = 108,
+    /// Grip amplitude not finite or outside `teleop.grip_amplitude_range`.
+    GripOutOfRange = 109,
+    /// Tremor cutoff neither 0 (off) nor within `teleop.tremor_filter_cutoff_range_hz`.
+    TremorOutOfRange = 110,
+    /// Orientation value other than absolute or relative.
+    UnknownOrientation = 111,
+    /// Orientation-mode change while an arm is engaged.
+    OrientationWhileEngaged = 112,
+}
+
+impl AckCode {
+    /// The first refusal code.
+    pub const FIRST_REFUSAL: u32 = 100;
+
+    /// Every code, for the text table.
+    pub const ALL: [Self; 23] = [
+        Self::EstopLatched,
+        Self::ResetDone,
+        Self::ClutchOn,
+        Self::ClutchOff,
+        Self::ScaleRequested,
+        Self::ModeHold,
+        Self::ModeTeleop,
+        Self::GripSet,
+        Self::TremorSet,
+        Self::OrientationSet,
+        Self::TooManySources,
+        Self::DuplicateOrOutOfOrder,
+        Self::NothingToReset,
+        Self::FaultPersists,
+        Self::BadClutchValue,
+        Self::ScaleOutOfRange,
+        Self::ScaleUnstable,
+        Self::UnknownMode,
+        Self::UnknownKind,
+        Self::GripOutOfRange,
+        Self::TremorOutOfRange,
+        Self::UnknownOrientation,
+        Self::OrientationWhileEngaged,
+    ];
+
+    /// The operator's text for this code.
+    pub const fn text(self) -> &'static str {
+        match self {
+            Self::EstopLatched => "e-stop latched",
+            Self::ResetDone => "reset: the operator must engage again",
+            Self::ClutchOn => "console clutch on",
+            Self::ClutchOff => "console clutch off",
+            Self::ScaleRequested => "motion scale request",
+            Self::ModeHold => "mode hold",
+            Self::ModeTeleop => "mode teleop",
+            Self::GripSet => "grip amplitude set",
+            Self::TremorSet => "tremor filter cutoff set",
+            Self::OrientationSet => "orientation mode set (applies at the next engagement)",
+            Self::TooManySources => "too many command sources",
+            Self::DuplicateOrOutOfOrder => "duplicate or out-of-order command",
+            Self::NothingToReset => "nothing to reset",
+            Self::FaultPersists => "the fault persists",
+            Self::BadClutchValue => "clutch value must be 0 or 1",
+            Self::ScaleOutOfRange => "motion scale outside teleop.motion_scale_range",
+            Self::ScaleUnstable => "motion scale breaks Llewellyn's stability criterion",
+            Self::UnknownMode => "unknown mode",
+            Self::UnknownKind => "unknown command kind",
+            Self::GripOutOfRange => "grip amplitude outside teleop.grip_amplitude_range",
+            Self::TremorOutOfRange => {
+                "tremor cutoff neither 0 (off) nor within teleop.tremor_filter_cutoff_range_hz"
+            }
+            Self::UnknownOrientation => "unknown orientation mode",
+            Self::OrientationWhileEngaged => {
+                "orientation mode changes only while no arm is engaged (clutch first)"
+            }
+        }
+    }
+
+    /// The code's number in a [`CommandAck`].
+    pub const fn code(self) -> u32 {
+        self as u32
+    }
+
+    /// The code of a number, if it is one.
+    pub fn from_code(code: u32) -> Option<Self> {
+        Self::ALL.iter().copied().find(|c| c.code() == code)
+    }
+
+    /// Whether this code is an acceptance.
+    pub const fn accepted(self) -> bool {
+        (self as u32) < Self::FIRST_REFUSAL
+    }
+}
+
+/// The text of a [`CommandAck::reason`] code (for a code this build does not know, a generic
+/// text: a console built from an older commit still shows something).
+pub fn ack_text(code: u32) -> &'static str {
+    AckCode::from_code(code).map_or("unknown reason code", AckCode::text)
+}
+
 /// The outcome of an operator command.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Outcome {
     /// Accepted and applied.
-    Accepted(&'static str),
-    /// Refused, with the reason.
-    Refused(&'static str),
+    Accepted(AckCode),
+    /// Refused, with the reason; nothing changed.
+    Refused(AckCode),
+}
+
+impl Outcome {
+    fn of(code: AckCode) -> Self {
+        if code.accepted() {
+            Self::Accepted(code)
+        } else {
+            Self::Refused(code)
+        }
+    }
+
+    /// The reason code.
+    pub fn code(self) -> AckCode {
+        match self {
+            Self::Accepted(c) | Self::Refused(c) => c,
+        }
+    }
+
+    /// The operator's text.
+    pub fn text(self) -> &'static str {
+        self.code().text()
+    }
+
+    /// The acknowledgement of command `c`, handled at `t_ns`.
+    pub fn ack(self, c: &UserCommand, t_ns: u64) -> CommandAck {
+        CommandAck {
+            seq: c.seq,
+            t_ns,
+            value: c.value,
+            source: c.source,
+            kind: c.kind,
+            reason: self.code().code(),
+            accepted: u8::from(matches!(self, Self::Accepted(_))),
+            _pad: [0; 3],
+        }
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -72,10 +260,23 @@ struct Source {
     last_seq: u64,
 }
 
+impl Source {
+    /// A source whose requests influence nothing (its slot may be given to a new source).
+    fn neutral(&self) -> bool {
+        !self.clutch && !self.hold && self.scale == 0.0
+    }
+}
+
 /// The pure watchdog.
 #[derive(Debug, Clone)]
 pub struct Watchdog {
     timeout_ns: u64,
+    max_stable_scale: f64,
+    grip_range: [f64; 2],
+    tremor_range: [f64; 2],
+    grip_amplitude: Option<f64>,
+    tremor_cutoff_hz: Option<f64>,
+    orientation: Option<u8>,
     latched: u32,
     generation: u32,
     seq: u64,
@@ -92,10 +293,18 @@ pub struct Watchdog {
 pub const DRIVE_RESET_GRACE_NS: u64 = 300_000_000;
 
 impl Watchdog {
-    /// A watchdog with the configured stage timeout.
+    /// A watchdog with the configured stage timeout and run-time parameter ranges. It computes
+    /// the largest motion scale that keeps the `[stability]` loop absolutely stable once, here
+    /// (a bisection over Llewellyn verdicts, milliseconds): a command is then one comparison.
     pub fn new(cfg: &Config) -> Self {
         Self {
             timeout_ns: u64::from(cfg.watchdog.stage_timeout_us) * 1000,
+            max_stable_scale: microhand_teleop::stability::max_stable_scale(&cfg.stability),
+            grip_range: cfg.teleop.grip_amplitude_range,
+            tremor_range: cfg.teleop.tremor_filter_cutoff_range_hz,
+            grip_amplitude: None,
+            tremor_cutoff_hz: None,
+            orientation: None,
             latched: 0,
             generation: 0,
             seq: 0,
@@ -116,6 +325,11 @@ impl Watchdog {
     /// Latched e-stop reasons (0 = none).
     pub fn latched(&self) -> u32 {
         self.latched
+    }
+
+    /// The largest motion scale a console may ask for without breaking Llewellyn's criterion.
+    pub fn max_stable_scale(&self) -> f64 {
+        self.max_stable_scale
     }
 
     fn faults(&self, obs: &Observation, now_ns: u64) -> (u32, Option<usize>) {
@@ -151,88 +365,136 @@ impl Watchdog {
 
     /// Applies an operator command. `obs`/`now_ns` let `reset` check that the cause is gone.
     pub fn command(&mut self, c: &UserCommand, obs: &Observation, now_ns: u64) -> Outcome {
-        let slot = match self
+        Outcome::of(self.apply(c, obs, now_ns))
+    }
+
+    fn apply(&mut self, c: &UserCommand, obs: &Observation, now_ns: u64) -> AckCode {
+        let known = self
             .sources
             .iter()
-            .position(|s| s.is_some_and(|s| s.id == c.source))
-        {
-            Some(i) => i,
-            None => match self.sources.iter().position(|s| s.is_none()) {
-                Some(i) => {
+            .position(|s| s.is_some_and(|s| s.id == c.source));
+        let free = || {
+            // An empty slot, else one whose requests influence nothing (a console that quit
+            // with no clutch, hold or scale request): forgetting it changes no output.
+            self.sources.iter().position(|s| s.is_none()).or_else(|| {
+                self.sources
+                    .iter()
+                    .position(|s| s.is_some_and(|s| s.neutral()))
+            })
+        };
+        let slot = match known.or_else(free) {
+            Some(i) => {
+                if known.is_none() {
                     self.sources[i] = Some(Source {
                         id: c.source,
                         ..Source::default()
                     });
-                    i
                 }
-                // An e-stop is never refused, even from an unknown source.
-                None if c.kind == command::ESTOP => {
-                    self.latched |= reason::ESTOP_COMMAND;
-                    return Outcome::Accepted("e-stop latched");
-                }
-                None => return Outcome::Refused("too many command sources"),
-            },
+                i
+            }
+            // An e-stop is never refused, even from an unknown source.
+            None if c.kind == command::ESTOP => {
+                self.latched |= reason::ESTOP_COMMAND;
+                return AckCode::EstopLatched;
+            }
+            None => return AckCode::TooManySources,
         };
         let Some(src) = self.sources[slot].as_mut() else {
-            return Outcome::Refused("internal: source slot empty");
+            return AckCode::TooManySources;
         };
         if c.seq != 0 && c.seq <= src.last_seq && c.kind != command::ESTOP {
-            return Outcome::Refused("duplicate or out-of-order command");
+            return AckCode::DuplicateOrOutOfOrder;
         }
         src.last_seq = src.last_seq.max(c.seq);
         match c.kind {
             command::ESTOP => {
                 self.latched |= reason::ESTOP_COMMAND;
-                Outcome::Accepted("e-stop latched")
+                AckCode::EstopLatched
             }
             command::RESET => {
                 if self.latched == 0 {
-                    return Outcome::Refused("nothing to reset");
+                    return AckCode::NothingToReset;
                 }
                 // A drive fault is cleared by the reset itself (the egress sends the drives the
                 // fault reset edge on the new generation); any other cause must be gone.
                 let (bits, _) = self.faults(obs, now_ns);
                 if bits & !reason::DRIVE_FAULT != 0 {
-                    return Outcome::Refused("the fault persists");
+                    return AckCode::FaultPersists;
                 }
                 self.latched = 0;
                 self.generation = self.generation.wrapping_add(1);
                 self.drive_grace_until_ns = now_ns + DRIVE_RESET_GRACE_NS;
-                Outcome::Accepted("reset: the operator must engage again")
+                AckCode::ResetDone
             }
             command::CLUTCH => {
                 if !(c.value == 0.0 || c.value == 1.0) {
-                    return Outcome::Refused("clutch value must be 0 or 1");
+                    return AckCode::BadClutchValue;
                 }
                 src.clutch = c.value == 1.0;
-                Outcome::Accepted(if src.clutch {
-                    "console clutch on"
+                if src.clutch {
+                    AckCode::ClutchOn
                 } else {
-                    "console clutch off"
-                })
+                    AckCode::ClutchOff
+                }
             }
             command::SCALE => {
                 if !(c.value.is_finite()
                     && c.value >= self.scale_range[0]
                     && c.value <= self.scale_range[1])
                 {
-                    return Outcome::Refused("motion scale outside teleop.motion_scale_range");
+                    return AckCode::ScaleOutOfRange;
+                }
+                if c.value > self.max_stable_scale {
+                    return AckCode::ScaleUnstable;
                 }
                 src.scale = c.value;
-                Outcome::Accepted("motion scale request")
+                AckCode::ScaleRequested
             }
             command::MODE => {
                 if c.value == f64::from(mode::HOLD) {
                     src.hold = true;
-                    Outcome::Accepted("mode hold")
+                    AckCode::ModeHold
                 } else if c.value == f64::from(mode::TELEOP) {
                     src.hold = false;
-                    Outcome::Accepted("mode teleop")
+                    AckCode::ModeTeleop
                 } else {
-                    Outcome::Refused("unknown mode")
+                    AckCode::UnknownMode
                 }
             }
-            _ => Outcome::Refused("unknown command kind"),
+            command::GRIP_AMPLITUDE => {
+                if !(c.value.is_finite()
+                    && c.value >= self.grip_range[0]
+                    && c.value <= self.grip_range[1])
+                {
+                    return AckCode::GripOutOfRange;
+                }
+                self.grip_amplitude = Some(c.value);
+                AckCode::GripSet
+            }
+            command::TREMOR_CUTOFF => {
+                let r = self.tremor_range;
+                if !(c.value == 0.0 || (c.value.is_finite() && c.value >= r[0] && c.value <= r[1]))
+                {
+                    return AckCode::TremorOutOfRange;
+                }
+                self.tremor_cutoff_hz = Some(c.value);
+                AckCode::TremorSet
+            }
+            command::ORIENTATION => {
+                let m = if c.value == f64::from(orientation::ABSOLUTE) {
+                    orientation::ABSOLUTE
+                } else if c.value == f64::from(orientation::RELATIVE) {
+                    orientation::RELATIVE
+                } else {
+                    return AckCode::UnknownOrientation;
+                };
+                if obs.engaged {
+                    return AckCode::OrientationWhileEngaged;
+                }
+                self.orientation = Some(m);
+                AckCode::OrientationSet
+            }
+            _ => AckCode::UnknownKind,
         }
     }
 
@@ -280,7 +542,23 @@ impl Watchdog {
             mode: if hold { mode::HOLD } else { mode::TELEOP },
             console_clutch: u8::from(console_clutch),
             generation: self.generation,
-            _pad: 0,
+            grip_amplitude: self.grip_amplitude.unwrap_or(0.0),
+            tremor_cutoff_hz: self.tremor_cutoff_hz.unwrap_or(0.0),
+            orientation_mode: self.orientation.unwrap_or(orientation::RELATIVE),
+            params: if self.grip_amplitude.is_some() {
+                param::GRIP_AMPLITUDE
+            } else {
+                0
+            } | if self.tremor_cutoff_hz.is_some() {
+                param::TREMOR_CUTOFF
+            } else {
+                0
+            } | if self.orientation.is_some() {
+                param::ORIENTATION
+            } else {
+                0
+            },
+            _pad: [0; 2],
         };
         (s, tr)
     }
@@ -418,7 +696,7 @@ mod tests {
         // still stale: reset refused
         assert_eq!(
             w.command(&cmd(command::RESET, 0.0, 7, 1), &obs, timeout + 2000),
-            Outcome::Refused("the fault persists")
+            Outcome::Refused(AckCode::FaultPersists)
         );
         // the stage recovers: still latched until reset
         let t = 3 * timeout;
@@ -598,5 +876,161 @@ mod tests {
             reason_names(s.reason).collect::<Vec<_>>(),
             vec!["drive_fault"]
         );
+    }
+
+    #[test]
+    fn every_outcome_is_acknowledged_with_its_code() {
+        let mut w = Watchdog::new(&cfg());
+        let o = fresh(0);
+        let c = cmd(command::SCALE, 50.0, 4, 9);
+        let out = w.command(&c, &o, 0);
+        let ack = out.ack(&c, 77);
+        assert_eq!(
+            (ack.seq, ack.source, ack.kind, ack.t_ns, ack.accepted),
+            (9, 4, command::SCALE, 77, 0)
+        );
+        assert_eq!(
+            AckCode::from_code(ack.reason),
+            Some(AckCode::ScaleOutOfRange)
+        );
+        assert_eq!(
+            ack_text(ack.reason),
+            "motion scale outside teleop.motion_scale_range"
+        );
+        let c = cmd(command::ESTOP, 0.0, 4, 10);
+        let ack = w.command(&c, &o, 0).ack(&c, 78);
+        assert_eq!(
+            (ack.accepted, ack.reason),
+            (1, AckCode::EstopLatched.code())
+        );
+        // The table: codes are distinct, the acceptances below the refusals, every text set.
+        for (i, a) in AckCode::ALL.iter().enumerate() {
+            assert_eq!(AckCode::from_code(a.code()), Some(*a));
+            assert_eq!(a.accepted(), a.code() < AckCode::FIRST_REFUSAL);
+            assert!(!a.text().is_empty());
+            for b in &AckCode::ALL[i + 1..] {
+                assert_ne!(a.code(), b.code());
+            }
+        }
+        assert_eq!(ack_text(9999), "unknown reason code");
+    }
+
+    #[test]
+    fn an_unstable_scale_is_refused_with_its_reason() {
+        let mut c = cfg();
+        // A range that allows scales beyond the stable limit (about 1.9 with the defaults).
+        c.teleop.motion_scale_range = [0.1, 5.0];
+        let mut w = Watchdog::new(&c);
+        let max = w.max_stable_scale();
+        assert!(max > 1.0 && max < 5.0, "{max}");
+        let o = fresh(0);
+        assert_eq!(
+            w.command(&cmd(command::SCALE, max * 1.05, 1, 1), &o, 0),
+            Outcome::Refused(AckCode::ScaleUnstable)
+        );
+        assert_eq!(
+            w.command(&cmd(command::SCALE, max * 0.95, 1, 2), &o, 0),
+            Outcome::Accepted(AckCode::ScaleRequested)
+        );
+        // The verdict agrees with the stability analysis at both values.
+        assert!(microhand_teleop::stability::check_motion_scale(&c.stability, max * 0.95).is_ok());
+        assert!(microhand_teleop::stability::check_motion_scale(&c.stability, max * 1.05).is_err());
+    }
+
+    #[test]
+    fn run_time_parameters_are_carried_in_the_safety_sample() {
+        let c = cfg();
+        let mut w = Watchdog::new(&c);
+        let (s, _) = w.step(&fresh(0), 1);
+        assert_eq!(
+            s.params, 0,
+            "nothing set: every stage keeps its configured values"
+        );
+        let o = fresh(1);
+        let g = c.teleop.grip_amplitude_range;
+        assert_eq!(
+            w.command(&cmd(command::GRIP_AMPLITUDE, g[1] + 0.1, 1, 1), &o, 1),
+            Outcome::Refused(AckCode::GripOutOfRange)
+        );
+        assert_eq!(
+            w.command(&cmd(command::GRIP_AMPLITUDE, f64::NAN, 1, 2), &o, 1),
+            Outcome::Refused(AckCode::GripOutOfRange)
+        );
+        assert_eq!(
+            w.command(&cmd(command::GRIP_AMPLITUDE, g[1], 1, 3), &o, 1),
+            Outcome::Accepted(AckCode::GripSet)
+        );
+        let r = c.teleop.tremor_filter_cutoff_range_hz;
+        assert_eq!(
+            w.command(&cmd(command::TREMOR_CUTOFF, r[0] * 0.5, 1, 4), &o, 1),
+            Outcome::Refused(AckCode::TremorOutOfRange)
+        );
+        assert_eq!(
+            w.command(&cmd(command::TREMOR_CUTOFF, 0.0, 1, 5), &o, 1),
+            Outcome::Accepted(AckCode::TremorSet),
+            "0 = off is always accepted"
+        );
+        assert_eq!(
+            w.command(&cmd(command::ORIENTATION, 2.0, 1, 6), &o, 1),
+            Outcome::Refused(AckCode::UnknownOrientation)
+        );
+        let mut engaged = o;
+        engaged.engaged = true;
+        assert_eq!(
+            w.command(
+                &cmd(command::ORIENTATION, f64::from(orientation::ABSOLUTE), 1, 7),
+                &engaged,
+                1
+            ),
+            Outcome::Refused(AckCode::OrientationWhileEngaged)
+        );
+        let (s, _) = w.step(&o, 2);
+        assert_eq!(s.params, param::GRIP_AMPLITUDE | param::TREMOR_CUTOFF);
+        assert_eq!((s.grip_amplitude, s.tremor_cutoff_hz), (g[1], 0.0));
+        // Another console sets the orientation while nothing is engaged: last setting wins.
+        assert_eq!(
+            w.command(
+                &cmd(command::ORIENTATION, f64::from(orientation::ABSOLUTE), 2, 1),
+                &o,
+                2
+            ),
+            Outcome::Accepted(AckCode::OrientationSet)
+        );
+        w.command(&cmd(command::GRIP_AMPLITUDE, g[0], 2, 2), &o, 2);
+        let (s, _) = w.step(&o, 3);
+        assert_eq!(
+            s.params,
+            param::GRIP_AMPLITUDE | param::TREMOR_CUTOFF | param::ORIENTATION
+        );
+        assert_eq!(
+            (s.orientation_mode, s.grip_amplitude),
+            (orientation::ABSOLUTE, g[0])
+        );
+        assert_eq!(
+            s.motion_permitted, 1,
+            "parameters never withdraw the permit"
+        );
+    }
+
+    #[test]
+    fn consoles_that_left_no_request_free_their_slot() {
+        let mut w = Watchdog::new(&cfg());
+        let o = fresh(0);
+        // MAX_SOURCES consoles, each holding the clutch: the table is full of live requests.
+        for src in 0..MAX_SOURCES as u32 {
+            w.command(&cmd(command::CLUTCH, 1.0, src, 1), &o, 0);
+        }
+        assert_eq!(
+            w.command(&cmd(command::MODE, 0.0, 100, 1), &o, 0),
+            Outcome::Refused(AckCode::TooManySources)
+        );
+        // One releases its clutch: its slot influences nothing and goes to the newcomer.
+        w.command(&cmd(command::CLUTCH, 0.0, 3, 2), &o, 0);
+        assert_eq!(
+            w.command(&cmd(command::MODE, f64::from(mode::HOLD), 100, 2), &o, 0),
+            Outcome::Accepted(AckCode::ModeHold)
+        );
+        let (s, _) = w.step(&fresh(1), 1);
+        assert_eq!((s.console_clutch, s.mode), (1, mode::HOLD));
     }
 }

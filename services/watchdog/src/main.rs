@@ -7,8 +7,8 @@ use clap::Parser;
 use microhand::shell::{self, ServiceArgs, StatusReporter};
 use microhand_types::ipc::{self, Inlet, Outlet};
 use microhand_types::sample::{
-    FeedbackSample, JointSample, MasterSample, MotorSample, SafetySample, TargetSample,
-    UserCommand, stage,
+    CommandAck, FeedbackSample, JointSample, MasterSample, MotorSample, SafetySample, TargetSample,
+    UserCommand, flags, stage,
 };
 use microhand_types::time::{MonitorClock, monotonic_ns, sleep_until_ns};
 use microhand_watchdog::{
@@ -97,6 +97,8 @@ fn main() -> anyhow::Result<()> {
     let feedback = Inlet::<FeedbackSample>::open(&node, &prefix, &ipc::FEEDBACK, None)?;
     let commands = Inlet::<UserCommand>::open(&node, &prefix, &ipc::COMMAND, None)?;
     let outlet = Outlet::<SafetySample>::open(&node, &prefix, &ipc::SAFETY, None)?;
+    // One acknowledgement per command handled; the consoles poll it (no wake-up to send).
+    let acks = Outlet::<CommandAck>::open(&node, &prefix, &ipc::COMMAND_ACK, None)?;
     let mut status = StatusReporter::new(&node, &prefix, "watchdog")?;
     let mut wd = Watchdog::new(&cfg);
     if args.common.restarted {
@@ -152,9 +154,11 @@ fn main() -> anyhow::Result<()> {
         }
         // Never earlier than a quarter period from now: a late tick does not cause a burst.
         next = aligned_tick(next + period, anchor, period).max(wall + period / 4);
-        drain(&target, &clock, wall, &mut obs.last_output_ns[1], |s| {
+        if let Some(t) = drain(&target, &clock, wall, &mut obs.last_output_ns[1], |s| {
             s.header.t_stage_ns[stage::TELEOP]
-        });
+        }) {
+            obs.engaged = t.arms.iter().any(|a| a.flags & flags::ENGAGED != 0);
+        }
         drain(&joints, &clock, wall, &mut obs.last_output_ns[2], |s| {
             s.header.t_stage_ns[stage::SLAVE_IK]
         });
@@ -194,13 +198,18 @@ fn main() -> anyhow::Result<()> {
             }
         }
         while let Ok(Some(c)) = commands.receive() {
-            match wd.command(&c, &obs, now) {
+            let outcome = wd.command(&c, &obs, now);
+            if let Err(e) = acks.publish(outcome.ack(&c, wall)) {
+                tracing::error!(error = %e, "acknowledgement publish failed");
+            }
+            match outcome {
                 Outcome::Accepted(what) => {
                     tracing::warn!(
                         source = c.source,
                         kind = c.kind,
                         value = c.value,
-                        "operator command accepted: {what}"
+                        "operator command accepted: {}",
+                        what.text()
                     )
                 }
                 Outcome::Refused(why) => {
@@ -208,7 +217,8 @@ fn main() -> anyhow::Result<()> {
                         source = c.source,
                         kind = c.kind,
                         value = c.value,
-                        "operator command refused: {why}"
+                        "operator command refused: {}",
+                        why.text()
                     )
                 }
             }

@@ -1,75 +1,22 @@
-//! `microhand status` and `microhand cmd`, run from another terminal or program.
+//! `microhand status` and `microhand cmd`, run from another terminal or program. The process
+//! table is [`crate::hmi::procs`]'s, shared with the console.
 
 use anyhow::{Context, bail};
 use microhand_types::config::Config;
-use microhand_types::ipc::{self, Inlet, Outlet};
-use microhand_types::sample::{ProcessStatus, SafetySample, UserCommand, command, mode};
+use microhand_types::ipc::{self, Outlet, Reader};
+use microhand_types::sample::{CommandAck, SafetySample, UserCommand, command, mode, orientation};
 use microhand_types::time::{monotonic_ns, realtime_ns};
 use std::time::Duration;
 
 /// The roles of a configuration's processes.
 pub fn roles(cfg: &Config) -> Vec<String> {
-    crate::supervisor::process_specs(cfg, None)
-        .into_iter()
-        .map(|s| s.role)
-        .collect()
+    crate::hmi::procs::roles(cfg)
 }
 
-/// Prints one line per process: alive or dead, cycles, age of its last output.
+/// Prints one line per process: alive, stopped, stalled, dead or absent, cycles, age of its last
+/// output, errors, CPU use. Returns whether every process is alive.
 pub fn status(cfg: &Config, out: &mut dyn std::io::Write) -> anyhow::Result<bool> {
-    let prefix = &cfg.pipeline.service_prefix;
-    let nodes = ipc::list_nodes(prefix);
-    let node = ipc::node(prefix, &format!("status-{}", std::process::id()))?;
-    let now = monotonic_ns();
-    writeln!(
-        out,
-        "{:<12} {:<6} {:>8} {:>10} {:>12} {:>8}",
-        "process", "state", "pid", "cycles", "last output", "errors"
-    )?;
-    let mut all_alive = true;
-    for role in roles(cfg) {
-        let name = format!("{prefix}.{role}");
-        let alive = nodes.iter().find(|(n, _)| *n == name).map(|(_, a)| *a);
-        let spec = ipc::TopicSpec {
-            name: "status",
-            max_publishers: 1,
-            max_subscribers: 4,
-            history: 1,
-            buffer: 2,
-        };
-        let inlet =
-            Inlet::<ProcessStatus>::open(&node, prefix, &spec, Some(&ipc::status_name(&role)))?;
-        let mut st = None;
-        for _ in 0..20 {
-            if let Ok((Some(s), _)) = inlet.latest() {
-                st = Some(s);
-                break;
-            }
-            std::thread::sleep(Duration::from_millis(10));
-        }
-        let state = match alive {
-            Some(true) => "alive",
-            Some(false) => "dead",
-            None => "absent",
-        };
-        all_alive &= alive == Some(true);
-        match st {
-            Some(s) => writeln!(
-                out,
-                "{role:<12} {state:<6} {:>8} {:>10} {:>10.1}ms {:>8}",
-                s.pid,
-                s.cycles,
-                now.saturating_sub(s.t_last_output_ns) as f64 / 1e6,
-                s.errors
-            )?,
-            None => writeln!(
-                out,
-                "{role:<12} {state:<6} {:>8} {:>10} {:>12} {:>8}",
-                "-", "-", "-", "-"
-            )?,
-        }
-    }
-    Ok(all_alive)
+    crate::hmi::procs::status(cfg, false, out)
 }
 
 /// A parsed operator command.
@@ -91,11 +38,38 @@ pub fn parse_command(words: &[String]) -> anyhow::Result<(u32, f64)> {
         }
         ["mode", "teleop"] => (command::MODE, f64::from(mode::TELEOP)),
         ["mode", "hold"] => (command::MODE, f64::from(mode::HOLD)),
-        _ => bail!("commands: estop | reset | clutch on|off | scale K | mode teleop|hold"),
+        ["grip", k] => {
+            let v: f64 = k
+                .parse()
+                .with_context(|| format!("grip {k:?} is not a number"))?;
+            if !v.is_finite() || v <= 0.0 {
+                bail!("grip amplitude must be a finite number > 0");
+            }
+            (command::GRIP_AMPLITUDE, v)
+        }
+        ["tremor", "off"] => (command::TREMOR_CUTOFF, 0.0),
+        ["tremor", hz] => {
+            let v: f64 = hz
+                .parse()
+                .with_context(|| format!("tremor {hz:?} is not a number of Hz"))?;
+            if !v.is_finite() || v < 0.0 {
+                bail!("tremor cutoff must be a finite number of Hz >= 0 (or `off`)");
+            }
+            (command::TREMOR_CUTOFF, v)
+        }
+        ["orientation", "absolute"] => (command::ORIENTATION, f64::from(orientation::ABSOLUTE)),
+        ["orientation", "relative"] => (command::ORIENTATION, f64::from(orientation::RELATIVE)),
+        _ => bail!(
+            "commands: estop | reset | clutch on|off | scale K | mode teleop|hold | grip K | \
+             tremor HZ|off | orientation absolute|relative"
+        ),
     })
 }
 
-/// Sends an operator command to the watchdog and reports the safety state that follows.
+/// Sends an operator command to the watchdog and prints its acknowledgement (`accepted: ...`
+/// or `refused: <reason>`) and the safety state that follows. Returns whether it was accepted
+/// (false also when no watchdog answered). The watchdog alone decides: range and stability
+/// checks are its (the same rules for every console).
 pub fn cmd(
     cfg: &Config,
     words: &[String],
@@ -103,18 +77,12 @@ pub fn cmd(
     out: &mut dyn std::io::Write,
 ) -> anyhow::Result<bool> {
     let (kind, value) = parse_command(words)?;
-    if kind == command::SCALE {
-        let r = cfg.teleop.motion_scale_range;
-        if value < r[0] || value > r[1] {
-            bail!("scale {value} is outside teleop.motion_scale_range {r:?}");
-        }
-        microhand_teleop::stability::check_motion_scale(&cfg.stability, value)
-            .map_err(|e| anyhow::anyhow!("scale {value} refused: {e}"))?;
-    }
     let prefix = &cfg.pipeline.service_prefix;
     let node = ipc::node(prefix, &format!("cmd-{}", std::process::id()))?;
+    // Subscribed before sending: the acknowledgement topic keeps no history.
+    let acks = Reader::<CommandAck>::open(&node, prefix, &ipc::COMMAND_ACK, None)?;
+    let safety = Reader::<SafetySample>::open(&node, prefix, &ipc::SAFETY, None)?;
     let outlet = Outlet::<UserCommand>::open(&node, prefix, &ipc::COMMAND, None)?;
-    let safety = Inlet::<SafetySample>::open(&node, prefix, &ipc::SAFETY, None)?;
     let c = UserCommand {
         seq: realtime_ns(),
         t_ns: monotonic_ns(),
@@ -123,48 +91,61 @@ pub fn cmd(
         source,
     };
     outlet.send(c)?;
-    // Wait for the watchdog's next states to show the effect.
     let deadline = monotonic_ns() + 1_000_000_000;
+    let mut ack = None;
+    while ack.is_none() && monotonic_ns() < deadline {
+        while let Ok(Some(a)) = acks.receive() {
+            if a.source == c.source && a.seq == c.seq && a.kind == c.kind {
+                ack = Some(a);
+            }
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    let Some(ack) = ack else {
+        writeln!(
+            out,
+            "no watchdog answered on prefix {prefix:?}: is the pipeline running?"
+        )?;
+        return Ok(false);
+    };
+    let text = microhand_watchdog::ack_text(ack.reason);
+    if ack.accepted == 1 {
+        writeln!(out, "accepted: {text}")?;
+    } else {
+        writeln!(out, "refused: {text}")?;
+    }
+    // The watchdog's state after it handled the command (its next samples).
+    let deadline = monotonic_ns() + 200_000_000;
     let mut last = None;
     while monotonic_ns() < deadline {
         if let Ok((Some(s), _)) = safety.latest() {
-            if s.t_ns > c.t_ns + 2_000_000 {
-                last = Some(s);
+            last = Some(s);
+            if s.t_ns >= ack.t_ns {
                 break;
             }
-            last = Some(s);
         }
-        std::thread::sleep(Duration::from_millis(2));
+        std::thread::sleep(Duration::from_millis(1));
     }
-    match last {
-        None => {
-            writeln!(
-                out,
-                "no watchdog answered on prefix {prefix:?}: is the pipeline running?"
-            )?;
-            Ok(false)
-        }
-        Some(s) => {
-            let reasons: Vec<&str> = microhand_watchdog::reason_names(s.reason).collect();
-            writeln!(
-                out,
-                "sent {}; watchdog: motion_permitted={} estop_latched={} reasons={:?} mode={} console_clutch={} scale={} generation={}",
-                words.join(" "),
-                s.motion_permitted,
-                s.estop_latched,
-                reasons,
-                if s.mode == mode::HOLD {
-                    "hold"
-                } else {
-                    "teleop"
-                },
-                s.console_clutch,
-                s.motion_scale,
-                s.generation
-            )?;
-            Ok(true)
-        }
+    if let Some(s) = last {
+        let reasons: Vec<&str> = microhand_watchdog::reason_names(s.reason).collect();
+        writeln!(
+            out,
+            "sent {}; watchdog: motion_permitted={} estop_latched={} reasons={:?} mode={} console_clutch={} scale={} generation={}",
+            words.join(" "),
+            s.motion_permitted,
+            s.estop_latched,
+            reasons,
+            if s.mode == mode::HOLD {
+                "hold"
+            } else {
+                "teleop"
+            },
+            s.console_clutch,
+            s.motion_scale,
+            s.generation
+        )?;
     }
+    Ok(ack.accepted == 1)
 }
 
 #[cfg(test)]
@@ -190,6 +171,22 @@ mod tests {
             parse_command(&w("mode hold")).unwrap(),
             (command::MODE, f64::from(mode::HOLD))
         );
+        assert_eq!(
+            parse_command(&w("grip 1.5")).unwrap(),
+            (command::GRIP_AMPLITUDE, 1.5)
+        );
+        assert_eq!(
+            parse_command(&w("tremor off")).unwrap(),
+            (command::TREMOR_CUTOFF, 0.0)
+        );
+        assert_eq!(
+            parse_command(&w("tremor 6")).unwrap(),
+            (command::TREMOR_CUTOFF, 6.0)
+        );
+        assert_eq!(
+            parse_command(&w("orientation absolute")).unwrap(),
+            (command::ORIENTATION, f64::from(orientation::ABSOLUTE))
+        );
         for bad in [
             "",
             "estop now",
@@ -200,6 +197,11 @@ mod tests {
             "scale inf",
             "mode fast",
             "jump",
+            "grip 0",
+            "grip NaN",
+            "tremor -1",
+            "tremor slow",
+            "orientation sideways",
         ] {
             assert!(parse_command(&w(bad)).is_err(), "{bad:?} accepted");
         }

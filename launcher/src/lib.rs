@@ -3,12 +3,14 @@
 //! * [`shell`]: what every service binary shares (arguments, logging, signals, readiness, status);
 //! * [`supervisor`]: `microhand up`, starting, watching and stopping the pipeline;
 //! * [`console`]: `microhand status` and `microhand cmd`;
+//! * [`hmi`]: `microhand console`, the surgeon's terminal console;
 //! * [`kinematics_cli`], [`stability_cli`]: the offline tools.
 
 pub mod bench;
 pub mod chaos;
 pub mod console;
 pub mod experiment;
+pub mod hmi;
 pub mod kinematics_cli;
 pub mod shell;
 pub mod stability_cli;

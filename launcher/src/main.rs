@@ -21,7 +21,8 @@ struct Cli {
 enum Cmd {
     /// Start the whole pipeline (default: built-in config, synthetic master, simulated drives).
     Up(supervisor::UpArgs),
-    /// List each process of a running pipeline: alive or dead, cycles, age of its last output.
+    /// List each process of a running pipeline: alive, stopped, stalled or dead, cycles, age of
+    /// its last output, errors, CPU use.
     Status {
         /// Configuration file of the running pipeline.
         #[arg(long)]
@@ -29,8 +30,23 @@ enum Cmd {
         /// Service prefix of the running pipeline.
         #[arg(long)]
         prefix: Option<String>,
+        /// Print one JSON object instead of the table.
+        #[arg(long, conflicts_with = "watch")]
+        json: bool,
+        /// Refresh the table in the terminal until Ctrl-C.
+        #[arg(long)]
+        watch: bool,
+        /// Refresh period of --watch, s.
+        #[arg(long, default_value_t = 0.5, requires = "watch")]
+        interval: f64,
     },
-    /// Send an operator command: estop | reset | clutch on|off | scale K | mode teleop|hold.
+    /// The surgeon's console: a live full-screen terminal HMI attached to a running pipeline
+    /// (processes, watchdog, arms, drives, latency, events; e-stop, reset, clutch, scale, mode,
+    /// parameters; training with scores).
+    Console(microhand::hmi::ConsoleArgs),
+    /// Send an operator command: estop | reset | clutch on|off | scale K | mode teleop|hold |
+    /// grip K | tremor HZ|off | orientation absolute|relative. Prints the watchdog's
+    /// acknowledgement; exits 1 on a refusal.
     Cmd {
         /// Configuration file of the running pipeline.
         #[arg(long)]
@@ -42,7 +58,7 @@ enum Cmd {
         #[arg(long, default_value_t = 1)]
         source: u32,
         /// The command words.
-        #[arg(required = true, num_args = 1..=2)]
+        #[arg(required = true, num_args = 1..=2, allow_hyphen_values = true)]
         words: Vec<String>,
     },
     /// Fault injection on a running pipeline: kill and freeze each process, measure detection.
@@ -117,14 +133,29 @@ fn run(cli: Cli) -> anyhow::Result<u8> {
     let stdout = std::io::stdout();
     match cli.cmd {
         Cmd::Up(args) => Ok(u8::try_from(supervisor::up(&args)?).unwrap_or(1)),
-        Cmd::Status { config, prefix } => {
+        Cmd::Status {
+            config,
+            prefix,
+            json,
+            watch,
+            interval,
+        } => {
             let cfg = load(&config, &prefix)?;
-            Ok(if console::status(&cfg, &mut stdout.lock())? {
-                0
+            let ok = if watch {
+                if !(interval.is_finite() && interval >= 0.05) {
+                    anyhow::bail!("--interval must be at least 0.05 s");
+                }
+                microhand::hmi::procs::watch(
+                    &cfg,
+                    std::time::Duration::from_secs_f64(interval),
+                    &mut stdout.lock(),
+                )?
             } else {
-                1
-            })
+                microhand::hmi::procs::status(&cfg, json, &mut stdout.lock())?
+            };
+            Ok(if ok { 0 } else { 1 })
         }
+        Cmd::Console(args) => microhand::hmi::run(&args),
         Cmd::Cmd {
             config,
             prefix,

@@ -198,6 +198,11 @@ fn sampler(
         while let Ok(Some(s)) = feedback.receive() {
             local.push(Incoming::Feedback(s));
         }
+        // Acknowledgements before the states they caused (the watchdog publishes both in one
+        // tick): the log then says who latched an e-stop.
+        while let Ok(Some(a)) = acks.receive() {
+            local.push(Incoming::Ack(a));
+        }
         while let Ok(Some(s)) = safety.receive() {
             // 4 kHz of mostly identical states: keep every change, else one per 20 ms.
             let keep = match last_safety {
@@ -215,9 +220,6 @@ fn sampler(
                 last_safety = Some((s, now));
                 local.push(Incoming::Safety(s, now));
             }
-        }
-        while let Ok(Some(a)) = acks.receive() {
-            local.push(Incoming::Ack(a));
         }
         if now >= next_reports {
             next_reports = now + 100_000_000;

@@ -177,13 +177,19 @@ pub fn command_for(a: Action, m: &Model) -> Option<(u32, f64)> {
     Some(match a {
         Action::Estop => (command::ESTOP, 0.0),
         Action::Reset => (command::RESET, 0.0),
-        Action::Clutch => (
-            command::CLUTCH,
-            if own.clutch == Some(true) { 0.0 } else { 1.0 },
-        ),
+        Action::Clutch => {
+            let on = m
+                .pending_value(command::CLUTCH)
+                .map_or(own.clutch == Some(true), |v| v == 1.0);
+            (command::CLUTCH, if on { 0.0 } else { 1.0 })
+        }
         Action::ScaleUp | Action::ScaleDown => {
-            // From this console's own request, else the scale in force.
-            let base = round(own.scale.unwrap_or_else(|| m.motion_scale()), SCALE_STEP);
+            // From this console's newest request (sent or accepted), else the scale in force.
+            let base = m
+                .pending_value(command::SCALE)
+                .or(own.scale)
+                .unwrap_or_else(|| m.motion_scale());
+            let base = round(base, SCALE_STEP);
             let d = if a == Action::ScaleUp {
                 SCALE_STEP
             } else {
@@ -206,13 +212,18 @@ pub fn command_for(a: Action, m: &Model) -> Option<(u32, f64)> {
             } else {
                 -GRIP_STEP
             };
+            let base = m
+                .pending_value(command::GRIP_AMPLITUDE)
+                .unwrap_or_else(|| m.grip_amplitude());
             (
                 command::GRIP_AMPLITUDE,
-                round(round(m.grip_amplitude(), GRIP_STEP) + d, GRIP_STEP),
+                round(round(base, GRIP_STEP) + d, GRIP_STEP),
             )
         }
         Action::TremorUp | Action::TremorDown => {
-            let now = m.tremor_cutoff_hz();
+            let now = m
+                .pending_value(command::TREMOR_CUTOFF)
+                .unwrap_or_else(|| m.tremor_cutoff_hz());
             let range = m.cfg.teleop.tremor_filter_cutoff_range_hz;
             let v = match (a == Action::TremorUp, now == 0.0) {
                 // Off: up switches it on at the lowest cutoff; down stays off (sent: a no-op).
@@ -242,7 +253,7 @@ pub fn command_for(a: Action, m: &Model) -> Option<(u32, f64)> {
 mod tests {
     use super::*;
     use microhand_types::config::Config;
-    use microhand_types::sample::{CommandAck, SafetySample, param};
+    use microhand_types::sample::{CommandAck, SafetySample, UserCommand, param};
 
     #[test]
     fn the_estop_has_three_keys_and_no_modifier_hides_it() {

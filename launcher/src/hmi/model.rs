@@ -161,6 +161,7 @@ pub struct Model {
     pub latency_us: Window,
     /// The process table.
     pub processes: Vec<ProcessRow>,
+    processes_seen: bool,
     /// Every console's requests seen (source id -> requests).
     pub consoles: BTreeMap<u32, ConsoleRequests>,
     /// Commands sent and not yet acknowledged.
@@ -223,6 +224,7 @@ impl Model {
             ],
             latency_us: Window::new(WINDOW_NS, 20_000),
             processes: Vec::new(),
+            processes_seen: false,
             consoles: BTreeMap::new(),
             pending: Vec::new(),
             last_ack: None,
@@ -252,6 +254,16 @@ impl Model {
             level,
             text,
         });
+    }
+
+    /// The value of this console's newest unacknowledged command of `kind`, if any (what the
+    /// next step of a key starts from, so that repeated presses add up).
+    pub fn pending_value(&self, kind: u32) -> Option<f64> {
+        self.pending
+            .iter()
+            .rev()
+            .find(|p| p.cmd.kind == kind)
+            .map(|p| p.cmd.value)
     }
 
     /// This console's own requests.
@@ -455,9 +467,11 @@ impl Model {
             Some(p) => {
                 if s.estop_latched == 1 && p.estop_latched == 0 {
                     let by = if s.reason & microhand_types::sample::reason::ESTOP_COMMAND != 0 {
-                        self.estop_by
-                            .map(|src| format!(" (e-stop from console {src})"))
-                            .unwrap_or_default()
+                        match self.estop_by {
+                            Some(src) if src == self.source => " (e-stop from this console)".into(),
+                            Some(src) => format!(" (e-stop from console {src})"),
+                            None => String::new(),
+                        }
                     } else {
                         String::new()
                     };
@@ -585,7 +599,14 @@ impl Model {
 
     /// The process table at the time of `rows`; logs the state changes.
     pub fn on_processes(&mut self, rows: Vec<ProcessRow>, now_wall_ns: u64) {
-        let first = self.processes.is_empty();
+        // Until the first report arrives every role looks absent: that is not news, and the
+        // first table that has reports logs only what is not alive.
+        if rows.iter().all(|r| r.state == ProcState::Absent) && !self.processes_seen {
+            self.processes = rows;
+            return;
+        }
+        let first = !self.processes_seen;
+        self.processes_seen = true;
         let mut lines = Vec::new();
         for r in &rows {
             let prev = self.processes.iter().find(|p| p.role == r.role);

@@ -29,6 +29,23 @@ use serde::Serialize;
 
 /// A report older than this is stale (the reports come every 100 ms), ns.
 pub const REPORT_STALE_NS: u64 = 300_000_000;
+/// A report is overdue once older than this (1.5 report periods), ns.
+pub const REPORT_DUE_NS: u64 = 150_000_000;
+
+/// The age of a process's last output at `now_ns`, ns, from its latest report: while reports
+/// come on time, the age the report states (its publish time minus its output time; a report is
+/// up to 100 ms old, and the process has cycled since); once a report is overdue, the process
+/// has stopped saying anything, and its last output keeps ageing: now minus the output time.
+pub fn output_age_ns(s: &ProcessStatus, now_ns: u64) -> Option<u64> {
+    if s.t_last_output_ns == 0 {
+        return None;
+    }
+    Some(if now_ns.saturating_sub(s.t_ns) <= REPORT_DUE_NS {
+        s.t_ns.saturating_sub(s.t_last_output_ns)
+    } else {
+        now_ns.saturating_sub(s.t_last_output_ns)
+    })
+}
 
 /// What a process is doing, as far as an observer can tell.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -103,8 +120,7 @@ pub struct ProcessRow {
     pub kernel_state: Option<char>,
     /// Cycles completed.
     pub cycles: Option<u64>,
-    /// Age of its last output, ms: now minus the output time of its latest report (so it keeps
-    /// growing when the process stops reporting).
+    /// Age of its last output, ms ([`output_age_ns`]: grows once the process stops reporting).
     pub output_age_ms: Option<f64>,
     /// Age of its latest report, ms.
     pub report_age_ms: Option<f64>,
@@ -214,9 +230,7 @@ impl ProcessTable {
                     pid: st.map(|s| s.pid).filter(|p| *p != 0),
                     kernel_state: e.stat.map(|s| s.letter),
                     cycles: st.map(|s| s.cycles),
-                    output_age_ms: st
-                        .filter(|s| s.t_last_output_ns != 0)
-                        .map(|s| ms(now_ns.saturating_sub(s.t_last_output_ns))),
+                    output_age_ms: st.and_then(|s| output_age_ns(s, now_ns)).map(ms),
                     report_age_ms: st.map(|s| ms(now_ns.saturating_sub(s.t_ns))),
                     errors: st.map(|s| s.errors),
                     cpu_percent: e.cpu_percent,
@@ -319,27 +333,24 @@ pub fn write_table(rows: &[ProcessRow], out: &mut dyn std::io::Write) -> std::io
     Ok(())
 }
 
-/// One reading of the table: waits up to 300 ms for every role's report, and measures CPU use
-/// over that time (at least 100 ms).
+/// One reading of the table: waits up to 300 ms for every role's report, then measures CPU use
+/// over 250 ms.
 pub fn snapshot(cfg: &Config) -> anyhow::Result<Vec<ProcessRow>> {
     let prefix = &cfg.pipeline.service_prefix;
     let node = ipc::node(prefix, &format!("status-{}", std::process::id()))?;
     let mut m = StatusMonitor::open(cfg, &node)?;
     let start = monotonic_ns();
-    m.poll_reports();
-    m.poll_proc();
     loop {
-        std::thread::sleep(std::time::Duration::from_millis(20));
         m.poll_reports();
-        let waited = monotonic_ns() - start;
-        if waited > 300_000_000 || (m.all_reported() && waited > 100_000_000) {
+        if m.all_reported() || monotonic_ns() - start > 300_000_000 {
             break;
         }
-        if waited < 30_000_000 {
-            // The first report names the pid: read its CPU time once more from here.
-            m.poll_proc();
-        }
+        std::thread::sleep(std::time::Duration::from_millis(10));
     }
+    // Two readings of every reporting process's CPU time.
+    m.poll_proc();
+    std::thread::sleep(std::time::Duration::from_millis(250));
+    m.poll_reports();
     m.poll_slow();
     Ok(m.table.rows(monotonic_ns()))
 }
@@ -482,11 +493,14 @@ mod tests {
         );
         assert_eq!(rows[1].state, ProcState::Absent);
         assert_eq!(rows[1].output_age_ms, None);
-        // A fresh report: alive, age from its output time.
+        // A fresh report: alive, the output age it states (not the report's own age).
         t.on_status(0, report(1_990_000_000, 1_985_000_000));
         let rows = t.rows(2_000_000_000);
         assert_eq!(rows[0].state, ProcState::Alive);
-        assert!((rows[0].output_age_ms.unwrap() - 15.0).abs() < 1e-9);
+        assert!((rows[0].output_age_ms.unwrap() - 5.0).abs() < 1e-9);
+        // Overdue: from then on the last output ages with the clock.
+        let rows = t.rows(1_990_000_000 + REPORT_DUE_NS + 1);
+        assert!((rows[0].output_age_ms.unwrap() - 155.000001).abs() < 1e-6);
         // The process vanished: dead, no CPU figure.
         t.on_stat(0, None, 2_100_000_000);
         let rows = t.rows(2_100_000_000);

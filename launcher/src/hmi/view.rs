@@ -4,7 +4,7 @@
 
 use super::keys::Page;
 use super::model::{Level, Model, state_name};
-use super::procs::ProcState;
+use super::procs::{ProcState, ProcessRow};
 use super::score::{HistoryEntry, Phase, Score};
 use microhand_types::config::OrientationMode;
 use microhand_types::sample::{DRIVES, flags, mode};
@@ -83,15 +83,29 @@ pub fn draw(f: &mut Frame, m: &Model, ui: &Ui) {
     let page = ui.page.unwrap_or(Page::Overview);
     let titles: Vec<&str> = Page::ALL.iter().map(|p| p.title()).collect();
     let sel = Page::ALL.iter().position(|p| *p == page).unwrap_or(0);
-    let [title, tabs] =
-        Layout::horizontal([Constraint::Length(34), Constraint::Min(0)]).areas(head);
+    let narrow = area.width < 100;
+    let [title, tabs] = Layout::horizontal([
+        Constraint::Length(if narrow { 22 } else { 40 }),
+        Constraint::Min(0),
+    ])
+    .areas(head);
+    let t = clock(ui.now_wall_ns);
+    let title_text = if narrow {
+        format!(" {}", t.get(..8).unwrap_or(&t))
+    } else {
+        format!(" {} {t} UTC", ui.prefix)
+    };
     f.render_widget(
         Paragraph::new(Line::from(vec![
             Span::styled(
-                "MicroHand console",
+                if narrow {
+                    "MicroHand"
+                } else {
+                    "MicroHand console"
+                },
                 Style::default().add_modifier(Modifier::BOLD),
             ),
-            Span::raw(format!(" {} {}", ui.prefix, clock(ui.now_wall_ns))),
+            Span::raw(title_text),
         ])),
         title,
     );
@@ -110,11 +124,13 @@ pub fn draw(f: &mut Frame, m: &Model, ui: &Ui) {
         Page::Training => draw_training(f, body, m, ui),
         Page::Log => draw_log(f, body, m, ui, true),
     }
+    let keys = if narrow {
+        "SPACE/e E-STOP r reset c clutch +/- Kp h/t hold/teleop o,g/G,[/] params Tab q"
+    } else {
+        "SPACE/e E-STOP  r reset  c clutch  +/- scale  h hold  t teleop  o orient  g/G grip  [/]/\\ tremor  s/x train  Tab/1-5 page  q quit"
+    };
     f.render_widget(
-        Paragraph::new(
-            "SPACE/e E-STOP  r reset  c clutch  +/- scale  h hold  t teleop  o orient  g/G grip  [/]/\\ tremor  s/x train  Tab/1-5 page  q quit",
-        )
-        .style(Style::default().add_modifier(Modifier::REVERSED)),
+        Paragraph::new(keys).style(Style::default().add_modifier(Modifier::REVERSED)),
         foot,
     );
 }
@@ -203,11 +219,10 @@ fn draw_overview(f: &mut Frame, area: Rect, m: &Model, ui: &Ui) {
     } else {
         (area, None)
     };
-    let n = m.processes.len().max(1) as u16;
-    // Processes: one column when there is height for it, else two.
+    // Processes: one line each when there is height for it, else the drive simulators share one.
     let tall = main.height >= 44;
-    let proc_cols: u16 = if tall || main.width < 70 { 1 } else { 2 };
-    let proc_h = n.div_ceil(proc_cols) + 2;
+    let rows = process_lines(m, !tall);
+    let proc_h = rows.len().max(1) as u16 + 2;
     let arm_h = 10u16;
     let rest = main.height.saturating_sub(proc_h + arm_h);
     let [top, arms, bottom] = Layout::vertical([
@@ -218,10 +233,10 @@ fn draw_overview(f: &mut Frame, area: Rect, m: &Model, ui: &Ui) {
     .areas(main);
     if main.width >= 110 {
         let [p, w] = Layout::horizontal([Constraint::Min(0), Constraint::Length(44)]).areas(top);
-        draw_processes(f, p, m, ui, proc_cols);
+        draw_processes(f, p, rows);
         draw_watchdog(f, w, m);
     } else {
-        draw_processes(f, top, m, ui, proc_cols);
+        draw_processes(f, top, rows);
     }
     let [l, r] =
         Layout::horizontal([Constraint::Percentage(50), Constraint::Percentage(50)]).areas(arms);
@@ -245,54 +260,84 @@ fn draw_overview(f: &mut Frame, area: Rect, m: &Model, ui: &Ui) {
     }
 }
 
-fn draw_processes(f: &mut Frame, area: Rect, m: &Model, _ui: &Ui, cols: u16) {
-    let block = Block::bordered().title(" Processes (state, cycles, output age, errors, CPU) ");
-    let inner = block.inner(area);
-    f.render_widget(block, area);
-    let per = m.processes.len().div_ceil(usize::from(cols.max(1))).max(1);
-    let areas = Layout::horizontal(vec![
-        Constraint::Ratio(1, u32::from(cols));
-        usize::from(cols)
+fn process_line(
+    role: &str,
+    state: ProcState,
+    cycles: Option<u64>,
+    age_ms: Option<f64>,
+    errors: Option<u64>,
+    cpu: Option<f64>,
+) -> Line<'static> {
+    let age = age_ms
+        .map(|a| {
+            if a < 1000.0 {
+                format!("{a:.0}ms")
+            } else {
+                format!("{:.1}s", a / 1e3)
+            }
+        })
+        .unwrap_or_else(|| "-".into());
+    let dash = || "-".to_string();
+    Line::from(vec![
+        Span::raw(format!("{role:<14}")),
+        Span::styled(format!("{:<8}", state.word()), state_style(state)),
+        Span::raw(format!(
+            "{:>10} {:>7} {:>5} {:>5}",
+            cycles.map(|c| c.to_string()).unwrap_or_else(dash),
+            age,
+            errors.map(|e| e.to_string()).unwrap_or_else(dash),
+            cpu.map(|c| format!("{c:.0}%")).unwrap_or_else(dash),
+        )),
     ])
-    .split(inner);
-    for (c, chunk) in m.processes.chunks(per).enumerate() {
-        let Some(a) = areas.get(c) else { break };
-        let lines: Vec<Line> = chunk
-            .iter()
-            .map(|r| {
-                let age = r
-                    .output_age_ms
-                    .map(|a| {
-                        if a < 1000.0 {
-                            format!("{a:.0}ms")
-                        } else {
-                            format!("{:.1}s", a / 1e3)
-                        }
-                    })
-                    .unwrap_or_else(|| "-".into());
-                let cpu = r
-                    .cpu_percent
-                    .map(|c| format!("{c:.0}%"))
-                    .unwrap_or_else(|| "-".into());
-                Line::from(vec![
-                    Span::raw(format!("{:<11}", r.role)),
-                    Span::styled(format!("{:<8}", r.state.word()), state_style(r.state)),
-                    Span::raw(format!(
-                        "{:>9} {:>6} {:>3} {:>4}",
-                        r.cycles
-                            .map(|c| c.to_string())
-                            .unwrap_or_else(|| "-".into()),
-                        age,
-                        r.errors
-                            .map(|e| e.to_string())
-                            .unwrap_or_else(|| "-".into()),
-                        cpu
-                    )),
-                ])
-            })
-            .collect();
-        f.render_widget(Paragraph::new(lines), *a);
+}
+
+/// The process lines; with `group`, the drive simulators in one line when they all share a
+/// state (their figures: the largest cycles, age, errors and CPU).
+fn process_lines(m: &Model, group: bool) -> Vec<Line<'static>> {
+    let sims: Vec<_> = m
+        .processes
+        .iter()
+        .filter(|r| r.role.starts_with("drive-sim-"))
+        .collect();
+    let same = sims.windows(2).all(|w| w[0].state == w[1].state);
+    let mut out = Vec::new();
+    let mut sims_done = false;
+    for r in &m.processes {
+        if group && same && !sims.is_empty() && r.role.starts_with("drive-sim-") {
+            if !sims_done {
+                sims_done = true;
+                let max_f = |f: &dyn Fn(&ProcessRow) -> Option<f64>| {
+                    sims.iter().filter_map(|r| f(r)).reduce(f64::max)
+                };
+                out.push(process_line(
+                    &format!("drive-sim x{}", sims.len()),
+                    sims[0].state,
+                    sims.iter().filter_map(|r| r.cycles).max(),
+                    max_f(&|r| r.output_age_ms),
+                    sims.iter().filter_map(|r| r.errors).max(),
+                    max_f(&|r| r.cpu_percent),
+                ));
+            }
+            continue;
+        }
+        out.push(process_line(
+            &r.role,
+            r.state,
+            r.cycles,
+            r.output_age_ms,
+            r.errors,
+            r.cpu_percent,
+        ));
     }
+    out
+}
+
+fn draw_processes(f: &mut Frame, area: Rect, lines: Vec<Line<'static>>) {
+    f.render_widget(
+        Paragraph::new(lines)
+            .block(Block::bordered().title(" Processes: state, cycles, output age, errors, CPU ")),
+        area,
+    );
 }
 
 fn draw_watchdog(f: &mut Frame, area: Rect, m: &Model) {
@@ -402,7 +447,7 @@ fn draw_arm(f: &mut Frame, area: Rect, m: &Model, arm: usize) {
         OrientationMode::Absolute => "abs",
         OrientationMode::Relative => "rel",
     };
-    let title = format!(" {name} arm: {state}  Kp {:.2} {orient} ", m.motion_scale());
+    let title = format!(" {name}: {state} Kp {:.2} {orient} ", m.motion_scale());
     let block = Block::bordered().title(Span::styled(
         title,
         if engaged {
@@ -482,7 +527,7 @@ fn latency_line(m: &Model) -> String {
             .unwrap_or_else(|| "-".into())
     };
     format!(
-        "end-to-end latency (last 5 s): p50 {} µs  p99 {} µs  max {} µs   lost samples {}",
+        "end-to-end latency (5 s): p50 {} µs p99 {} µs max {} µs; lost {}",
         p(0.5),
         p(0.99),
         m.latency_us
@@ -827,7 +872,6 @@ fn draw_training(f: &mut Frame, area: Rect, m: &Model, ui: &Ui) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::hmi::procs::ProcessRow;
     use microhand_types::config::Config;
     use microhand_types::sample::{JointSample, SafetySample, TargetSample};
     use ratatui::Terminal;
@@ -910,10 +954,12 @@ mod tests {
             "MOTION PERMITTED",
             "teleop",
             "watchdog",
-            "drive-sim-6",
-            "Right arm: ENGAGED",
-            "Left arm",
+            "drive-sim x7",
+            "Right: ENGAGED",
+            "Left: no target",
             "E-STOP",
+            "5 Log",
+            "latency",
         ] {
             assert!(s.contains(needle), "{needle:?} missing:\n{s}");
         }
@@ -931,6 +977,7 @@ mod tests {
             "Events",
             "Watchdog",
             "θ5",
+            "drive-sim-6",
         ] {
             assert!(s.contains(needle), "{needle:?} missing:\n{s}");
         }

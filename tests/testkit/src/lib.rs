@@ -64,7 +64,9 @@ impl TestEnv {
         let text = include_str!("../../../config/microhand-a.toml")
             .replace("stage_timeout_us = 3000 ", "stage_timeout_us = 50000 ")
             .replace("permit_max_age_cycles = 2 ", "permit_max_age_cycles = 50 ")
-            .replace("sync_timeout_cycles = 5 ", "sync_timeout_cycles = 50 ");
+            .replace("sync_timeout_cycles = 5 ", "sync_timeout_cycles = 50 ")
+            // The latch follows the (wider) hold deadline: validation requires it above.
+            .replace("latch_after_ms = 30 ", "latch_after_ms = 100 ");
         self.write("tolerant.toml", &text)
     }
 

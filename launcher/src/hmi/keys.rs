@@ -309,6 +309,31 @@ mod tests {
             command_for(Action::ScaleUp, &m),
             Some((command::SCALE, 0.35))
         );
+        // Presses faster than the acknowledgements add up.
+        let sent = |kind, value, seq| UserCommand {
+            seq,
+            t_ns: 0,
+            value,
+            kind,
+            source: 5,
+        };
+        m.on_sent(&sent(command::SCALE, 0.35, 1), 0);
+        assert_eq!(
+            command_for(Action::ScaleUp, &m),
+            Some((command::SCALE, 0.4))
+        );
+        m.on_ack(
+            &CommandAck {
+                seq: 1,
+                source: 5,
+                kind: command::SCALE,
+                value: 0.35,
+                accepted: 1,
+                ..CommandAck::default()
+            },
+            0,
+        );
+        assert!(m.pending.is_empty());
         m.on_ack(
             &CommandAck {
                 source: 5,

@@ -255,17 +255,22 @@ fn the_console_shows_the_pipeline_and_its_keys_command_it() {
         48,
         &console_args(&t, &["--source", "4242"]),
     );
-    let s = c.wait_for(
+    c.wait_for(
         "every process alive and the permit",
         Duration::from_secs(30),
         &|| p.stderr(),
         |s| s.contains("MOTION PERMITTED") && alive_roles(s, &roles).len() == roles.len(),
     );
-    assert!(s.contains("Right: ENGAGED"), "{s}");
-    // Joints moving: the values on the screen change.
+    // The script releases the pedal at 1 s: engaged, joints moving (the values change).
+    let s = c.wait_for(
+        "the right arm engaged",
+        Duration::from_secs(10),
+        &|| p.stderr(),
+        |s| s.contains("Right: ENGAGED"),
+    );
     let a = joint_values(&s);
     assert_eq!(a.len(), 12, "two arms of six joints\n{s}");
-    let s2 = c.wait_for(
+    c.wait_for(
         "the joints moving",
         Duration::from_secs(10),
         &|| p.stderr(),
@@ -411,7 +416,6 @@ fn the_console_shows_the_pipeline_and_its_keys_command_it() {
         logs.contains("operator command accepted: e-stop latched"),
         "{logs}"
     );
-    let _ = s2;
     t.assert_no_ipc_left();
 }
 

@@ -60,7 +60,6 @@ enum Incoming {
     Safety(SafetySample, u64),
     Ack(CommandAck),
     Processes(Vec<ProcessRow>),
-    Sent(UserCommand, u64),
     SendFailed(UserCommand, String),
 }
 
@@ -70,7 +69,9 @@ const INBOX_MAX: usize = 40_000;
 
 struct Link {
     inbox: Arc<Mutex<Vec<Incoming>>>,
-    commands: mpsc::Sender<(u32, f64)>,
+    commands: mpsc::Sender<UserCommand>,
+    source: u32,
+    seq: u64,
     stop: Arc<AtomicBool>,
     thread: Option<std::thread::JoinHandle<()>>,
 }
@@ -78,14 +79,14 @@ struct Link {
 impl Link {
     fn start(cfg: &Config, source: u32) -> anyhow::Result<Self> {
         let inbox = Arc::new(Mutex::new(Vec::new()));
-        let (commands, rx) = mpsc::channel::<(u32, f64)>();
+        let (commands, rx) = mpsc::channel::<UserCommand>();
         let stop = Arc::new(AtomicBool::new(false));
         let (ready_tx, ready_rx) = mpsc::channel::<Result<(), String>>();
         let (cfg, inbox2, stop2) = (cfg.clone(), Arc::clone(&inbox), Arc::clone(&stop));
         let thread = std::thread::Builder::new()
             .name("console-sampler".into())
             .spawn(move || {
-                if let Err(e) = sampler(&cfg, source, &inbox2, &rx, &stop2, &ready_tx) {
+                if let Err(e) = sampler(&cfg, &inbox2, &rx, &stop2, &ready_tx) {
                     let _ = ready_tx.send(Err(format!("{e:#}")));
                 }
             })?;
@@ -97,13 +98,27 @@ impl Link {
         Ok(Self {
             inbox,
             commands,
-            stop,
+            source,
+            // Strictly increasing, and above the numbers of an earlier console with the same
+            // source.
+            seq: realtime_ns(),
             thread: Some(thread),
+            stop,
         })
     }
 
-    fn send(&self, kind: u32, value: f64) {
-        let _ = self.commands.send((kind, value));
+    /// Sends a command (published by the sampler thread at once) and returns it.
+    fn send(&mut self, kind: u32, value: f64) -> UserCommand {
+        self.seq += 1;
+        let c = UserCommand {
+            seq: self.seq,
+            t_ns: monotonic_ns(),
+            value,
+            kind,
+            source: self.source,
+        };
+        let _ = self.commands.send(c);
+        c
     }
 
     fn take(&self) -> Vec<Incoming> {
@@ -146,9 +161,8 @@ fn remove_dead_consoles(prefix: &str) {
 
 fn sampler(
     cfg: &Config,
-    source: u32,
     inbox: &Mutex<Vec<Incoming>>,
-    rx: &mpsc::Receiver<(u32, f64)>,
+    rx: &mpsc::Receiver<UserCommand>,
     stop: &AtomicBool,
     ready: &mpsc::Sender<Result<(), String>>,
 ) -> anyhow::Result<()> {
@@ -164,26 +178,15 @@ fn sampler(
     let outlet = Outlet::<UserCommand>::open(&node, prefix, &ipc::COMMAND, None)?;
     let mut status = StatusMonitor::open(cfg, &node)?;
     let _ = ready.send(Ok(()));
-    // Strictly increasing, and above the numbers of an earlier console with the same source.
-    let mut seq = realtime_ns();
     let mut local: Vec<Incoming> = Vec::with_capacity(256);
     let mut last_safety: Option<(SafetySample, u64)> = None;
     let mut next_reports = 0u64;
     let mut next_slow = 0u64;
     while !stop.load(Ordering::Relaxed) {
         let now = monotonic_ns();
-        while let Ok((kind, value)) = rx.try_recv() {
-            seq += 1;
-            let c = UserCommand {
-                seq,
-                t_ns: monotonic_ns(),
-                value,
-                kind,
-                source,
-            };
-            match outlet.send(c) {
-                Ok(()) => local.push(Incoming::Sent(c, monotonic_ns())),
-                Err(e) => local.push(Incoming::SendFailed(c, e.to_string())),
+        while let Ok(c) = rx.try_recv() {
+            if let Err(e) = outlet.send(c) {
+                local.push(Incoming::SendFailed(c, e.to_string()));
             }
         }
         while let Ok(Some(s)) = master.receive() {
@@ -509,7 +512,7 @@ pub fn run(args: &ConsoleArgs) -> anyhow::Result<u8> {
     };
     let source = args.source.unwrap_or_else(std::process::id);
     let mut model = Model::new(&cfg, source)?;
-    let link = Link::start(&cfg, source)?;
+    let mut link = Link::start(&cfg, source)?;
     let term_flag = crate::shell::termination_flag()?;
     let mut ui = Ui {
         page: Some(if training.is_some() {
@@ -560,7 +563,9 @@ pub fn run(args: &ConsoleArgs) -> anyhow::Result<u8> {
                     };
                     // Commands first, the e-stop before anything else is looked at.
                     if let Some((kind, value)) = keys::command_for(a, &model) {
-                        link.send(kind, value);
+                        let c = link.send(kind, value);
+                        // Pending at once: the next press of the same key steps from it.
+                        model.on_sent(&c, monotonic_ns());
                         continue;
                     }
                     match a {
@@ -603,7 +608,6 @@ pub fn run(args: &ConsoleArgs) -> anyhow::Result<u8> {
                     Incoming::Safety(s, t) => model.on_safety(&s, t, wall),
                     Incoming::Ack(a) => model.on_ack(&a, wall),
                     Incoming::Processes(rows) => model.on_processes(rows, wall),
-                    Incoming::Sent(c, t) => model.on_sent(&c, t),
                     Incoming::SendFailed(c, e) => model.on_send_error(&c, &e, wall),
                 }
             }

@@ -14,7 +14,7 @@
 //! let s = SafetySample { motion_permitted: 1, ..SafetySample::default() };
 //! m.on_safety(&s, 1_000, 2_000);
 //! m.on_safety(&SafetySample { estop_latched: 1, reason: 1, ..s }, 2_000, 3_000);
-//! let last = m.events().last().unwrap();
+//! let last = m.events().back().unwrap();
 //! assert_eq!(last.level, Level::Error);
 //! assert!(last.text.contains("E-STOP latched: estop_command"));
 //! ```

@@ -86,7 +86,9 @@ pub fn classify(
 ) -> ProcState {
     let Some(st) = status else {
         return match node {
-            Some(true) => ProcState::Stalled,
+            // Up (its node's lock is held) and not reporting yet: a report is delivered at the
+            // publisher's next one, up to 100 ms after subscribing.
+            Some(true) => ProcState::Alive,
             Some(false) => ProcState::Dead,
             None => ProcState::Absent,
         };
@@ -471,6 +473,11 @@ mod tests {
             ProcState::Dead
         );
         assert_eq!(classify(None, None, None, now), ProcState::Absent);
+        assert_eq!(
+            classify(Some(true), None, None, now),
+            ProcState::Alive,
+            "not reporting yet"
+        );
         assert_eq!(classify(Some(false), None, None, now), ProcState::Dead);
     }
 

@@ -4,7 +4,7 @@
 //!
 //! ```
 //! use microhand::hmi::stats::Window;
-//! let mut w = Window::new(5_000_000_000, 8);
+//! let mut w = Window::new(5_000_000_000, 1000);
 //! for i in 0..100u64 {
 //!     w.push(i * 1_000_000, (i % 10) as f64);
 //! }

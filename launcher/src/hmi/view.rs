@@ -84,29 +84,22 @@ pub fn draw(f: &mut Frame, m: &Model, ui: &Ui) {
     let titles: Vec<&str> = Page::ALL.iter().map(|p| p.title()).collect();
     let sel = Page::ALL.iter().position(|p| *p == page).unwrap_or(0);
     let narrow = area.width < 100;
-    let [title, tabs] = Layout::horizontal([
-        Constraint::Length(if narrow { 22 } else { 40 }),
-        Constraint::Min(0),
-    ])
-    .areas(head);
     let t = clock(ui.now_wall_ns);
+    // The clock first: the prefix is what gets cut when the line is short.
     let title_text = if narrow {
-        format!(" {}", t.get(..8).unwrap_or(&t))
+        format!("MicroHand {}", t.get(..8).unwrap_or(&t))
     } else {
-        format!(" {} {t} UTC", ui.prefix)
+        format!("MicroHand console {t} UTC {}", ui.prefix)
     };
+    let tabs_w = 58u16;
+    let title_w = (title_text.chars().count() as u16 + 1).min(area.width.saturating_sub(tabs_w));
+    let [title, tabs] =
+        Layout::horizontal([Constraint::Length(title_w), Constraint::Min(0)]).areas(head);
     f.render_widget(
-        Paragraph::new(Line::from(vec![
-            Span::styled(
-                if narrow {
-                    "MicroHand"
-                } else {
-                    "MicroHand console"
-                },
-                Style::default().add_modifier(Modifier::BOLD),
-            ),
-            Span::raw(title_text),
-        ])),
+        Paragraph::new(Span::styled(
+            title_text,
+            Style::default().add_modifier(Modifier::BOLD),
+        )),
         title,
     );
     f.render_widget(

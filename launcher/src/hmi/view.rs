@@ -355,7 +355,7 @@ fn draw_watchdog(f: &mut Frame, area: Rect, m: &Model) {
                 }
             )));
             lines.push(Line::raw(format!(
-                "mode {}  console clutch {}  Kp req {}",
+                "mode {}  clutch {}  Kp asked {}",
                 if s.mode == mode::HOLD {
                     "hold"
                 } else {

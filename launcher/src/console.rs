@@ -90,7 +90,8 @@ pub fn cmd(
         kind,
         source,
     };
-    outlet.send(c)?;
+    // No wake-up: the watchdog polls its commands every tick.
+    outlet.publish(c)?;
     let deadline = monotonic_ns() + 1_000_000_000;
     let mut ack = None;
     while ack.is_none() && monotonic_ns() < deadline {

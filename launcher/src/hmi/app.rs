@@ -185,7 +185,9 @@ fn sampler(
     while !stop.load(Ordering::Relaxed) {
         let now = monotonic_ns();
         while let Ok(c) = rx.try_recv() {
-            if let Err(e) = outlet.send(c) {
+            // Published without a wake-up: the watchdog polls its commands every tick, and a
+            // notification nobody drains would only fill its listener's socket.
+            if let Err(e) = outlet.publish(c) {
                 local.push(Incoming::SendFailed(c, e.to_string()));
             }
         }

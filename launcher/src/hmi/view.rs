@@ -7,7 +7,7 @@ use super::model::{Level, Model, state_name};
 use super::procs::{ProcState, ProcessRow};
 use super::score::{HistoryEntry, Phase, Score};
 use microhand_types::config::OrientationMode;
-use microhand_types::sample::{DRIVES, flags, mode};
+use microhand_types::sample::{DRIVES, flags, mode, stage};
 use ratatui::Frame;
 use ratatui::layout::{Constraint, Layout, Rect};
 use ratatui::style::{Color, Modifier, Style};
@@ -233,8 +233,8 @@ fn draw_overview(f: &mut Frame, area: Rect, m: &Model, ui: &Ui) {
     }
     let [l, r] =
         Layout::horizontal([Constraint::Percentage(50), Constraint::Percentage(50)]).areas(arms);
-    draw_arm(f, l, m, 0);
-    draw_arm(f, r, m, 1);
+    draw_arm(f, l, m, ui, 0);
+    draw_arm(f, r, m, ui, 1);
     if rest >= 7 {
         let [lat, log] =
             Layout::vertical([Constraint::Length(5), Constraint::Min(0)]).areas(bottom);
@@ -416,10 +416,16 @@ fn bar(v: f64, lo: f64, hi: f64, width: usize) -> (String, bool) {
     (format!("├{s}┤"), near)
 }
 
-fn draw_arm(f: &mut Frame, area: Rect, m: &Model, arm: usize) {
+fn draw_arm(f: &mut Frame, area: Rect, m: &Model, ui: &Ui, arm: usize) {
     let name = if arm == 0 { "Left" } else { "Right" };
+    // Samples older than this are not the present: the stage that publishes them is silent.
+    const STALE_NS: u64 = 200_000_000;
+    let age = |t_ns: u64| ui.now_ns.saturating_sub(t_ns);
+    let target_stale = m
+        .target
+        .is_some_and(|t| age(t.header.t_stage_ns[stage::TELEOP]) > STALE_NS);
     let t = m.target.map(|t| t.arms[arm]);
-    let engaged = t.is_some_and(|a| a.flags & flags::ENGAGED != 0);
+    let engaged = !target_stale && t.is_some_and(|a| a.flags & flags::ENGAGED != 0);
     let mut state = if engaged {
         "ENGAGED".to_string()
     } else {
@@ -435,6 +441,12 @@ fn draw_arm(f: &mut Frame, area: Rect, m: &Model, arm: usize) {
         if a.flags & flags::VALID == 0 {
             state = "no target".into();
         }
+    }
+    if let (true, Some(t)) = (target_stale, m.target) {
+        state = format!(
+            "NO TARGETS for {:.1} s",
+            age(t.header.t_stage_ns[stage::TELEOP]) as f64 * 1e-9
+        );
     }
     let orient = match m.orientation_mode() {
         OrientationMode::Absolute => "abs",
@@ -995,6 +1007,25 @@ mod tests {
             s.contains("largest stable Kp 1.900") && s.contains("motion scale Kp"),
             "{s}"
         );
+    }
+
+    #[test]
+    fn an_arm_whose_targets_stopped_coming_says_so() {
+        let m = model();
+        let mut term = Terminal::new(TestBackend::new(120, 40)).unwrap();
+        let ui = Ui {
+            page: Some(Page::Overview),
+            now_ns: 3_000_000_000,
+            ..Ui::default()
+        };
+        term.draw(|f| draw(f, &m, &ui)).unwrap();
+        let buf = term.backend().buffer().clone();
+        let text: String = (0..40u16)
+            .flat_map(|y| (0..120u16).map(move |x| (x, y)))
+            .map(|p| buf[p].symbol().to_string())
+            .collect();
+        assert!(text.contains("Right: NO TARGETS for 3.0 s"), "{text}");
+        assert!(!text.contains("ENGAGED"));
     }
 
     #[test]

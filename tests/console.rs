@@ -299,18 +299,19 @@ fn the_console_shows_the_pipeline_and_its_keys_command_it() {
         Duration::from_secs(10),
         &|| p.stderr(),
         |s| {
+            // The teleop stage disengages at its next cycle after the latch.
             s.contains("E-STOP LATCHED: estop_command")
                 && s.contains("E-STOP latched: estop_command (e-stop from this console)")
+                && !s.contains("Right: ENGAGED")
         },
     );
-    assert!(
-        !s.contains("Right: ENGAGED"),
-        "disengaged by the e-stop\n{s}"
-    );
-    // The e-stop holds: nothing re-engages by itself.
+    // The e-stop holds: nothing re-engages by itself (the screen half a second later).
     std::thread::sleep(Duration::from_millis(500));
-    let s = c.screen();
-    assert!(s.contains("E-STOP LATCHED"), "{s}");
+    let s2 = c.screen();
+    assert!(
+        s2.contains("E-STOP LATCHED") && !s2.contains("Right: ENGAGED"),
+        "{s}\n{s2}"
+    );
     let before_reset = wall_us();
     c.keys(&["r"]);
     c.wait_for("the reset", Duration::from_secs(10), &|| p.stderr(), |s| {

@@ -58,7 +58,7 @@ enum Cmd {
         #[arg(long, default_value_t = 1)]
         source: u32,
         /// The command words.
-        #[arg(required = true, num_args = 1..=2, allow_hyphen_values = true)]
+        #[arg(required = true, num_args = 1..=2)]
         words: Vec<String>,
     },
     /// Fault injection on a running pipeline: kill and freeze each process, measure detection.

@@ -757,7 +757,7 @@ fn draw_parameters(f: &mut Frame, area: Rect, m: &Model, ui: &Ui) {
     f.render_widget(
         Table::new(rows, widths)
             .header(
-                Row::new(["parameter", "in force", "asked", "range", "keys", "note"])
+                Row::new(["parameter", "setting", "yours", "range", "keys", "note"])
                     .style(Style::default().add_modifier(Modifier::BOLD)),
             )
             .block(Block::bordered().title(

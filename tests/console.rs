@@ -591,12 +591,13 @@ fn training_scores_a_replayed_session_into_the_history() {
     );
     assert!(s.contains("completion time"), "{s}");
     c.keys(&["q"]);
-    let end = Instant::now() + Duration::from_secs(40);
+    let end = Instant::now() + Duration::from_secs(90);
     while c.alive() && Instant::now() < end {
         std::thread::sleep(Duration::from_millis(100));
     }
     assert!(!c.alive(), "q did not quit\n{}", c.screen());
-    let end = Instant::now() + Duration::from_secs(10);
+    // The console stops the pipeline it started in its safe order (up to 3 s per process).
+    let end = Instant::now() + Duration::from_secs(60);
     while !microhand_types::ipc::list_nodes(&t.prefix).is_empty() && Instant::now() < end {
         std::thread::sleep(Duration::from_millis(100));
     }

@@ -5,12 +5,14 @@
 //! * [`supervisor`]: `microhand up`, starting, watching and stopping the pipeline;
 //! * [`console`]: `microhand status` and `microhand cmd`;
 //! * [`record`]: `microhand record` (the flight recorder) and `microhand export`;
+//! * [`hmi`]: `microhand console`, the surgeon's terminal console;
 //! * [`kinematics_cli`], [`stability_cli`]: the offline tools.
 
 pub mod bench;
 pub mod chaos;
 pub mod console;
 pub mod experiment;
+pub mod hmi;
 pub mod kinematics_cli;
 pub mod record;
 pub mod service;

@@ -36,6 +36,8 @@ pub struct TeleopService {
     pub teleop: Teleop,
     decoder: FeedbackDecoder,
     kin: SlaveKinematics,
+    /// Operator parameter requests refused so far (reported as the process's errors).
+    refusals: u64,
 }
 
 impl TeleopService {
@@ -45,6 +47,7 @@ impl TeleopService {
             teleop: Teleop::new(cfg)?,
             decoder: FeedbackDecoder::new(cfg)?,
             kin: SlaveKinematics::new(&cfg.slave, &cfg.limits),
+            refusals: 0,
         })
     }
 }
@@ -153,7 +156,34 @@ impl microhand_runtime::Stage for TeleopService {
                     kept = self.teleop.motion_scale(),
                     "motion scale refused: it breaks Llewellyn's criterion"
                 ),
+                Err(e) => tracing::warn!(scale = k, reason = ?e, "motion scale refused"),
             }
         }
+        for (what, change) in [
+            ("grip amplitude", ev.grip_change),
+            ("tremor cutoff Hz", ev.tremor_change),
+        ] {
+            match change {
+                Some((v, Ok(()))) => tracing::info!(value = v, "{what} changed"),
+                Some((v, Err(e))) => {
+                    self.refusals += 1;
+                    tracing::warn!(value = v, reason = ?e, "{what} refused")
+                }
+                None => {}
+            }
+        }
+        match ev.orientation_change {
+            Some((m, Ok(()))) => tracing::info!(mode = ?m, "orientation mode changed"),
+            Some((m, Err(e))) => tracing::warn!(
+                mode = ?m,
+                reason = ?e,
+                "orientation mode change deferred to the next disengagement"
+            ),
+            None => {}
+        }
+    }
+
+    fn errors(&self) -> u64 {
+        self.refusals
     }
 }

@@ -84,6 +84,8 @@ pub struct Seen<'a> {
     pub feedback: Option<&'a FeedbackSample>,
     /// The newest node scan (None: none yet, or the transport has no node list).
     pub nodes: Option<NodeScan>,
+    /// An arm is engaged in the teleop stage's newest targets.
+    pub engaged: bool,
 }
 
 /// Builds the [`Observation`] the watchdog decides on (module docs).
@@ -114,6 +116,7 @@ impl Observer {
     /// Updates the observation with one tick's inputs.
     pub fn observe(&mut self, seen: &Seen<'_>) -> &Observation {
         self.obs.last_output_ns = seen.stage_stamp_ns;
+        self.obs.engaged = seen.engaged;
         if let Some(fb) = seen.feedback {
             let mut cause = None;
             for (k, d) in fb.drives.iter().enumerate() {

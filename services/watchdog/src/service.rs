@@ -14,14 +14,16 @@
 //! is gone), the stage deadline detects a death or a hang within 5 ms, the scan names the cause.
 
 use crate::observe::{NodeScan, Observer, Seen};
-use crate::{Outcome, STAGE_NAMES, STAGES, Transition, Watchdog, aligned_tick, reason_names};
+use crate::{
+    AckCode, Outcome, STAGE_NAMES, STAGES, Transition, Watchdog, aligned_tick, reason_names,
+};
 use microhand_runtime::{
     Inlet, Io, IoError, Latest, Outlet, Pacing, Published, Role, Stage, Topic, Transport,
 };
 use microhand_types::config::Config;
 use microhand_types::sample::{
-    FeedbackSample, JointSample, MasterSample, MotorSample, SafetySample, TargetSample,
-    UserCommand, reason, stage,
+    CommandAck, FeedbackSample, JointSample, MasterSample, MotorSample, SafetySample, TargetSample,
+    UserCommand, flags, reason, stage,
 };
 use microhand_types::time::MonitorClock;
 use std::sync::Arc;
@@ -89,7 +91,10 @@ impl Default for WatchdogOut {
         Self {
             safety: SafetySample::default(),
             transition: Transition::default(),
-            outcomes: [(UserCommand::default(), Outcome::Refused("")); MAX_COMMANDS],
+            outcomes: [(
+                UserCommand::default(),
+                Outcome::Refused(AckCode::UnknownKind),
+            ); MAX_COMMANDS],
             n_outcomes: 0,
             ages_us: [u64::MAX; STAGES],
         }
@@ -199,6 +204,10 @@ impl Stage for WatchdogService {
             stage_stamp_ns: stamps,
             feedback,
             nodes: side.nodes,
+            engaged: side
+                .target
+                .get()
+                .is_some_and(|t| t.arms.iter().any(|a| a.flags & flags::ENGAGED != 0)),
         };
         let obs = *self.observer.observe(&seen);
         out.n_outcomes = 0;
@@ -235,13 +244,15 @@ impl Stage for WatchdogService {
                     source = c.source,
                     kind = c.kind,
                     value = c.value,
-                    "operator command accepted: {what}"
+                    "operator command accepted: {}",
+                    what.text()
                 ),
                 Outcome::Refused(why) => tracing::warn!(
                     source = c.source,
                     kind = c.kind,
                     value = c.value,
-                    "operator command refused: {why}"
+                    "operator command refused: {}",
+                    why.text()
                 ),
             }
         }
@@ -273,6 +284,8 @@ pub struct WatchdogIo<T: Transport> {
     feedback: T::Inlet<FeedbackSample>,
     commands: T::Inlet<UserCommand>,
     safety: T::Outlet<SafetySample>,
+    /// One acknowledgement per command handled; the consoles poll it (no wake-up to send).
+    acks: T::Outlet<CommandAck>,
     scan: Option<Arc<AtomicU32>>,
     stop: Arc<AtomicBool>,
     stepped: bool,
@@ -325,6 +338,7 @@ impl<T: Transport> Io<T, WatchdogService> for WatchdogIo<T> {
             feedback: t.inlet(&Topic::of::<FeedbackSample>(), false)?,
             commands: t.inlet(&Topic::of::<UserCommand>(), false)?,
             safety: t.outlet(&Topic::of::<SafetySample>())?,
+            acks: t.outlet(&Topic::of::<CommandAck>())?,
             scan,
             stop,
             stepped: false,
@@ -358,6 +372,11 @@ impl<T: Transport> Io<T, WatchdogService> for WatchdogIo<T> {
     fn publish(&mut self, out: &mut WatchdogOut, now: &dyn Fn() -> u64) -> Published {
         self.stepped = true;
         let ok = self.safety.publish(&out.safety);
+        for (c, o) in &out.outcomes[..out.n_outcomes] {
+            if !self.acks.publish(&o.ack(c, out.safety.t_ns)) {
+                tracing::error!("acknowledgement publish failed");
+            }
+        }
         Published {
             header: None,
             stamp_ns: now(),

@@ -102,8 +102,16 @@ impl CpuClass {
 /// Pins the calling process (all its threads created afterwards) to `cpus`; empty = no change.
 /// Where the OS refuses (a CPU that does not exist), the process warns and runs unpinned.
 pub fn pin_to(cpus: &[u32]) {
+    if let Some(Err(error)) = try_pin_to(cpus) {
+        tracing::warn!(?cpus, %error, "CPU pinning refused: running unpinned");
+    }
+}
+
+/// [`pin_to`] for the calling thread (and the threads it creates afterwards), returning what the
+/// OS said instead of warning: None when `cpus` is empty (nothing asked).
+pub fn try_pin_to(cpus: &[u32]) -> Option<std::io::Result<()>> {
     if cpus.is_empty() {
-        return;
+        return None;
     }
     // SAFETY: cpu_set_t is plain data; zeroed is the empty set.
     let mut set: libc::cpu_set_t = unsafe { core::mem::zeroed() };
@@ -111,11 +119,13 @@ pub fn pin_to(cpus: &[u32]) {
         // SAFETY: CPU_SET writes inside `set`; config validation keeps c < 1024 = CPU_SETSIZE.
         unsafe { libc::CPU_SET(*c as usize, &mut set) };
     }
-    // SAFETY: a valid cpu_set_t of the size given, for this process (pid 0).
+    // SAFETY: a valid cpu_set_t of the size given, for the calling thread (pid 0).
     let rc = unsafe { libc::sched_setaffinity(0, core::mem::size_of::<libc::cpu_set_t>(), &set) };
-    if rc != 0 {
-        tracing::warn!(?cpus, error = %std::io::Error::last_os_error(), "CPU pinning refused: running unpinned");
-    }
+    Some(if rc == 0 {
+        Ok(())
+    } else {
+        Err(std::io::Error::last_os_error())
+    })
 }
 
 /// Applies the configured real-time settings: CPU pinning by the class of this executable (see
@@ -173,6 +183,22 @@ pub fn chain_priority(cfg: &Config, stage: usize) -> u32 {
     p.realtime_priority + steps * p.chain_priority_step
 }
 
+/// The SCHED_FIFO priority of the support processes on `pipeline.support_cpus` (0 = normal
+/// scheduling): `realtime_priority`, as [`apply_realtime_as`] sets for the drive simulators (the
+/// watchdog raises itself above the pipeline afterwards, in its own process).
+pub fn support_priority(cfg: &Config) -> u32 {
+    cfg.pipeline.realtime_priority
+}
+
+/// The highest [`chain_priority`] of any chain stage: the priority a process on
+/// `pipeline.chain_cpus` may have to wait behind.
+pub fn chain_top_priority(cfg: &Config) -> u32 {
+    (0..=microhand_types::sample::stage::EGRESS)
+        .map(|s| chain_priority(cfg, s))
+        .max()
+        .unwrap_or(0)
+}
+
 fn set_realtime(cfg: &Config, class: CpuClass, prio: u32) {
     set_realtime_on(
         cfg,
@@ -184,28 +210,65 @@ fn set_realtime(cfg: &Config, class: CpuClass, prio: u32) {
     );
 }
 
-fn set_realtime_on(cfg: &Config, cpus: &[u32], prio: u32) {
-    pin_to(cpus);
-    if prio > 0 {
+/// What the OS granted of the real-time settings asked by [`try_realtime_on`]; None = not asked.
+#[derive(Debug)]
+pub struct RealtimeGrant {
+    /// `sched_setaffinity` to the CPUs (None: no CPUs given).
+    pub pinning: Option<std::io::Result<()>>,
+    /// SCHED_FIFO at the priority (None: priority 0, normal scheduling).
+    pub fifo: Option<std::io::Result<()>>,
+    /// `mlockall(MCL_CURRENT | MCL_FUTURE)` (None: `pipeline.lock_memory` is false).
+    pub mlock: Option<std::io::Result<()>>,
+}
+
+/// The real-time settings of one process or thread: pinning to `cpus` (the calling thread and
+/// those it creates afterwards), SCHED_FIFO at `prio` (the calling thread; 0 = leave it) and
+/// mlockall as `pipeline.lock_memory` says (the whole process). Nothing is logged: the caller
+/// decides what a refusal means.
+pub fn try_realtime_on(cfg: &Config, cpus: &[u32], prio: u32) -> RealtimeGrant {
+    let pinning = try_pin_to(cpus);
+    let fifo = (prio > 0).then(|| {
         let param = libc::sched_param {
             sched_priority: prio as libc::c_int,
         };
-        // SAFETY: sched_setscheduler on this process with a valid sched_param.
+        // SAFETY: sched_setscheduler on the calling thread with a valid sched_param.
         let rc = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) };
-        if rc != 0 {
-            tracing::warn!(
-                priority = prio,
-                error = %std::io::Error::last_os_error(),
-                "SCHED_FIFO refused: running on normal scheduling (expect larger latency tails)"
-            );
+        if rc == 0 {
+            Ok(())
+        } else {
+            Err(std::io::Error::last_os_error())
         }
-    }
-    if cfg.pipeline.lock_memory {
+    });
+    let mlock = cfg.pipeline.lock_memory.then(|| {
         // SAFETY: mlockall has no memory-safety preconditions.
         let rc = unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) };
-        if rc != 0 {
-            tracing::warn!(error = %std::io::Error::last_os_error(), "mlockall refused: pages may fault in a cycle");
+        if rc == 0 {
+            Ok(())
+        } else {
+            Err(std::io::Error::last_os_error())
         }
+    });
+    RealtimeGrant {
+        pinning,
+        fifo,
+        mlock,
+    }
+}
+
+fn set_realtime_on(cfg: &Config, cpus: &[u32], prio: u32) {
+    let g = try_realtime_on(cfg, cpus, prio);
+    if let Some(Err(error)) = g.pinning {
+        tracing::warn!(?cpus, %error, "CPU pinning refused: running unpinned");
+    }
+    if let Some(Err(error)) = g.fifo {
+        tracing::warn!(
+            priority = prio,
+            %error,
+            "SCHED_FIFO refused: running on normal scheduling (expect larger latency tails)"
+        );
+    }
+    if let Some(Err(error)) = g.mlock {
+        tracing::warn!(%error, "mlockall refused: pages may fault in a cycle");
     }
 }
 

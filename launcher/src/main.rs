@@ -52,6 +52,8 @@ enum Cmd {
         #[command(subcommand)]
         what: microhand::experiment::ExperimentCmd,
     },
+    /// How real-time this host is, and whether the configuration can run here (exit 0 yes, 1 no).
+    Doctor(microhand::doctor::DoctorArgs),
     /// Latency benchmark: the iceoryx2 pipeline against a socket baseline, histograms, report.
     Bench(microhand::bench::BenchArgs),
     /// Offline kinematics: JSON Lines on stdin, one JSON line per input line on stdout.
@@ -151,6 +153,10 @@ fn run(cli: Cli) -> anyhow::Result<u8> {
                 microhand::experiment::tracking(&args, &mut stdout.lock())
             }
         },
+        Cmd::Doctor(args) => {
+            let cfg = load(&args.config, &args.prefix)?;
+            microhand::doctor::run(&args, &cfg, &mut stdout.lock())
+        }
         Cmd::Bench(args) => Ok(u8::try_from(microhand::bench::run(&args)?).unwrap_or(1)),
         Cmd::Kinematics { tool, config } => {
             let cfg = Config::load(config.as_deref())?;

@@ -33,6 +33,10 @@ fn doctor(t: &TestEnv, extra: &[&str]) -> (Value, String) {
     let v: Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("{e}: {dump}"));
     let can_run = v["can_run"].as_bool().expect("can_run is a bool");
     assert_eq!(code == 0, can_run, "{dump}");
+    let cpus = v["measurement"]["cpus"].as_array().unwrap();
+    if cpus.iter().any(|c| c["starved"] == true) {
+        assert!(!can_run, "a starved probe cannot run: {dump}");
+    }
     let fails = v["verdicts"]
         .as_array()
         .unwrap()
@@ -50,11 +54,22 @@ fn n(v: &Value) -> u64 {
     v.as_u64().unwrap_or_else(|| panic!("not a count: {v}"))
 }
 
-/// The figures of one CPU are consistent with `cycles` grid points of the measurement.
+/// The figures of one CPU are consistent with `cycles` grid points of the measurement. A probe
+/// starved by a busy real-time task of another process (a shared host) has its own checks.
 fn check_cpu(c: &Value, cycles: u64, stage_timeout_us: f64) {
     assert_eq!(n(&c["cycles"]), cycles, "{c}");
     assert_eq!(n(&c["wakeups"]) + n(&c["skipped_cycles"]), cycles, "{c}");
-    assert!(n(&c["wakeups"]) > 0, "{c}");
+    if c["starved"] == true {
+        // Moved to normal scheduling a second after the end: silent for longer than that.
+        assert!(f(&c["longest_silence_us"]) >= 1e6, "{c}");
+        assert!(n(&c["silences_at_or_above_latch"]) >= 1, "{c}");
+        if c["partial"] == true {
+            return;
+        }
+    } else {
+        assert_eq!(c["partial"], false, "{c}");
+        assert!(n(&c["wakeups"]) > 0, "{c}");
+    }
     let (p50, p99, p9999, max) = (
         f(&c["p50_us"]),
         f(&c["p99_us"]),
@@ -131,7 +146,7 @@ fn check_holds(m: &Value, stage_timeout_us: f64) {
         assert!(from >= last, "sorted: {m}");
         last = from;
         assert!((to - from) as f64 >= stage_timeout_us * 1e3, "{s}");
-        assert!(to - from > n(&s["late_ns"]), "{s}");
+        assert!(to - from >= n(&s["late_ns"]), "{s}");
     }
 }
 

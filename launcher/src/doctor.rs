@@ -42,7 +42,8 @@ use microhand_types::time::monotonic_ns;
 use serde::Serialize;
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::AtomicBool;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, mpsc};
 use std::time::Duration;
 use verdict::{Figures, HostFacts, Level, Verdict};
 
@@ -67,6 +68,14 @@ pub struct DoctorArgs {
 pub const MAX_SECONDS: f64 = 86_400.0;
 /// The probes' first grid point is this long after the last of them is ready, ns.
 const START_DELAY_NS: u64 = 5_000_000;
+/// A probe not ready this long after it was started, or not done this long after the end of the
+/// measurement, is starved: moved to normal scheduling.
+pub const STARVED_AFTER: Duration = Duration::from_secs(1);
+/// A starved probe not done this long after it was moved is given up (reported from its
+/// progress, left to end by itself).
+pub const GIVE_UP_AFTER: Duration = Duration::from_secs(2);
+/// How often the waiting thread looks at the stop flag and the clock.
+const WAIT_STEP: Duration = Duration::from_millis(50);
 
 /// Errors of the doctor. None of them leaves anything behind: the probe threads are stopped,
 /// the CPU wake-up latency limit is released.
@@ -108,6 +117,11 @@ pub fn duration_of(seconds: f64) -> Result<Duration, DoctorError> {
 /// figures of every probe and the host facts. The calling thread only waits; the probes run on
 /// their own threads, and the process's memory is unlocked afterwards if it was not locked
 /// before.
+///
+/// Never waits forever: a probe that is not scheduled at its priority (a busy task at or above
+/// it holds its CPU) is moved to normal scheduling [`STARVED_AFTER`] after the end and reported
+/// as starved; one that does not come back even then within [`GIVE_UP_AFTER`] is left behind
+/// (it ends as soon as it runs) and reported from what it had published.
 pub fn measure(
     cfg: &Config,
     duration: Duration,
@@ -129,46 +143,81 @@ pub fn measure(
     host.cpu_dma_latency_during_us = host::cpu_dma_latency_us();
     let before = host::Counters::read();
     let nanos = u64::try_from(duration.as_nanos()).unwrap_or(u64::MAX);
-    let gate = probe::Gate::default();
-    let outcomes = std::thread::scope(|s| {
-        let mut handles = Vec::with_capacity(probes.len());
-        let mut failed = None;
-        for (p, hist) in probes.iter().copied().zip(hists) {
-            let gate = &gate;
-            let spawned = std::thread::Builder::new()
-                .name(format!("doctor-cpu{}", p.cpu))
-                .spawn_scoped(s, move || probe::run(cfg, p, gate, hist, stop));
-            match spawned {
-                Ok(j) => handles.push((p.cpu, j)),
-                Err(source) => {
-                    failed = Some(DoctorError::Spawn { cpu: p.cpu, source });
-                    break;
-                }
-            }
-        }
-        if failed.is_some() {
-            gate.abort();
-        } else {
-            gate.open_when_ready(handles.len(), || {
-                let start_ns = monotonic_ns() + START_DELAY_NS;
-                probe::Window {
-                    start_ns,
-                    end_ns: start_ns.saturating_add(nanos),
-                }
+
+    let shared_cfg = Arc::new(cfg.clone());
+    let gate = Arc::new(probe::Gate::default());
+    let halt = Arc::new(AtomicBool::new(false));
+    let progress: Vec<Arc<probe::Progress>> = probes.iter().map(|_| Arc::default()).collect();
+    let (tx, rx) = mpsc::channel::<(usize, probe::Outcome)>();
+    let mut threads = Vec::with_capacity(probes.len());
+    let mut failed = None;
+    for (i, (p, hist)) in probes.iter().copied().zip(hists).enumerate() {
+        let (cfg, gate, halt, prog, tx) = (
+            Arc::clone(&shared_cfg),
+            Arc::clone(&gate),
+            Arc::clone(&halt),
+            Arc::clone(&progress[i]),
+            tx.clone(),
+        );
+        let spawned = std::thread::Builder::new()
+            .name(format!("doctor-cpu{}", p.cpu))
+            .spawn(move || {
+                let o = probe::run(&cfg, p, &gate, hist, &halt, &prog);
+                let _ = tx.send((i, o));
             });
-        }
-        let mut out = Vec::with_capacity(handles.len());
-        for (cpu, j) in handles {
-            match j.join() {
-                Ok(o) => out.push(o),
-                Err(_) => failed = failed.or(Some(DoctorError::Probe { cpu })),
+        match spawned {
+            Ok(j) => threads.push(j),
+            Err(source) => {
+                failed = Some(DoctorError::Spawn { cpu: p.cpu, source });
+                break;
             }
         }
-        match failed {
-            Some(e) => Err(e),
-            None => Ok(out),
+    }
+    drop(tx);
+    let window = if failed.is_some() {
+        halt.store(true, Ordering::Relaxed);
+        gate.abort();
+        probe::Window {
+            start_ns: 0,
+            end_ns: 0,
         }
-    });
+    } else {
+        gate.open_when_ready(threads.len(), STARVED_AFTER, || {
+            let start_ns = monotonic_ns() + START_DELAY_NS;
+            probe::Window {
+                start_ns,
+                end_ns: start_ns.saturating_add(nanos),
+            }
+        })
+    };
+    let mut outcomes: Vec<Option<probe::Outcome>> = probes.iter().map(|_| None).collect();
+    let starve_ns = window.end_ns.saturating_add(ns(STARVED_AFTER));
+    let mut give_up_ns = u64::MAX;
+    let mut starved = vec![false; probes.len()];
+    while outcomes.iter().any(Option::is_none) {
+        if stop.load(Ordering::Relaxed) {
+            halt.store(true, Ordering::Relaxed);
+        }
+        let now = monotonic_ns();
+        if now >= give_up_ns {
+            break;
+        }
+        if now >= starve_ns && give_up_ns == u64::MAX {
+            halt.store(true, Ordering::Relaxed);
+            for (i, o) in outcomes.iter().enumerate() {
+                if o.is_none() {
+                    starved[i] = true;
+                    probe::demote(progress[i].tid.load(Ordering::Relaxed), &host.online_cpus);
+                }
+            }
+            give_up_ns = now.saturating_add(ns(GIVE_UP_AFTER));
+        }
+        match rx.recv_timeout(WAIT_STEP) {
+            Ok((i, o)) => outcomes[i] = Some(o),
+            Err(mpsc::RecvTimeoutError::Timeout) => {}
+            Err(mpsc::RecvTimeoutError::Disconnected) => break,
+        }
+    }
     let after = host::Counters::read();
     drop(hold);
     if cfg.pipeline.lock_memory && !locked_before {
@@ -177,13 +226,32 @@ pub fn measure(
             libc::munlockall();
         }
     }
-    let outcomes = outcomes?;
+    if let Some(e) = failed {
+        return Err(e);
+    }
+    let now = monotonic_ns();
+    let mut done = Vec::with_capacity(probes.len());
+    for (i, o) in outcomes.into_iter().enumerate() {
+        match o {
+            Some(mut o) => {
+                o.figures.starved = starved[i];
+                done.push(o);
+            }
+            // Its thread ended without an outcome: it failed.
+            None if threads[i].is_finished() => {
+                return Err(DoctorError::Probe { cpu: probes[i].cpu });
+            }
+            None => done.push(probe::partial(cfg, probes[i], window, &progress[i], now)),
+        }
+    }
+    // Threads still running are left to end by themselves (`halt` is set).
+    drop(threads);
 
-    let interrupted = outcomes.iter().any(|o| o.interrupted);
+    let interrupted = done.iter().any(|o| o.interrupted);
     let mut silences = Vec::new();
     let mut dropped = 0;
-    let mut cpus = Vec::with_capacity(outcomes.len());
-    for o in outcomes {
+    let mut cpus = Vec::with_capacity(done.len());
+    for o in done {
         let mut f = o.figures;
         f.steal_percent = before.steal_percent(&after, f.cpu);
         f.device_irqs = before.device_irqs(&after, f.cpu);
@@ -214,9 +282,14 @@ pub fn measure(
             holds,
             silences,
             silences_dropped: dropped,
+            rt_tasks: before.rt_tasks(&after),
         },
         host,
     ))
+}
+
+fn ns(d: Duration) -> u64 {
+    u64::try_from(d.as_nanos()).unwrap_or(u64::MAX)
 }
 
 /// The whole report: what was asked, the host, the figures, the verdicts (`--json` writes it).
@@ -289,7 +362,8 @@ impl Report {
 /// The quick check for `microhand up` at start: [`measure`] for `duration` (1 s is enough to
 /// catch a host that cannot run the configuration at all; longer says more), no signal
 /// handling, and the [`Report`]. The caller warns with [`summary_paragraph`], and may refuse to
-/// start when [`Report::can_run`] is false.
+/// start when [`Report::can_run`] is false. Returns within `duration` plus [`STARVED_AFTER`]
+/// twice (a probe that cannot start, then cannot finish) plus [`GIVE_UP_AFTER`] at worst.
 pub fn quick_check(cfg: &Config, duration: Duration) -> Result<Report, DoctorError> {
     let stop = AtomicBool::new(false);
     let (figures, host) = measure(cfg, duration, &stop)?;
@@ -498,11 +572,12 @@ pub fn write_text(r: &Report, out: &mut dyn Write) -> std::io::Result<()> {
             out,
             "{:>4} {:<14} {:<22} {:>9} {:>8.1} {:>8.1} {:>9.1} {:>9.1} {:>7} {:>7} {:>8} {:>12} {:>10.2} {:>7}",
             c.cpu,
-            if c.pinned {
-                c.role.word().to_string()
-            } else {
-                format!("{} unpinned", c.role.word())
-            },
+            format!(
+                "{}{}{}",
+                c.role.word(),
+                if c.pinned { "" } else { " unpinned" },
+                if c.starved { " STARVED" } else { "" }
+            ),
             policy(c),
             c.wakeups,
             c.p50_us,

@@ -323,26 +323,150 @@ pub fn read(prefix: &str) -> HostFacts {
     }
 }
 
+/// One thread's `/proc/<pid>/task/<tid>/stat`, the fields the doctor reads.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TaskStat {
+    /// Thread id.
+    pub tid: u32,
+    /// Thread name.
+    pub comm: String,
+    /// Parent process id (2 = a kernel thread).
+    pub ppid: u32,
+    /// User + system time, clock ticks.
+    pub ticks: u64,
+    /// The CPU it last ran on.
+    pub cpu: u32,
+    /// Real-time priority (0 for normal scheduling).
+    pub rt_priority: u32,
+    /// Scheduling policy: 0 normal, 1 FIFO, 2 RR, 3 batch, 5 idle, 6 deadline.
+    pub policy: u32,
+}
+
+/// Parses a `stat` line of a task (the name, in parentheses, may hold spaces and parentheses).
+pub fn parse_task_stat(text: &str) -> Option<TaskStat> {
+    let open = text.find('(')?;
+    let close = text.rfind(')')?;
+    let tid = text.get(..open)?.trim().parse().ok()?;
+    let comm = text.get(open + 1..close)?.to_string();
+    // Fields after the name, from field 3 (state) on.
+    let f: Vec<&str> = text.get(close + 1..)?.split_whitespace().collect();
+    let num = |i: usize| f.get(i).and_then(|x| x.parse::<u64>().ok());
+    Some(TaskStat {
+        tid,
+        comm,
+        ppid: u32::try_from(num(1)?).ok()?,
+        ticks: num(11)? + num(12)?,
+        cpu: u32::try_from(num(36)?).ok()?,
+        rt_priority: u32::try_from(num(37)?).ok()?,
+        policy: u32::try_from(num(38)?).ok()?,
+    })
+}
+
+/// The name of a real-time policy (None: not real-time).
+pub fn rt_policy_name(policy: u32) -> Option<&'static str> {
+    match policy {
+        1 => Some("FIFO"),
+        2 => Some("RR"),
+        6 => Some("DEADLINE"),
+        _ => None,
+    }
+}
+
+/// The real-time threads of the other processes (not kernel threads, not this process), by
+/// process id and thread id.
+pub fn other_rt_tasks() -> BTreeMap<(u32, u32), TaskStat> {
+    let me = std::process::id();
+    let mut out = BTreeMap::new();
+    let Ok(dir) = std::fs::read_dir("/proc") else {
+        return out;
+    };
+    for e in dir.flatten() {
+        let Some(pid) = e.file_name().to_str().and_then(|n| n.parse::<u32>().ok()) else {
+            continue;
+        };
+        if pid == me || pid == 2 {
+            continue;
+        }
+        let Some(main) = text(format!("/proc/{pid}/stat")).and_then(|t| parse_task_stat(&t)) else {
+            continue;
+        };
+        if main.ppid == 2 {
+            continue;
+        }
+        let Ok(tasks) = std::fs::read_dir(format!("/proc/{pid}/task")) else {
+            continue;
+        };
+        for t in tasks.flatten() {
+            let stat = text(t.path().join("stat")).and_then(|t| parse_task_stat(&t));
+            if let Some(st) = stat.filter(|s| rt_policy_name(s.policy).is_some()) {
+                out.insert((pid, st.tid), st);
+            }
+        }
+    }
+    out
+}
+
+/// Clock ticks per second of the `stat` times.
+fn clock_ticks() -> u64 {
+    // SAFETY: sysconf has no preconditions.
+    let t = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
+    u64::try_from(t).ok().filter(|t| *t > 0).unwrap_or(100)
+}
+
 /// The per-CPU counters read before and after the measurement.
 #[derive(Debug, Clone, Default)]
 pub struct Counters {
+    /// When they were read, `CLOCK_MONOTONIC` ns.
+    pub t_ns: u64,
     /// `/proc/stat`.
     pub stat: BTreeMap<u32, CpuTime>,
     /// `/proc/interrupts`.
     pub irqs: Vec<IrqLine>,
+    /// [`other_rt_tasks`].
+    pub rt_tasks: BTreeMap<(u32, u32), TaskStat>,
 }
 
 impl Counters {
-    /// Reads both files (empty where unreadable).
+    /// Reads the files (empty where unreadable).
     pub fn read() -> Self {
         Self {
+            t_ns: microhand_types::time::monotonic_ns(),
             stat: text("/proc/stat")
                 .map(|t| parse_proc_stat(&t))
                 .unwrap_or_default(),
             irqs: text("/proc/interrupts")
                 .map(|t| parse_interrupts(&t))
                 .unwrap_or_default(),
+            rt_tasks: other_rt_tasks(),
         }
+    }
+
+    /// The real-time threads of other processes seen after the measurement, with the share of
+    /// a CPU each used between `self` (before) and `after`.
+    pub fn rt_tasks(&self, after: &Self) -> Vec<super::verdict::RtTask> {
+        let secs = after.t_ns.saturating_sub(self.t_ns) as f64 / 1e9;
+        let hz = clock_ticks() as f64;
+        after
+            .rt_tasks
+            .iter()
+            .map(|(&(pid, tid), t)| {
+                let was = self.rt_tasks.get(&(pid, tid)).map_or(0, |b| b.ticks);
+                let used = t.ticks.saturating_sub(was) as f64 / hz;
+                super::verdict::RtTask {
+                    pid,
+                    tid,
+                    comm: t.comm.clone(),
+                    policy: rt_policy_name(t.policy).unwrap_or("?").to_string(),
+                    priority: t.rt_priority,
+                    cpu: t.cpu,
+                    cpu_percent: if secs > 0.0 {
+                        (used / secs * 100.0).min(100.0)
+                    } else {
+                        0.0
+                    },
+                }
+            })
+            .collect()
     }
 
     /// Steal time of `cpu` between `self` (before) and `after`, % of its time.
@@ -411,11 +535,11 @@ mod tests {
         let (b, a) = (
             Counters {
                 stat: before,
-                irqs: vec![],
+                ..Counters::default()
             },
             Counters {
                 stat: after,
-                irqs: vec![],
+                ..Counters::default()
             },
         );
         assert_eq!(b.steal_percent(&a, 0), Some(0.0));
@@ -439,18 +563,57 @@ mod tests {
         assert_eq!(v[0].name, "ACPI:Ged");
         assert_eq!(v[4].counts.len(), 1);
         let before = Counters {
-            stat: BTreeMap::new(),
             irqs: v,
+            ..Counters::default()
         };
         let after = Counters {
-            stat: BTreeMap::new(),
             irqs: parse_interrupts(&INTERRUPTS.replace("1496", "1536")),
+            ..Counters::default()
         };
         let fired = before.device_irqs(&after, 0);
         assert_eq!(fired.len(), 1);
         assert_eq!((fired[0].irq, fired[0].count), (41, 40));
         assert_eq!(fired[0].name, "virtio3-rx");
         assert!(before.device_irqs(&after, 1).is_empty());
+    }
+
+    #[test]
+    fn task_stats() {
+        // A name with a space and a parenthesis; a FIFO 50 thread on CPU 1.
+        let line = "7529 (no (alloc) x) R 7000 7528 7000 0 -1 4194560 100 0 0 0 371541 12 0 0 -51 0 3 0 1000 100000 500 18446744073709551615 1 1 0 0 0 0 0 0 0 0 0 0 17 1 50 1 0 0 0 0 0 0 0 0 0 0 0\n";
+        let t = parse_task_stat(line).unwrap();
+        assert_eq!(t.tid, 7529);
+        assert_eq!(t.comm, "no (alloc) x");
+        assert_eq!(t.ppid, 7000);
+        assert_eq!(t.ticks, 371_553);
+        assert_eq!((t.cpu, t.rt_priority, t.policy), (1, 50, 1));
+        assert_eq!(rt_policy_name(t.policy), Some("FIFO"));
+        assert_eq!(rt_policy_name(0), None);
+        assert!(parse_task_stat("garbage").is_none());
+        assert!(parse_task_stat("1 (x) R 0").is_none());
+        // Its share of a CPU between two readings 2 s apart: 1 s of 2 = 50 %.
+        let mut before = Counters {
+            t_ns: 0,
+            ..Counters::default()
+        };
+        before.rt_tasks.insert((7528, 7529), t.clone());
+        let mut after = Counters {
+            t_ns: 2_000_000_000,
+            ..Counters::default()
+        };
+        let hz = clock_ticks();
+        after.rt_tasks.insert(
+            (7528, 7529),
+            TaskStat {
+                ticks: t.ticks + hz,
+                ..t
+            },
+        );
+        let v = before.rt_tasks(&after);
+        assert_eq!(v.len(), 1);
+        assert_eq!((v[0].pid, v[0].tid, v[0].priority), (7528, 7529, 50));
+        assert_eq!(v[0].policy, "FIFO");
+        assert!((v[0].cpu_percent - 50.0).abs() < 1e-9);
     }
 
     #[test]

@@ -36,7 +36,7 @@ use microhand_latency::Histogram;
 use microhand_types::config::Config;
 use microhand_types::time::{monotonic_ns, sleep_until_ns};
 use std::collections::BTreeSet;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicI32, AtomicU64, Ordering};
 use std::sync::{Condvar, Mutex, MutexGuard, PoisonError};
 
 /// One probe: a CPU, the pipeline's role of it and the SCHED_FIFO priority to measure at.
@@ -126,21 +126,67 @@ impl Gate {
         if s.aborted { None } else { s.window }
     }
 
-    /// The measuring thread: waits until `probes` are ready, then opens the window made by
-    /// `window` (called then, so that it can start from the current time).
-    pub fn open_when_ready(&self, probes: usize, window: impl FnOnce() -> Window) {
-        let mut s = self.lock();
-        while s.ready < probes && !s.aborted {
-            s = self.changed.wait(s).unwrap_or_else(PoisonError::into_inner);
-        }
-        s.window = Some(window());
+    /// The measuring thread: waits until `probes` are ready or `timeout` has passed (a probe not
+    /// scheduled at its priority never gets ready), then opens the window made by `window`
+    /// (called then, so that it can start from the current time). Returns it.
+    pub fn open_when_ready(
+        &self,
+        probes: usize,
+        timeout: std::time::Duration,
+        window: impl FnOnce() -> Window,
+    ) -> Window {
+        let s = self.lock();
+        let (mut s, _) = self
+            .changed
+            .wait_timeout_while(s, timeout, |s| s.ready < probes && !s.aborted)
+            .unwrap_or_else(PoisonError::into_inner);
+        let w = window();
+        s.window = Some(w);
         self.changed.notify_all();
+        w
     }
 
     /// Releases every waiting probe without a window.
     pub fn abort(&self) {
         self.lock().aborted = true;
         self.changed.notify_all();
+    }
+}
+
+/// What a probe has done so far, shared with the measuring thread (written by the probe only,
+/// relaxed): its thread id, so that a probe that is not scheduled any more can be moved to
+/// normal scheduling ([`demote`]), and what a probe that never comes back had measured.
+#[derive(Debug, Default)]
+pub struct Progress {
+    /// The probe's thread id (0 = not started yet).
+    pub tid: AtomicI32,
+    /// Its last wake-up, `CLOCK_MONOTONIC` ns (0 = none yet).
+    pub last_wake_ns: AtomicU64,
+    /// Its wake-ups so far.
+    pub wakeups: AtomicU64,
+}
+
+/// Moves probe thread `tid` of this process to normal scheduling on every CPU in `cpus`: a probe
+/// starved at its SCHED_FIFO priority (a busy task at or above it holds its CPU) gets the share
+/// the kernel keeps for normal tasks, wakes, sees the halt and ends. Errors are ignored: the
+/// thread may have ended meanwhile.
+pub fn demote(tid: i32, cpus: &[u32]) {
+    if tid <= 0 {
+        return;
+    }
+    // SAFETY: cpu_set_t is plain data; zeroed is the empty set.
+    let mut set: libc::cpu_set_t = unsafe { core::mem::zeroed() };
+    for c in cpus.iter().filter(|c| **c < 1024) {
+        // SAFETY: CPU_SET writes inside `set` (c < CPU_SETSIZE).
+        unsafe { libc::CPU_SET(*c as usize, &mut set) };
+    }
+    let param = libc::sched_param { sched_priority: 0 };
+    // SAFETY: a thread id of this process, a valid cpu_set_t and sched_param.
+    unsafe {
+        if !cpus.is_empty() {
+            libc::sched_setaffinity(tid, core::mem::size_of::<libc::cpu_set_t>(), &set);
+        }
+        libc::sched_setscheduler(tid, libc::SCHED_OTHER, &param);
     }
 }
 
@@ -162,15 +208,21 @@ pub struct Outcome {
 }
 
 /// Runs one probe on the calling thread: sets it up, waits at `gate` for the window, measures
-/// until the window's end or until `stop` is set. `hist` is an empty histogram (allocated by the
-/// caller, before the thread turns real-time). Leaves the thread at normal scheduling.
+/// until the window's end or until `stop` is set, publishing its progress in `progress`. `hist`
+/// is an empty histogram (allocated by the caller, before the thread turns real-time). Leaves
+/// the thread at normal scheduling.
 pub fn run(
     cfg: &Config,
     probe: Probe,
     gate: &Gate,
     mut hist: Histogram,
     stop: &AtomicBool,
+    progress: &Progress,
 ) -> Outcome {
+    // SAFETY: gettid has no preconditions.
+    progress
+        .tid
+        .store(unsafe { libc::gettid() }, Ordering::Relaxed);
     let mut silences: Vec<Silence> = Vec::with_capacity(MAX_SILENCES);
     let grant = shell::try_realtime_on(cfg, &[probe.cpu], probe.priority);
     let period = cfg.cycle_ns().max(1);
@@ -189,14 +241,30 @@ pub fn run(
     let (mut sil_timeout, mut sil_latch, mut dropped) = (0u64, 0u64, 0u64);
     let (mut max_late, mut longest) = (0u64, 0u64);
     let mut next = start_ns;
-    // A probe that started after its first grid points counts them as skipped.
+    // The silence before the first wake-up is counted from the start (nothing is known before).
+    let mut prev = start_ns;
+    // A probe that started after its first grid points (not scheduled in time) counts them as
+    // skipped, and the time it did not run as a silence.
     let now = monotonic_ns();
     while next <= now && next < end_ns {
         next += period;
         skipped += 1;
     }
-    // The silence before the first wake-up is counted from the grid point before it.
-    let mut prev = next.saturating_sub(period);
+    if skipped > 0 && window.is_some() {
+        let gap = now - prev;
+        longest = gap;
+        if gap >= timeout {
+            sil_timeout += 1;
+            sil_latch += u64::from(gap >= latch);
+            silences.push(Silence {
+                cpu: probe.cpu,
+                from_ns: 0,
+                to_ns: now.saturating_sub(start_ns),
+                late_ns: now.saturating_sub(start_ns),
+            });
+        }
+        prev = now;
+    }
     let mut interrupted = window.is_none();
     while next < end_ns {
         if stop.load(Ordering::Relaxed) {
@@ -206,12 +274,14 @@ pub fn run(
         sleep_until_ns(next);
         let now = monotonic_ns();
         if now < next {
-            // Woken early by a signal: sleep again (the flags are checked first).
+            // Woken early by a signal: sleep again (the flag is checked first).
             continue;
         }
         let late = now - next;
         hist.saturating_record(late);
         wakeups += 1;
+        progress.last_wake_ns.store(now, Ordering::Relaxed);
+        progress.wakeups.store(wakeups, Ordering::Relaxed);
         max_late = max_late.max(late);
         late_cycle += u64::from(late >= period);
         late_timeout += u64::from(late >= timeout);
@@ -287,15 +357,70 @@ pub fn run(
         silences_at_or_above_stage_timeout: sil_timeout,
         silences_at_or_above_latch: sil_latch,
         longest_silence_us: longest as f64 / 1e3,
-        steal_percent: None,
-        device_irqs: Vec::new(),
         histogram,
+        ..CpuFigures::default()
     };
     Outcome {
         figures,
         silences,
         silences_dropped: dropped,
         interrupted,
+    }
+}
+
+/// The figures of a probe that did not come back even at normal scheduling: what its
+/// `progress` says, with the silence since its last wake-up (or since the start) still going
+/// on at `now_ns`. Percentiles are unknown (0); `starved` and `partial` are set.
+pub fn partial(
+    cfg: &Config,
+    probe: Probe,
+    window: Window,
+    progress: &Progress,
+    now_ns: u64,
+) -> Outcome {
+    let period = cfg.cycle_ns().max(1);
+    let timeout = u64::from(cfg.watchdog.stage_timeout_us) * 1_000;
+    let latch = u64::from(cfg.watchdog.latch_after_ms) * 1_000_000;
+    let wakeups = progress.wakeups.load(Ordering::Relaxed);
+    let last = match progress.last_wake_ns.load(Ordering::Relaxed) {
+        0 => window.start_ns,
+        t => t,
+    };
+    let cycles = window
+        .end_ns
+        .saturating_sub(window.start_ns)
+        .div_ceil(period);
+    let silence = now_ns.saturating_sub(last);
+    let figures = CpuFigures {
+        cpu: probe.cpu,
+        role: probe.role,
+        priority: probe.priority,
+        starved: true,
+        partial: true,
+        seconds: cycles as f64 * period as f64 / 1e9,
+        cycles,
+        wakeups,
+        skipped_cycles: cycles.saturating_sub(wakeups),
+        silences_at_or_above_stage_timeout: u64::from(silence >= timeout),
+        silences_at_or_above_latch: u64::from(silence >= latch),
+        longest_silence_us: silence as f64 / 1e3,
+        ..CpuFigures::default()
+    };
+    let silences = if silence >= timeout {
+        vec![Silence {
+            cpu: probe.cpu,
+            from_ns: last.saturating_sub(window.start_ns),
+            to_ns: now_ns.saturating_sub(window.start_ns),
+            late_ns: silence.saturating_sub(period),
+        }]
+    } else {
+        Vec::new()
+    };
+    Outcome {
+        figures,
+        silences,
+        silences_dropped: 0,
+        interrupted: false,
     }
 }
 
@@ -379,23 +504,29 @@ mod tests {
             priority: 0,
         };
         let measure = |gate: &Gate, stop: &AtomicBool, open: Option<u64>| {
-            std::thread::scope(|s| {
+            let progress = Progress::default();
+            let o = std::thread::scope(|s| {
                 let h = s.spawn(|| {
                     let hist = microhand_latency::new_histogram().unwrap();
-                    run(&c, probe, gate, hist, stop)
+                    run(&c, probe, gate, hist, stop, &progress)
                 });
                 match open {
-                    Some(cycles) => gate.open_when_ready(1, || {
-                        let start_ns = monotonic_ns() + period;
-                        Window {
-                            start_ns,
-                            end_ns: start_ns + cycles * period - period / 2,
-                        }
-                    }),
+                    Some(cycles) => {
+                        gate.open_when_ready(1, std::time::Duration::from_secs(60), || {
+                            let start_ns = monotonic_ns() + period;
+                            Window {
+                                start_ns,
+                                end_ns: start_ns + cycles * period - period / 2,
+                            }
+                        });
+                    }
                     None => gate.abort(),
                 }
                 h.join().unwrap()
-            })
+            });
+            assert!(progress.tid.load(Ordering::Relaxed) > 0);
+            assert_eq!(progress.wakeups.load(Ordering::Relaxed), o.figures.wakeups);
+            o
         };
         let o = measure(&Gate::default(), &AtomicBool::new(false), Some(50));
         let f = &o.figures;
@@ -419,5 +550,46 @@ mod tests {
         let o = measure(&Gate::default(), &AtomicBool::new(false), None);
         assert!(o.interrupted);
         assert_eq!((o.figures.wakeups, o.figures.cycles), (0, 0));
+    }
+
+    #[test]
+    fn a_probe_that_never_came_back_reports_its_ongoing_silence() {
+        let c = cfg(&[0], &[1]);
+        let ms = 1_000_000;
+        let probe = Probe {
+            cpu: 1,
+            role: Role::Support,
+            priority: 50,
+        };
+        let w = Window {
+            start_ns: 1_000 * ms,
+            end_ns: 2_000 * ms,
+        };
+        let p = Progress::default();
+        p.wakeups.store(400, Ordering::Relaxed);
+        p.last_wake_ns.store(1_400 * ms, Ordering::Relaxed);
+        // Reported at 3 s: silent for 1.6 s.
+        let o = partial(&c, probe, w, &p, 3_000 * ms);
+        let f = &o.figures;
+        assert!(f.starved && f.partial);
+        assert_eq!((f.cycles, f.wakeups, f.skipped_cycles), (1_000, 400, 600));
+        assert_eq!(f.longest_silence_us, 1_600_000.0);
+        assert_eq!(
+            (
+                f.silences_at_or_above_stage_timeout,
+                f.silences_at_or_above_latch
+            ),
+            (1, 1)
+        );
+        assert_eq!(o.silences.len(), 1);
+        assert_eq!(
+            (o.silences[0].from_ns, o.silences[0].to_ns),
+            (400 * ms, 2_000 * ms)
+        );
+        // Never woke: silent since the start.
+        let o = partial(&c, probe, w, &Progress::default(), 1_004 * ms);
+        assert_eq!(o.figures.longest_silence_us, 4_000.0);
+        assert_eq!(o.figures.silences_at_or_above_stage_timeout, 1);
+        assert_eq!(o.figures.silences_at_or_above_latch, 0);
     }
 }

@@ -3,8 +3,8 @@
 //!
 //! The model. A pipeline stage publishes once per cycle, right after its wake-up; the watchdog
 //! sees its output age grow until the next one. So a probe thread's *silence*, the time between
-//! two consecutive wake-ups (one cycle plus the second wake-up's lateness), is the largest output
-//! age a stage on that CPU would show. A silence of `watchdog.stage_timeout_us` or more is a hold;
+//! two consecutive wake-ups (one cycle plus the second wake-up's lateness; before the first one,
+//! from the start), is the largest output age a stage on that CPU would show. A silence of `watchdog.stage_timeout_us` or more is a hold;
 //! the hold lasts until the silence ends plus `watchdog.resume_after_cycles` cycles, so silences
 //! (on any CPU) that fall into one hold count once. A silence of `watchdog.latch_after_ms` or more
 //! latches the e-stop, and so do more than `watchdog.max_holds_per_min` holds within a minute.
@@ -81,6 +81,12 @@ pub struct CpuFigures {
     pub fifo: bool,
     /// Why SCHED_FIFO was refused, if it was.
     pub fifo_error: Option<String>,
+    /// The probe was not scheduled at its priority when the measurement ended (a task at or
+    /// above it held the CPU): it was moved to normal scheduling to end it.
+    pub starved: bool,
+    /// It did not come back even then: the figures are what it had published (percentiles and
+    /// histogram unknown), with the silence still going on when the report was made.
+    pub partial: bool,
     /// The thread ran pinned to this CPU.
     pub pinned: bool,
     /// Why pinning was refused, if it was (the thread then ran unpinned).
@@ -153,6 +159,25 @@ pub struct Holds {
     pub worst_minute: Option<u64>,
 }
 
+/// A real-time thread of another process during the measurement.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RtTask {
+    /// Its process.
+    pub pid: u32,
+    /// The thread.
+    pub tid: u32,
+    /// The thread's name.
+    pub comm: String,
+    /// FIFO, RR or DEADLINE.
+    pub policy: String,
+    /// Its real-time priority.
+    pub priority: u32,
+    /// The CPU it last ran on.
+    pub cpu: u32,
+    /// Share of one CPU it used during the measurement, %.
+    pub cpu_percent: f64,
+}
+
 /// Everything measured, as the verdict reads it.
 #[derive(Debug, Clone, PartialEq, Default, Serialize)]
 pub struct Figures {
@@ -168,6 +193,8 @@ pub struct Figures {
     pub silences: Vec<Silence>,
     /// Silences not kept in `silences` (counted in `holds.silences` and in the per-CPU counts).
     pub silences_dropped: u64,
+    /// Real-time threads of other processes (not kernel threads) during the measurement.
+    pub rt_tasks: Vec<RtTask>,
 }
 
 /// A device interrupt and where the kernel may deliver it.
@@ -326,9 +353,11 @@ pub fn merge_holds(
     }
 }
 
-/// A duration in the report's words: "850 µs", "3 ms", "9.1 ms".
+/// A duration in the report's words: "850 µs", "3 ms", "9.1 ms", "3.2 s".
 pub fn duration_words(ns: f64) -> String {
-    if ns >= 1e6 {
+    if ns >= 1e9 {
+        seconds_words(ns / 1e9)
+    } else if ns >= 1e6 {
         let ms = format!("{:.1}", ns / 1e6);
         format!("{} ms", ms.strip_suffix(".0").unwrap_or(&ms))
     } else {
@@ -403,6 +432,34 @@ pub fn assess(cfg: &Config, m: &Figures, host: &HostFacts) -> (Vec<Verdict>, boo
             "measurement",
             Level::Warn,
             format!("interrupted after {secs}: the figures cover that time only"),
+        );
+    }
+    for c in m.cpus.iter().filter(|c| c.starved) {
+        add(
+            "measurement",
+            Level::Fail,
+            format!(
+                "the probe on CPU {} ({}) was not scheduled at its priority at the end of the measurement{}: a busy task at or above that priority holds the CPU{}; the pipeline's processes there would stall the same way",
+                c.cpu,
+                if c.fifo {
+                    format!("SCHED_FIFO {}", c.priority)
+                } else {
+                    "normal scheduling".to_string()
+                },
+                if c.partial {
+                    format!(
+                        " and did not come back at normal scheduling either (silent for {})",
+                        duration_words(c.longest_silence_us * 1e3)
+                    )
+                } else {
+                    String::new()
+                },
+                if m.rt_tasks.iter().any(|t| t.cpu_percent >= RT_BUSY_PERCENT) {
+                    " (see the real-time threads of other processes)"
+                } else {
+                    ""
+                }
+            ),
         );
     }
 
@@ -836,6 +893,54 @@ pub fn assess(cfg: &Config, m: &Figures, host: &HostFacts) -> (Vec<Verdict>, boo
             ),
         );
     }
+    let busy: Vec<&RtTask> = m
+        .rt_tasks
+        .iter()
+        .filter(|t| t.cpu_percent >= RT_BUSY_PERCENT)
+        .collect();
+    let lowest = m.cpus.iter().map(|c| c.priority).min().unwrap_or(0);
+    if !busy.is_empty() {
+        let v: Vec<String> = busy
+            .iter()
+            .map(|t| {
+                format!(
+                    "pid {} ({}) {} {} on CPU {}, {:.0} % of a CPU",
+                    t.pid, t.comm, t.policy, t.priority, t.cpu, t.cpu_percent
+                )
+            })
+            .collect();
+        add(
+            "host.rt_tasks",
+            Level::Warn,
+            format!(
+                "real-time threads of other processes competed during the measurement: {}{}",
+                v.join("; "),
+                if busy
+                    .iter()
+                    .any(|t| t.priority >= lowest || t.policy == "DEADLINE")
+                {
+                    ": at or above the pipeline's priorities they delay it, or starve it"
+                } else {
+                    ""
+                }
+            ),
+        );
+    } else if m.rt_tasks.is_empty() {
+        add(
+            "host.rt_tasks",
+            Level::Ok,
+            "no real-time thread of another process".to_string(),
+        );
+    } else {
+        add(
+            "host.rt_tasks",
+            Level::Ok,
+            format!(
+                "{} real-time threads of other processes, idle during the measurement",
+                m.rt_tasks.len()
+            ),
+        );
+    }
     let steal = m
         .cpus
         .iter()
@@ -884,9 +989,11 @@ pub fn assess(cfg: &Config, m: &Figures, host: &HostFacts) -> (Vec<Verdict>, boo
     (v, can_run)
 }
 
+/// CPU use from which another process's real-time thread counts as busy, % of a CPU.
+pub const RT_BUSY_PERCENT: f64 = 5.0;
 /// Steal time from which the report warns, % of a CPU.
 pub const STEAL_WARN_PERCENT: f64 = 1.0;
-/// Free `/dev/shm` below which the report warns, bytes (the pipeline's services take a few MiB).
+/// Free `/dev/shm` below which the report warns, bytes (the default pipeline maps about 2.4 MiB).
 pub const SHM_WARN_BYTES: u64 = 64 << 20;
 
 fn yes_no(b: Option<bool>) -> &'static str {
@@ -1141,6 +1248,65 @@ mod tests {
     }
 
     #[test]
+    fn a_starved_probe_and_a_busy_real_time_thread_fail_and_say_why() {
+        let mut m = clean();
+        m.cpus[1].starved = true;
+        m.cpus[1].partial = true;
+        m.cpus[1].priority = 50;
+        m.cpus[1].longest_silence_us = 3_200_000.0;
+        m.rt_tasks = vec![
+            RtTask {
+                pid: 7528,
+                tid: 7529,
+                comm: "spinner".into(),
+                policy: "FIFO".into(),
+                priority: 50,
+                cpu: 1,
+                cpu_percent: 97.0,
+            },
+            RtTask {
+                pid: 300,
+                tid: 300,
+                comm: "idle-rt".into(),
+                policy: "RR".into(),
+                priority: 10,
+                cpu: 0,
+                cpu_percent: 0.1,
+            },
+        ];
+        let (v, ok) = assess(&cfg(), &m, &host());
+        assert!(!ok);
+        let x = v
+            .iter()
+            .find(|x| x.key == "measurement" && x.level == Level::Fail)
+            .unwrap();
+        assert!(
+            x.text.contains("CPU 1 (SCHED_FIFO 50) was not scheduled"),
+            "{}",
+            x.text
+        );
+        assert!(x.text.contains("silent for 3.2 s"), "{}", x.text);
+        assert!(x.text.contains("see the real-time threads"), "{}", x.text);
+        let r = find(&v, "host.rt_tasks");
+        assert_eq!(r.level, Level::Warn);
+        assert!(
+            r.text
+                .contains("pid 7528 (spinner) FIFO 50 on CPU 1, 97 % of a CPU"),
+            "{}",
+            r.text
+        );
+        assert!(!r.text.contains("idle-rt"), "{}", r.text);
+        assert!(r.text.contains("starve it"), "{}", r.text);
+        // Idle real-time threads are only counted.
+        m.rt_tasks.remove(0);
+        m.cpus[1].starved = false;
+        let (v, _) = assess(&cfg(), &m, &host());
+        let r = find(&v, "host.rt_tasks");
+        assert_eq!(r.level, Level::Ok);
+        assert!(r.text.starts_with("1 real-time threads"), "{}", r.text);
+    }
+
+    #[test]
     fn no_wake_up_measured_cannot_be_judged() {
         let mut m = clean();
         m.cpus[1].wakeups = 0;
@@ -1256,6 +1422,7 @@ mod tests {
         assert_eq!(duration_words(3e6), "3 ms");
         assert_eq!(duration_words(9.14e6), "9.1 ms");
         assert_eq!(duration_words(850e3), "850 µs");
+        assert_eq!(duration_words(3.2e9), "3.2 s");
         assert_eq!(bytes_words(8 << 20), "8 MiB");
         assert_eq!(bytes_words(24 << 30), "24.0 GiB");
         assert_eq!(dma_latency_words(2_000_000_000), "no limit");

@@ -70,9 +70,18 @@ pub fn set_thread_name(role: Role) {
 }
 
 /// Pins the calling process (all its threads created afterwards) to `cpus`; empty = no change.
+/// Where the OS refuses (a CPU that does not exist), the process warns and runs unpinned.
 pub fn pin_to(cpus: &[u32]) {
+    if let Some(Err(error)) = try_pin_to(cpus) {
+        tracing::warn!(?cpus, %error, "CPU pinning refused: running unpinned");
+    }
+}
+
+/// [`pin_to`] for the calling thread (and the threads it creates afterwards), returning what the
+/// OS said instead of warning: None when `cpus` is empty (nothing asked).
+pub fn try_pin_to(cpus: &[u32]) -> Option<std::io::Result<()>> {
     if cpus.is_empty() {
-        return;
+        return None;
     }
     // SAFETY: cpu_set_t is plain data; zeroed is the empty set.
     let mut set: libc::cpu_set_t = unsafe { core::mem::zeroed() };
@@ -80,11 +89,13 @@ pub fn pin_to(cpus: &[u32]) {
         // SAFETY: CPU_SET writes inside `set`; config validation keeps c < 1024 = CPU_SETSIZE.
         unsafe { libc::CPU_SET(*c as usize, &mut set) };
     }
-    // SAFETY: a valid cpu_set_t of the size given, for this process (pid 0).
+    // SAFETY: a valid cpu_set_t of the size given, for the calling thread (pid 0).
     let rc = unsafe { libc::sched_setaffinity(0, core::mem::size_of::<libc::cpu_set_t>(), &set) };
-    if rc != 0 {
-        tracing::warn!(?cpus, error = %std::io::Error::last_os_error(), "CPU pinning refused: running unpinned");
-    }
+    Some(if rc == 0 {
+        Ok(())
+    } else {
+        Err(std::io::Error::last_os_error())
+    })
 }
 
 /// SCHED_FIFO at `priority` for this process; false when refused.
@@ -111,24 +122,64 @@ pub fn apply_realtime(cfg: &Config, role: Role) {
     apply_realtime_on(cfg, &role.cpus(cfg), role.priority(cfg));
 }
 
-/// [`apply_realtime`] with explicit CPUs and priority.
+/// [`apply_realtime`] with explicit CPUs and priority; a refusal is logged, and the process
+/// runs on with what it got.
 pub fn apply_realtime_on(cfg: &Config, cpus: &[u32], priority: u32) {
-    pin_to(cpus);
-    // Memory first, at normal priority: locking faults every mapped page in, which on a busy
-    // disk can take seconds; at SCHED_FIFO that would starve the CPU it runs on.
-    if cfg.pipeline.lock_memory {
-        // SAFETY: mlockall has no memory-safety preconditions.
-        let rc = unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) };
-        if rc != 0 {
-            tracing::warn!(error = %std::io::Error::last_os_error(), "mlockall refused: pages may fault in a cycle");
-        }
+    let g = try_realtime_on(cfg, cpus, priority);
+    if let Some(Err(error)) = g.pinning {
+        tracing::warn!(?cpus, %error, "CPU pinning refused: running unpinned");
     }
-    if priority > 0 && !set_fifo(priority) {
+    if let Some(Err(error)) = g.mlock {
+        tracing::warn!(%error, "mlockall refused: pages may fault in a cycle");
+    }
+    if let Some(Err(error)) = g.fifo {
         tracing::warn!(
             priority,
-            error = %std::io::Error::last_os_error(),
+            %error,
             "SCHED_FIFO refused: running on normal scheduling (expect larger latency tails)"
         );
+    }
+}
+
+/// What the OS granted of the real-time settings asked by [`try_realtime_on`]; None = not asked.
+#[derive(Debug)]
+pub struct RealtimeGrant {
+    /// `sched_setaffinity` to the CPUs (None: no CPUs given).
+    pub pinning: Option<std::io::Result<()>>,
+    /// SCHED_FIFO at the priority (None: priority 0, normal scheduling).
+    pub fifo: Option<std::io::Result<()>>,
+    /// `mlockall(MCL_CURRENT | MCL_FUTURE)` (None: `pipeline.lock_memory` is false).
+    pub mlock: Option<std::io::Result<()>>,
+}
+
+/// The real-time settings of one process or thread: pinning to `cpus` (the calling thread and
+/// those it creates afterwards), mlockall as `pipeline.lock_memory` says (the whole process),
+/// then SCHED_FIFO at `priority` (the calling thread; 0 = leave it). Memory comes first, at
+/// normal priority: locking faults every mapped page in, which on a busy disk can take seconds,
+/// and at SCHED_FIFO that would starve the CPU it runs on. Nothing is logged: the caller decides
+/// what a refusal means.
+pub fn try_realtime_on(cfg: &Config, cpus: &[u32], priority: u32) -> RealtimeGrant {
+    let pinning = try_pin_to(cpus);
+    let mlock = cfg.pipeline.lock_memory.then(|| {
+        // SAFETY: mlockall has no memory-safety preconditions.
+        let rc = unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) };
+        if rc == 0 {
+            Ok(())
+        } else {
+            Err(std::io::Error::last_os_error())
+        }
+    });
+    let fifo = (priority > 0).then(|| {
+        if set_fifo(priority) {
+            Ok(())
+        } else {
+            Err(std::io::Error::last_os_error())
+        }
+    });
+    RealtimeGrant {
+        pinning,
+        fifo,
+        mlock,
     }
 }
 

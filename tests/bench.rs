@@ -30,6 +30,7 @@ fn a_short_bench_writes_its_report() {
         "p99.99",
         "iceoryx2",
         "sockets",
+        "local",
         "ratio",
         "deadline misses",
         "% CPU",
@@ -40,10 +41,10 @@ fn a_short_bench_writes_its_report() {
         );
     }
 
-    // JSON: both transports with the required keys.
+    // JSON: all three transports with the required keys.
     let text = std::fs::read_to_string(&json).unwrap();
     let v: serde_json::Value = serde_json::from_str(&text).unwrap();
-    for transport in ["iceoryx2", "sockets"] {
+    for transport in ["iceoryx2", "sockets", "local"] {
         let t = &v[transport];
         for k in ["p50_us", "p99_us", "p9999_us", "max_us"] {
             let x = t["e2e"][k]
@@ -65,8 +66,8 @@ fn a_short_bench_writes_its_report() {
         text
     );
 
-    // .hgrm files parse, for both transports, and agree with the summary.
-    for transport in ["iceoryx2", "sockets"] {
+    // .hgrm files parse, for every transport, and agree with the summary.
+    for transport in ["iceoryx2", "sockets", "local"] {
         let dir = out.join(transport);
         let e2e = std::fs::read_to_string(dir.join("e2e.acquire_to_egress.hgrm")).unwrap();
         let parsed = microhand_latency::hgrm::parse(&e2e).unwrap();
@@ -97,7 +98,7 @@ fn a_short_bench_writes_its_report() {
         doc.descendants()
             .filter(|n| n.has_tag_name("polyline"))
             .count(),
-        2
+        3
     );
     // Nothing left in shared memory by any iceoryx2 segment (prefix + "s<segment>").
     for i in 0..2 {

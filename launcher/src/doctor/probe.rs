@@ -425,6 +425,12 @@ pub fn partial(
     }
 }
 
+/// The highest SCHED_FIFO priority of any chain stage: the priority a process on
+/// `pipeline.chain_cpus` may have to wait behind.
+pub fn chain_top_priority(cfg: &Config) -> u32 {
+    CHAIN.iter().map(|r| r.priority(cfg)).max().unwrap_or(0)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -611,10 +617,4 @@ mod tests {
         assert_eq!(o.figures.silences_at_or_above_stage_timeout, 1);
         assert_eq!(o.figures.silences_at_or_above_latch, 0);
     }
-}
-
-/// The highest SCHED_FIFO priority of any chain stage: the priority a process on
-/// `pipeline.chain_cpus` may have to wait behind.
-pub fn chain_top_priority(cfg: &Config) -> u32 {
-    CHAIN.iter().map(|r| r.priority(cfg)).max().unwrap_or(0)
 }

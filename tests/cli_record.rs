@@ -8,21 +8,13 @@
 use microhand_recorder::messages::{self, ArmMessage};
 use microhand_recorder::reader;
 use microhand_testkit::{Proc, TestEnv};
-use microhand_types::ipc::{self, Outlet, TopicSpec};
+use microhand_types::ipc::{self, Outlet};
 use microhand_types::sample::{
     CanBatch, Header, MasterArm, MasterSample, ProcessStatus, SafetySample, UserCommand, stage,
 };
 use microhand_types::time::{monotonic_ns, sleep_until_ns};
 use std::process::Command;
 use std::time::Duration;
-
-const STATUS: TopicSpec = TopicSpec {
-    name: "status",
-    max_publishers: 1,
-    max_subscribers: 4,
-    history: 1,
-    buffer: 2,
-};
 
 /// The `received` and `lost` columns of a topic's line in the recorder's report.
 fn counts(stdout: &str, topic: &str) -> (u64, u64, u64) {
@@ -64,7 +56,7 @@ fn record_captures_published_topics_and_finishes_on_sigint() {
         let status = Outlet::<ProcessStatus>::open(
             &node,
             &t.prefix,
-            &STATUS,
+            &ipc::STATUS,
             Some(&ipc::status_name("master")),
         )
         .unwrap();
@@ -189,5 +181,104 @@ fn record_refuses_to_overwrite_a_file() {
     assert!(!st.success(), "{so}\n{se}");
     assert!(se.contains("old.mcap"), "{se}");
     assert_eq!(std::fs::read_to_string(&out).unwrap(), "keep me");
+    t.assert_no_ipc_left();
+}
+
+/// The Python `mcap` package (a reader we did not write): `$MICROHAND_MCAP_PYTHON`, set by
+/// `.ci/run`, else the workspace's `target/mcap-venv`. Missing, the test fails.
+fn python() -> std::path::PathBuf {
+    let p = std::env::var_os("MICROHAND_MCAP_PYTHON")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| {
+            std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+                .join("../target/mcap-venv/bin/python3")
+        });
+    assert!(
+        p.exists(),
+        "no Python with the mcap package at {} (.ci/run creates it: python3 -m venv target/mcap-venv && target/mcap-venv/bin/pip install 'mcap>=1.2,<2')",
+        p.display()
+    );
+    p
+}
+
+const COUNT_PY: &str = r#"
+import json, sys
+from mcap.reader import make_reader
+counts, schemas = {}, {}
+with open(sys.argv[1], "rb") as f:
+    reader = make_reader(f)
+    for schema, channel, message in reader.iter_messages(log_time_order=False):
+        counts[channel.topic] = counts.get(channel.topic, 0) + 1
+        schemas[channel.topic] = schema.name
+print(json.dumps({"counts": counts, "schemas": schemas}))
+"#;
+
+#[test]
+fn up_record_writes_every_topic_of_the_running_pipeline() {
+    let _g = microhand_testkit::pipeline_lock();
+    let t = TestEnv::new("uprecord");
+    let out = t.path("up.mcap");
+    let cfg = t.tolerant_config();
+    let mut c = Command::new(env!("CARGO_BIN_EXE_microhand"));
+    c.arg("up")
+        .arg("--config")
+        .arg(&cfg)
+        .args(["--prefix", &t.prefix, "--duration", "5", "--run-dir"])
+        .arg(t.path("run"))
+        .arg("--record")
+        .arg(&out)
+        .env("RUST_LOG", "warn");
+    let mut p = Proc::spawn(c, None);
+    p.assert_success(Duration::from_secs(120));
+
+    let script = t.write("count.py", COUNT_PY);
+    let py = python();
+    let mut cmd = Command::new(&py);
+    cmd.arg(&script).arg(&out);
+    let (st, stdout, stderr) = microhand_testkit::run(cmd, None, Duration::from_secs(120));
+    assert!(
+        st.success(),
+        "{} failed ({st}):\n{stdout}\n{stderr}",
+        py.display()
+    );
+    let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    let counts = &v["counts"];
+    // Every chain topic per arm, at about 1 kHz for the ~4.5 s the pipeline ran after start-up
+    // (a loose floor: the recorder runs at normal priority and counts what it loses).
+    for side in ["left", "right"] {
+        for topic in ["master", "target", "joints", "motors", "feedback"] {
+            let name = format!("/{topic}/{side}");
+            let n = counts[&name].as_u64().unwrap_or(0);
+            assert!(n > 2000, "{name}: {n} messages in {counts}");
+        }
+    }
+    assert!(counts["/safety"].as_u64().unwrap_or(0) > 8000, "{counts}");
+    for role in [
+        "master",
+        "teleop",
+        "slave-ik",
+        "tendon",
+        "can-egress",
+        "watchdog",
+    ] {
+        let name = format!("/status/{role}");
+        assert!(
+            counts[&name].as_u64().unwrap_or(0) > 0,
+            "{name} in {counts}"
+        );
+    }
+    assert!(
+        counts
+            .as_object()
+            .unwrap()
+            .keys()
+            .any(|k| k.starts_with("/can/") && k.ends_with("/tx")),
+        "no CAN channel in {counts}"
+    );
+    assert_eq!(
+        v["schemas"]["/master/left"],
+        "microhand::MasterArmMessage::v1"
+    );
+    assert_eq!(v["schemas"]["/safety"], "microhand::SafetySample::v2");
     t.assert_no_ipc_left();
 }

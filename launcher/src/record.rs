@@ -14,7 +14,7 @@ use microhand_recorder::messages::{Kind, Sample};
 use microhand_recorder::{export, reader, writer};
 use microhand_runtime::process as shell;
 use microhand_types::config::{CanBackend, Config};
-use microhand_types::ipc::{self, Reader, Svc, TopicSpec};
+use microhand_types::ipc::{self, Reader, Svc};
 use microhand_types::sample::{
     CanBatch, FeedbackSample, JointSample, MasterSample, MotorSample, ProcessStatus, SafetySample,
     TargetSample, UserCommand,
@@ -49,15 +49,6 @@ pub struct ExportArgs {
     #[arg(long)]
     pub csv: PathBuf,
 }
-
-/// The status topics' settings, as the process shells open them (the runtime's status reporter).
-const STATUS_SPEC: TopicSpec = TopicSpec {
-    name: "status",
-    max_publishers: 1,
-    max_subscribers: 4,
-    history: 1,
-    buffer: 2,
-};
 
 /// One subscriber, typed by its topic's sample.
 enum Port {
@@ -118,7 +109,7 @@ fn open_ports(
         v.push(Port::Status(Reader::open(
             node,
             prefix,
-            &STATUS_SPEC,
+            &ipc::STATUS,
             Some(&ipc::status_name(r)),
         )?));
     }

@@ -50,6 +50,10 @@ pub struct UpArgs {
     /// design), local (every stage in one thread of one process).
     #[arg(long, value_enum, default_value_t = TransportKind::Iceoryx2)]
     pub transport: TransportKind,
+    /// Record every topic into this MCAP file (`microhand record`, one more process at normal
+    /// priority; iceoryx2 only). The recorder is an observer: if it dies the run goes on.
+    #[arg(long, value_name = "FILE.mcap")]
+    pub record: Option<PathBuf>,
 }
 
 /// One process of a pipeline: `microhand service <args>`.
@@ -59,8 +63,24 @@ pub struct ProcSpec {
     pub name: String,
     /// The role (None for the one-thread pipeline).
     pub role: Option<Role>,
-    /// Arguments after `microhand service`.
+    /// Arguments after `microhand service`, or after `microhand record` for the recorder.
     pub args: Vec<String>,
+}
+
+impl ProcSpec {
+    /// The flight recorder (`microhand record --out FILE`): not a stage (no role), an observer.
+    pub fn recorder(out: &Path) -> Self {
+        Self {
+            name: "recorder".into(),
+            role: None,
+            args: vec!["--out".into(), out.display().to_string()],
+        }
+    }
+
+    /// The recorder is the only process that is not `microhand service`.
+    fn is_recorder(&self) -> bool {
+        self.name == "recorder"
+    }
 }
 
 /// How a pipeline's processes are laid out.
@@ -165,6 +185,8 @@ struct Running {
     spec: ProcSpec,
     child: Child,
     restarts: Vec<Instant>,
+    /// An observer that exited (the recorder): no longer watched.
+    gone: bool,
 }
 
 /// Writes one line of a child's output to our stderr. A failed write (a closed pipe, a full
@@ -183,18 +205,25 @@ fn spawn(
 ) -> anyhow::Result<Child> {
     let me = std::env::current_exe().context("the launcher's own executable")?;
     let mut cmd = Command::new(&me);
-    cmd.arg("service")
-        .args(&spec.args)
-        .arg("--config")
-        .arg(config)
-        .arg("--latency-dir")
-        .arg(latency_dir)
-        .args(if restarted {
-            &["--restarted"][..]
-        } else {
-            &[][..]
-        })
-        .stdin(Stdio::null())
+    if spec.is_recorder() {
+        cmd.arg("record")
+            .args(&spec.args)
+            .arg("--config")
+            .arg(config);
+    } else {
+        cmd.arg("service")
+            .args(&spec.args)
+            .arg("--config")
+            .arg(config)
+            .arg("--latency-dir")
+            .arg(latency_dir)
+            .args(if restarted {
+                &["--restarted"][..]
+            } else {
+                &[][..]
+            });
+    }
+    cmd.stdin(Stdio::null())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped());
     {
@@ -249,7 +278,13 @@ fn signal(child: &Child, sig: i32) {
 /// SIGTERM, then SIGKILL after 3 s. Returns each process's exit code.
 fn stop_all(running: &mut [Running]) -> Vec<(String, Option<i32>)> {
     let mut results = Vec::new();
-    running.sort_by_key(|r| r.spec.role.map_or(0, |r| r.stop_rank()));
+    // The recorder last, so that it records the stop.
+    running.sort_by_key(|r| {
+        (
+            r.spec.is_recorder(),
+            r.spec.role.map_or(0, |r| r.stop_rank()),
+        )
+    });
     for r in running.iter_mut() {
         if let Ok(Some(st)) = r.child.try_wait() {
             results.push((r.spec.name.clone(), st.code()));
@@ -290,6 +325,7 @@ fn start_one(
         spec: spec.clone(),
         child,
         restarts: Vec::new(),
+        gone: false,
     });
     let deadline = Instant::now() + Duration::from_secs(15);
     loop {
@@ -344,7 +380,14 @@ pub fn up(args: &UpArgs) -> anyhow::Result<i32> {
         socket_dir: (args.transport == TransportKind::Sockets).then(|| run_dir.join("sockets")),
         can_log: args.can_log.clone(),
     };
-    let specs = process_specs(&cfg, &layout);
+    let mut specs = process_specs(&cfg, &layout);
+    if let Some(out) = &args.record {
+        if !iceoryx2 {
+            bail!("--record needs the iceoryx2 transport (the recorder subscribes to its topics)");
+        }
+        // First, so that it sees the pipeline from its first sample.
+        specs.insert(0, ProcSpec::recorder(out));
+    }
     let _wakeup_latency = process::hold_cpu_wakeup_latency(&cfg);
     let term = process::termination_flag()?;
     let (ready_tx, ready_rx) = mpsc::channel::<String>();
@@ -383,8 +426,18 @@ pub fn up(args: &UpArgs) -> anyhow::Result<i32> {
                 break;
             }
             for r in running.iter_mut() {
+                if r.gone {
+                    continue;
+                }
                 if let Ok(Some(st)) = r.child.try_wait() {
                     let name = r.spec.name.clone();
+                    if r.spec.is_recorder() {
+                        // An observer: the robot does not depend on it. Reported, not restarted
+                        // (a new file would hide the gap).
+                        tracing::error!(status = %st, "the recorder exited: the run goes on unrecorded");
+                        r.gone = true;
+                        continue;
+                    }
                     let window = Duration::from_secs_f64(cfg.supervision.restart_window_s);
                     r.restarts.retain(|t| t.elapsed() < window);
                     let policy = r
@@ -440,7 +493,9 @@ pub fn up(args: &UpArgs) -> anyhow::Result<i32> {
     }
     let mut bad = failed.is_some();
     for (name, code) in &results {
-        if *code != Some(0) {
+        if *code != Some(0) && name == "recorder" {
+            tracing::error!(code = ?code, "the recorder did not exit cleanly: the file may lack its summary (its complete chunks are readable)");
+        } else if *code != Some(0) {
             tracing::error!(process = %name, code = ?code, "process did not exit cleanly");
             bad = true;
         }

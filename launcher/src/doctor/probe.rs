@@ -502,13 +502,13 @@ mod tests {
     fn priorities_follow_the_configuration() {
         let c = cfg_with(&[0], &[1], |r| {
             r.pipeline.egress_above_chain = true;
-            r.pipeline.chain_priority_step = 2;
+            r.pipeline.chain_priority_step = 1;
         });
         let p = plan(&c, &[0, 1]);
-        assert_eq!((p[0].priority, p[1].priority), (62, 50));
+        assert_eq!((p[0].priority, p[1].priority), (56, 50));
         let c = cfg_with(&[0], &[1], |r| {
             r.pipeline.egress_above_chain = true;
-            r.pipeline.chain_priority_step = 2;
+            r.pipeline.chain_priority_step = 1;
             r.pipeline.realtime_priority = 0;
         });
         let p = plan(&c, &[0, 1]);

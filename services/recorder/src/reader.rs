@@ -310,6 +310,10 @@ impl<R: Read> Reader<R> {
                     publish_time: (u64::MAX, 0),
                     log_time: (u64::MAX, 0),
                 };
+                verify_chunk(&header, &data).map_err(|detail| RecorderError::Corrupt {
+                    offset: start,
+                    detail,
+                })?;
                 let before = self.pending.len();
                 for rec in mcap::read::ChunkReader::new(header, &data).map_err(corrupt)? {
                     let rec = rec.map_err(corrupt)?;
@@ -448,4 +452,38 @@ pub fn read_all(path: &Path) -> Result<Recording, RecorderError> {
         metadata: r.metadata.clone(),
         end,
     })
+}
+
+/// Largest chunk accepted, uncompressed, bytes: far above the writer's (about 100 ms of data),
+/// far below what a damaged size field can claim.
+const MAX_CHUNK_BYTES: u64 = 1 << 30;
+
+/// Checks a chunk whole (size, decompression, CRC) before any record of it is parsed: a damaged
+/// record length inside a chunk would otherwise be trusted before the CRC is.
+fn verify_chunk(header: &mcap::records::ChunkHeader, data: &[u8]) -> Result<(), String> {
+    if header.uncompressed_size > MAX_CHUNK_BYTES {
+        return Err(format!(
+            "chunk claims {} bytes uncompressed (at most {MAX_CHUNK_BYTES})",
+            header.uncompressed_size
+        ));
+    }
+    let size = usize::try_from(header.uncompressed_size).map_err(|e| e.to_string())?;
+    let raw = match header.compression.as_str() {
+        "" => std::borrow::Cow::Borrowed(data),
+        "zstd" => std::borrow::Cow::Owned(
+            zstd::bulk::decompress(data, size).map_err(|e| format!("zstd: {e}"))?,
+        ),
+        // Another compression: left to the mcap crate (it refuses what it cannot read).
+        _ => return Ok(()),
+    };
+    if raw.len() != size {
+        return Err(format!(
+            "chunk decompressed to {} bytes, its header says {size}",
+            raw.len()
+        ));
+    }
+    if header.uncompressed_crc != 0 && crc32fast::hash(&raw) != header.uncompressed_crc {
+        return Err("chunk CRC mismatch".into());
+    }
+    Ok(())
 }

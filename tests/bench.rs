@@ -111,3 +111,54 @@ fn a_short_bench_writes_its_report() {
         );
     }
 }
+
+#[test]
+fn bench_compares_extra_consumers_side_by_side() {
+    let _g = pipeline_lock();
+    let t = TestEnv::new("benchfan");
+    let out = t.path("out");
+    let json = t.path("result.json");
+    let mut c = Command::new(env!("CARGO_BIN_EXE_microhand"));
+    c.arg("bench")
+        .args(["--duration", "2", "--segments", "1", "--consumers", "0,2"])
+        .args(["--transports", "iceoryx2,sockets,local", "--prefix"])
+        .arg(&t.prefix)
+        .arg("--out")
+        .arg(&out)
+        .arg("--json")
+        .arg(&json)
+        .env("RUST_LOG", "warn");
+    let mut p = Proc::spawn(c, None);
+    p.assert_success(Duration::from_secs(180));
+    let stdout = p.stdout();
+    assert!(stdout.contains("fan-out"), "no fan-out table:\n{stdout}");
+    assert!(
+        stdout.contains("observers"),
+        "the consumers' process is not in the CPU table:\n{stdout}"
+    );
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let rows = v["fanout"].as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    assert_eq!(rows[0]["consumers"], 0);
+    assert_eq!(rows[1]["consumers"], 2);
+    // The in-process floor runs without consumers only (nothing can attach to it).
+    assert!(rows[0]["local"].is_object() && rows[1]["local"].is_null());
+    for row in rows {
+        for transport in ["iceoryx2", "sockets"] {
+            let e = &row[transport]["e2e"];
+            assert!(e["p99_us"].as_f64().unwrap() > 0.0, "{row}");
+            assert!(row[transport]["cycles"].as_u64().unwrap() > 500, "{row}");
+        }
+    }
+    for n in [0, 2] {
+        assert!(
+            out.join(format!("consumers-{n}/iceoryx2/summary.json"))
+                .exists()
+        );
+    }
+    for i in 0..1 {
+        let prefix = format!("{}s{i}", t.prefix);
+        assert!(microhand_types::ipc::list_nodes(&prefix).is_empty());
+    }
+}

@@ -74,6 +74,11 @@ pub struct BenchArgs {
     /// iceoryx2 service prefix (default: `bench<pid>`; each segment appends its own suffix).
     #[arg(long)]
     pub prefix: Option<String>,
+    /// Extra consumers of every chain topic, one run per value (`0,1,3`: side by side), as a
+    /// recorder and consoles add them; over sockets each is one more datagram per sample. The
+    /// in-process transport runs only with 0 (nothing can attach to it).
+    #[arg(long, value_delimiter = ',', default_values_t = vec![0u32])]
+    pub consumers: Vec<u32>,
 }
 
 /// The histograms reported, in table order: (name, label).
@@ -279,6 +284,7 @@ fn bench_config(args: &BenchArgs) -> anyhow::Result<(Config, Vec<String>)> {
 fn segment(
     cfg: &Config,
     transport: TransportKind,
+    consumers: u32,
     index: u32,
     seconds: f64,
     out: &Path,
@@ -302,7 +308,10 @@ fn segment(
         socket_dir: (transport == TransportKind::Sockets).then(|| dir.join("sock")),
         can_log: None,
     };
-    let specs = supervisor::process_specs(&cfg, &layout);
+    let mut specs = supervisor::process_specs(&cfg, &layout);
+    if consumers > 0 {
+        specs.push(supervisor::ProcSpec::observers(&layout, consumers));
+    }
     tracing::info!(
         transport = transport.name(),
         segment = index,
@@ -667,28 +676,41 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<i32> {
     }
     let seg_s = args.duration / f64::from(args.segments);
     let term = process::termination_flag()?;
-    let mut results: Vec<(TransportKind, Measured, Vec<HistogramSet>)> = transports
-        .iter()
-        .map(|t| (*t, Measured::default(), Vec::new()))
-        .collect();
-    for i in 0..args.segments {
-        for (t, m, sets) in results.iter_mut() {
-            let r = segment(&cfg, *t, i, seg_s, &out, &term)?;
-            sets.push(r.merged);
-            m.host.add(r.host);
-            for (role, c) in r.cpu {
-                m.cpu.entry(role).or_default().add(c);
-            }
-            m.segments += 1;
-            m.seconds += seg_s;
+    let mut consumers: Vec<u32> = Vec::new();
+    for n in &args.consumers {
+        if *n > crate::service::MAX_CONSUMERS {
+            bail!(
+                "--consumers: at most {} per topic",
+                crate::service::MAX_CONSUMERS
+            );
+        }
+        if !consumers.contains(n) {
+            consumers.push(*n);
         }
     }
-    let mut done: Vec<(TransportKind, Measured)> = Vec::new();
-    for (t, mut m, sets) in results {
-        m.merged = merge(&sets)?;
-        m.merged.write_report(&out.join(t.name()))?;
-        done.push((t, m));
+    if consumers.is_empty() {
+        consumers.push(0);
     }
+    let mut fanout: Vec<(u32, Vec<(TransportKind, Measured)>)> = Vec::new();
+    for n in &consumers {
+        // One output directory per fan-out when several are compared.
+        let dir = if consumers.len() == 1 {
+            out.clone()
+        } else {
+            out.join(format!("consumers-{n}"))
+        };
+        let ts: Vec<TransportKind> = transports
+            .iter()
+            .copied()
+            .filter(|t| *n == 0 || *t != TransportKind::Local)
+            .collect();
+        let done = measure(&cfg, &ts, *n, args.segments, seg_s, &dir, &term)?;
+        fanout.push((*n, done));
+    }
+    let Some((_, done)) = fanout.first() else {
+        bail!("no measurement");
+    };
+    let done: &[(TransportKind, Measured)] = done;
     let hz = 1e6 / f64::from(cfg.pipeline.cycle_period_us);
     // The plot.
     let e2e: Vec<(String, &microhand_latency::Histogram)> = done
@@ -711,7 +733,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<i32> {
     // The JSON.
     let p = &cfg.pipeline;
     let mut doc = serde_json::Map::new();
-    for (t, m) in &done {
+    for (t, m) in done {
         doc.insert(t.name().into(), transport_json(m, hz));
     }
     for other in [TransportKind::Sockets, TransportKind::Local] {
@@ -768,17 +790,111 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<i32> {
             "notes": notes,
         }),
     );
+    if fanout.len() > 1 || consumers != [0] {
+        let rows: Vec<Value> = fanout
+            .iter()
+            .map(|(n, d)| {
+                let mut row = serde_json::Map::new();
+                row.insert("consumers".into(), json!(n));
+                for (t, m) in d {
+                    row.insert(t.name().into(), transport_json(m, hz));
+                }
+                Value::Object(row)
+            })
+            .collect();
+        doc.insert("fanout".into(), Value::Array(rows));
+    }
     let doc = Value::Object(doc);
     let text = serde_json::to_string_pretty(&doc)?;
     std::fs::write(out.join("bench.json"), &text)?;
     if let Some(j) = &args.json {
         std::fs::write(j, &text).with_context(|| format!("--json {}", j.display()))?;
     }
-    let report = table(&cfg, &notes, &done);
+    let mut report = table(&cfg, &notes, done);
+    if fanout.len() > 1 {
+        for (n, d) in &fanout[1..] {
+            let _ = writeln!(report, "\nwith {n} extra consumer(s) of every chain topic:");
+            report.push_str(&table(&cfg, &notes, d));
+        }
+        report.push_str(&fanout_table(&fanout));
+    }
     std::fs::write(out.join("report.txt"), &report)?;
     print!("{report}");
     println!("files: {}", out.display());
     Ok(0)
+}
+
+/// Runs `segments` alternating segments of every transport in `ts`, with `consumers` extra
+/// consumers per chain topic, and writes each transport's merged report under `out`.
+fn measure(
+    cfg: &Config,
+    ts: &[TransportKind],
+    consumers: u32,
+    segments: u32,
+    seg_s: f64,
+    out: &Path,
+    term: &AtomicBool,
+) -> anyhow::Result<Vec<(TransportKind, Measured)>> {
+    std::fs::create_dir_all(out).with_context(|| format!("output dir {}", out.display()))?;
+    let mut results: Vec<(TransportKind, Measured, Vec<HistogramSet>)> = ts
+        .iter()
+        .map(|t| (*t, Measured::default(), Vec::new()))
+        .collect();
+    for i in 0..segments {
+        for (t, m, sets) in results.iter_mut() {
+            let r = segment(cfg, *t, consumers, i, seg_s, out, term)?;
+            sets.push(r.merged);
+            m.host.add(r.host);
+            for (role, c) in r.cpu {
+                m.cpu.entry(role).or_default().add(c);
+            }
+            m.segments += 1;
+            m.seconds += seg_s;
+        }
+    }
+    let mut done: Vec<(TransportKind, Measured)> = Vec::new();
+    for (t, mut m, sets) in results {
+        m.merged = merge(&sets)?;
+        m.merged.write_report(&out.join(t.name()))?;
+        done.push((t, m));
+    }
+    Ok(done)
+}
+
+/// End to end p50 / p99 / p99.99 per transport and fan-out, side by side.
+fn fanout_table(fanout: &[(u32, Vec<(TransportKind, Measured)>)]) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "\nfan-out: end to end p50 / p99 / p99.99 µs (extra consumers of every chain topic)"
+    );
+    let _ = writeln!(
+        s,
+        "  {:>9}  {:>26}  {:>26}",
+        "consumers", "iceoryx2", "sockets"
+    );
+    for (n, d) in fanout {
+        let cell = |k: TransportKind| {
+            d.iter()
+                .find(|(t, _)| *t == k)
+                .and_then(|(_, m)| m.merged.get(END_TO_END))
+                .map_or("-".to_string(), |h| {
+                    format!(
+                        "{} / {} / {}",
+                        fmt_us(quantile_us(&h.hist, 0.5)),
+                        fmt_us(quantile_us(&h.hist, 0.99)),
+                        fmt_us(quantile_us(&h.hist, 0.9999))
+                    )
+                })
+        };
+        let _ = writeln!(
+            s,
+            "  {n:>9}  {:>26}  {:>26}",
+            cell(TransportKind::Iceoryx2),
+            cell(TransportKind::Sockets)
+        );
+    }
+    s
 }
 
 #[cfg(test)]
@@ -797,6 +913,7 @@ mod tests {
             segments: 1,
             transports: vec![TransportKind::Iceoryx2, TransportKind::Sockets],
             prefix: None,
+            consumers: vec![0],
         };
         let (cfg, _) = bench_config(&args(1000.0, &["pipeline.wait_strategy=event"]))
             .unwrap_or_else(|e| unreachable!("{e:#}"));

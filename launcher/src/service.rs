@@ -72,7 +72,18 @@ pub struct ServiceArgs {
     /// CAN egress: write every frame sent and received to this candump-format log.
     #[arg(long)]
     pub can_log: Option<PathBuf>,
+    /// `observers` only: consumers of every chain topic (1..=8), as a recorder and consoles
+    /// would add them (`microhand bench --consumers`).
+    #[arg(long, default_value_t = 1)]
+    pub consumers: u32,
 }
+
+/// The pseudo-role of [`run_observers`]: not a stage, extra readers of the chain topics.
+pub const OBSERVERS: &str = "observers";
+
+/// Most extra consumers per topic (the edges accept [`microhand_types::ipc::MAX_OBSERVERS`]
+/// subscribers, three of them the pipeline's own).
+pub const MAX_CONSUMERS: u32 = 8;
 
 /// Runs one service process (or, with the local transport, the whole pipeline in one thread).
 pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
@@ -85,6 +96,25 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
             bail!("--transport local runs every role in one thread: use `microhand service all`");
         }
         return run_local(&cfg, &opts, args);
+    }
+    if args.role == OBSERVERS {
+        return match args.transport {
+            TransportKind::Iceoryx2 => run_observers(
+                Iceoryx2::new(&cfg.pipeline.service_prefix, OBSERVERS)?,
+                &cfg,
+                args.consumers,
+            ),
+            TransportKind::Sockets => {
+                let dir = args
+                    .socket_dir
+                    .as_ref()
+                    .context("--transport sockets needs --socket-dir")?;
+                run_observers(Sockets::new(dir, OBSERVERS)?, &cfg, args.consumers)
+            }
+            TransportKind::Local => {
+                bail!("observers attach to other processes: not with --transport local")
+            }
+        };
     }
     let role = Role::parse(&args.role).with_context(|| {
         format!(
@@ -207,5 +237,62 @@ fn run_local(cfg: &Config, opts: &Options, args: &ServiceArgs) -> anyhow::Result
     exec.start();
     exec.run(&term);
     tracing::info!("pipeline stopped");
+    Ok(())
+}
+
+/// Drains `n` subscribers of each chain topic (master, target, joints, motors, feedback) every
+/// millisecond at normal priority, without wake-ups (a recorder's or a console's pattern):
+/// what extra consumers cost the producers, on the transport `t`. Over sockets every consumer
+/// is one more datagram per sample, as in a socket design. Counts what it read.
+fn run_observers<T: Transport>(mut t: T, cfg: &Config, n: u32) -> anyhow::Result<()> {
+    use microhand_runtime::{Inlet, Topic};
+    use microhand_types::sample::{
+        FeedbackSample, JointSample, MasterSample, MotorSample, TargetSample,
+    };
+    if !(1..=MAX_CONSUMERS).contains(&n) {
+        bail!("--consumers must be 1..={MAX_CONSUMERS}, not {n}");
+    }
+    let mut master = Vec::new();
+    let mut target = Vec::new();
+    let mut joints = Vec::new();
+    let mut motors = Vec::new();
+    let mut feedback = Vec::new();
+    for _ in 0..n {
+        master.push(t.inlet::<MasterSample>(&Topic::of::<MasterSample>(), false)?);
+        target.push(t.inlet::<TargetSample>(&Topic::of::<TargetSample>(), false)?);
+        joints.push(t.inlet::<JointSample>(&Topic::of::<JointSample>(), false)?);
+        motors.push(t.inlet::<MotorSample>(&Topic::of::<MotorSample>(), false)?);
+        feedback.push(t.inlet::<FeedbackSample>(&Topic::of::<FeedbackSample>(), false)?);
+    }
+    fn drain<M: microhand_types::sample::Message, I: Inlet<M>>(v: &mut [I]) -> u64 {
+        let mut k = 0;
+        for i in v.iter_mut() {
+            while i.receive().is_some() {
+                k += 1;
+            }
+        }
+        k
+    }
+    let term = process::termination_flag()?;
+    process::announce_ready();
+    tracing::info!(consumers = n, transport = t.name(), "observers running");
+    let mut got = [0u64; 5];
+    let period = std::time::Duration::from_micros(u64::from(cfg.pipeline.cycle_period_us));
+    while !process::terminating(&term) {
+        got[0] += drain(&mut master);
+        got[1] += drain(&mut target);
+        got[2] += drain(&mut joints);
+        got[3] += drain(&mut motors);
+        got[4] += drain(&mut feedback);
+        std::thread::sleep(period);
+    }
+    tracing::info!(
+        master = got[0],
+        target = got[1],
+        joints = got[2],
+        motors = got[3],
+        feedback = got[4],
+        "observers stopped: samples read"
+    );
     Ok(())
 }

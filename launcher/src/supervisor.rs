@@ -77,6 +77,26 @@ impl ProcSpec {
         }
     }
 
+    /// Extra consumers of every chain topic (`microhand service observers`, for the bench).
+    pub fn observers(layout: &Layout, consumers: u32) -> Self {
+        let mut args = vec![
+            crate::service::OBSERVERS.to_string(),
+            "--consumers".into(),
+            consumers.to_string(),
+            "--transport".into(),
+            layout.transport.name().to_string(),
+        ];
+        if let Some(d) = &layout.socket_dir {
+            args.push("--socket-dir".into());
+            args.push(d.display().to_string());
+        }
+        Self {
+            name: crate::service::OBSERVERS.into(),
+            role: None,
+            args,
+        }
+    }
+
     /// The recorder is the only process that is not `microhand service`.
     fn is_recorder(&self) -> bool {
         self.name == "recorder"

@@ -54,6 +54,10 @@ pub struct UpArgs {
     /// priority; iceoryx2 only). The recorder is an observer: if it dies the run goes on.
     #[arg(long, value_name = "FILE.mcap")]
     pub record: Option<PathBuf>,
+    /// Seconds of the host check at start (`microhand doctor`'s probes at the pipeline's
+    /// priorities and CPUs; it warns when this host cannot run the configuration); 0 skips it.
+    #[arg(long, default_value_t = 1.0)]
+    pub host_check_s: f64,
 }
 
 /// One process of a pipeline: `microhand service <args>`.
@@ -374,6 +378,21 @@ pub fn up(args: &UpArgs) -> anyhow::Result<i32> {
     let loads = microhand_can::busload::check(&cfg)?;
     for l in &loads {
         tracing::info!("{l}");
+    }
+    if !(args.host_check_s.is_finite() && (0.0..=60.0).contains(&args.host_check_s)) {
+        bail!("--host-check-s must be 0..=60 s");
+    }
+    if args.host_check_s > 0.0 {
+        match crate::doctor::quick_check(&cfg, Duration::from_secs_f64(args.host_check_s)) {
+            Ok(r) if r.can_run => {
+                tracing::info!("{}", crate::doctor::summary_paragraph(&r));
+            }
+            Ok(r) => tracing::warn!(
+                "{} (`microhand doctor --seconds 60` measures longer)",
+                crate::doctor::summary_paragraph(&r)
+            ),
+            Err(e) => tracing::warn!(error = %e, "host check failed; starting without it"),
+        }
     }
     let prefix = cfg.pipeline.service_prefix.clone();
     let run_dir = args

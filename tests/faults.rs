@@ -19,7 +19,6 @@ use std::collections::HashMap;
 use std::process::Command;
 use std::time::Duration;
 
-const DEFAULT: &str = include_str!("../config/microhand-a.toml");
 
 /// Loose functional bound on detection and quick stop, ms (the requirement, 5 and 10 ms, is
 /// measured by `microhand chaos`, not asserted in a timed test).
@@ -68,10 +67,7 @@ fn every_process_killed_or_frozen_is_detected_and_stopped_safely() {
     let _g = pipeline_lock();
     let t = TestEnv::new("chaos");
     // Enough restarts for the trials (the default allows 3 per minute).
-    let config = t.write(
-        "config.toml",
-        &DEFAULT.replace("max_restarts = 3 ", "max_restarts = 20 "),
-    );
+    let config = t.config_with("config.toml", |r| r.supervision.max_restarts = 20);
     let log = t.path("can.log");
     let p = up(&t, &config, &log);
     let report = t.path("chaos.json");
@@ -169,6 +165,21 @@ fn every_process_killed_or_frozen_is_detected_and_stopped_safely() {
         }
     }
     assert!(quick_stops > 0, "no quick stop in the CAN log");
+    // The CAN log survives the egress's restarts: it still holds the frames sent before each
+    // kill of the egress (a log re-created by the restarted egress would start after it).
+    let first = frames
+        .values()
+        .filter_map(|v| v.first().map(|f| f.0))
+        .min()
+        .unwrap();
+    for x in trials.iter().filter(|x| x["role"] == "can-egress") {
+        let kill = x["kill_wall_us"].as_u64().unwrap();
+        assert!(
+            first < kill,
+            "the CAN log starts {} µs after a fault of the egress",
+            first - kill
+        );
+    }
     assert!(logs.contains("E-STOP latched"), "{logs}");
     assert!(logs.contains("restarting it"), "{logs}");
     t.assert_no_ipc_left();
@@ -178,7 +189,7 @@ fn every_process_killed_or_frozen_is_detected_and_stopped_safely() {
 fn a_dead_drive_controller_stops_the_run_safely() {
     let _g = pipeline_lock();
     let t = TestEnv::new("drivedead");
-    let config = t.write("config.toml", DEFAULT);
+    let config = t.config_with("config.toml", |_| {});
     let log = t.path("can.log");
     let mut p = up(&t, &config, &log);
     std::thread::sleep(Duration::from_secs(3));
@@ -240,7 +251,7 @@ fn a_dead_drive_controller_stops_the_run_safely() {
 fn operator_estop_latches_until_reset_and_needs_engagement() {
     let _g = pipeline_lock();
     let t = TestEnv::new("estop");
-    let config = t.write("config.toml", DEFAULT);
+    let config = t.config_with("config.toml", |_| {});
     let log = t.path("can.log");
     let mut p = up(&t, &config, &log);
     std::thread::sleep(Duration::from_secs(3));

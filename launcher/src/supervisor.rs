@@ -419,6 +419,10 @@ pub fn up(args: &UpArgs) -> anyhow::Result<i32> {
         socket_dir: (args.transport == TransportKind::Sockets).then(|| run_dir.join("sockets")),
         can_log: args.can_log.clone(),
     };
+    if let Some(log) = &args.can_log {
+        // Empty at the start of the run; the egress appends (a restart continues the log).
+        std::fs::File::create(log).with_context(|| format!("--can-log {}", log.display()))?;
+    }
     let mut specs = process_specs(&cfg, &layout);
     if let Some(out) = &args.record {
         if !iceoryx2 {

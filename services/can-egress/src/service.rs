@@ -249,11 +249,17 @@ struct CanLog {
 }
 
 impl CanLog {
+    /// Appends: a restarted egress continues the run's log (the launcher creates it empty at
+    /// the start of the run), so the frames before and during a fault are kept.
     fn open(path: &std::path::Path, interfaces: Vec<String>) -> Result<Self, IoError> {
-        let file = std::fs::File::create(path).map_err(|e| IoError::Device {
-            what: format!("CAN log {}", path.display()),
-            detail: e.to_string(),
-        })?;
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .map_err(|e| IoError::Device {
+                what: format!("CAN log {}", path.display()),
+                detail: e.to_string(),
+            })?;
         let (tx, rx) = mpsc::sync_channel::<Logged>(65_536);
         let handle = std::thread::Builder::new()
             .name("mh-can-log".into())

@@ -19,7 +19,6 @@ use std::collections::HashMap;
 use std::process::Command;
 use std::time::Duration;
 
-
 /// Loose functional bound on detection and quick stop, ms (the requirement, 5 and 10 ms, is
 /// measured by `microhand chaos`, not asserted in a timed test).
 const REACTION_BOUND_MS: f64 = 50.0;

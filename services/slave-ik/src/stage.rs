@@ -212,43 +212,50 @@ impl<D: JointDecoder> microhand_runtime::Stage for IkService<D> {
     }
 
     fn prepare(&mut self, side: &Self::Side, _now_ns: u64) {
-        let (safety, feedback) = side;
-        if let Some(s) = safety.get() {
+        if let Some(s) = side.0.get() {
             self.permitted = s.motion_permitted == 1;
-        }
-        let Some(fb) = feedback.get() else {
-            return;
-        };
-        if !fb.drives.iter().all(|d| d.fresh == 1) {
-            return;
-        }
-        for arm in 0..ARMS {
-            if self.ik.is_seeded(arm) && (self.permitted || fb.moving != 0) {
-                continue;
-            }
-            let mut c = [0i32; DRIVES_PER_ARM];
-            for (k, d) in fb.drives[arm * DRIVES_PER_ARM..(arm + 1) * DRIVES_PER_ARM]
-                .iter()
-                .enumerate()
-            {
-                c[k] = d.actual_counts;
-            }
-            if let Some((q, grip)) = self.decoder.joints(&c) {
-                self.ik.seed(arm, q, grip);
-            }
         }
     }
 
     fn step(
         &mut self,
         input: Option<&TargetSample>,
-        _side: &Self::Side,
+        side: &Self::Side,
         now_ns: u64,
         out: &mut JointSample,
     ) {
-        if let Some(t) = input {
-            *out = self.ik.step(t, now_ns);
+        let Some(t) = input else {
+            return;
+        };
+        // Seeded from the measured joints only on a target the stage holds on (the arm is not
+        // engaged), before the hold is output: the hold shows the seed, and the first motion
+        // after it starts from exactly that seed (never from a newer one the output never
+        // showed). Not while the drives follow commands or still move.
+        if let Some(fb) = side
+            .1
+            .get()
+            .filter(|fb| fb.drives.iter().all(|d| d.fresh == 1))
+        {
+            for arm in 0..ARMS {
+                let f = t.arms[arm].flags;
+                let holds = f & flags::VALID == 0 || f & flags::HOLD != 0;
+                let seed = !self.ik.is_seeded(arm) || (holds && !self.permitted && fb.moving == 0);
+                if !seed {
+                    continue;
+                }
+                let mut c = [0i32; DRIVES_PER_ARM];
+                for (k, d) in fb.drives[arm * DRIVES_PER_ARM..(arm + 1) * DRIVES_PER_ARM]
+                    .iter()
+                    .enumerate()
+                {
+                    c[k] = d.actual_counts;
+                }
+                if let Some((q, grip)) = self.decoder.joints(&c) {
+                    self.ik.seed(arm, q, grip);
+                }
+            }
         }
+        *out = self.ik.step(t, now_ns);
     }
 
     fn after(&mut self, out: &JointSample, _now_ns: u64) {
@@ -283,5 +290,104 @@ impl<D: JointDecoder> microhand_runtime::Stage for IkService<D> {
             ("ik.failures".into(), self.ik.failures),
             ("ik.limited".into(), self.ik.limited),
         ]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    // Tests report failures by panicking.
+    #![allow(clippy::unwrap_used, clippy::panic)]
+    use super::*;
+    use microhand_runtime::Stage;
+    use microhand_types::sample::{Pose, SafetySample};
+
+    /// Counts are joints in units of 1e-6 rad (or m); the grip is drive 6.
+    struct Micro;
+    impl JointDecoder for Micro {
+        fn joints(&self, c: &[i32; DRIVES_PER_ARM]) -> Option<([f64; 6], f64)> {
+            let mut q = [0.0; 6];
+            for k in 0..6 {
+                q[k] = f64::from(c[k]) * 1e-6;
+            }
+            Some((q, f64::from(c[6]) * 1e-6))
+        }
+    }
+
+    fn feedback(q: &[f64; 6]) -> Latest<FeedbackSample> {
+        let mut fb = FeedbackSample::default();
+        for arm in 0..ARMS {
+            for k in 0..DRIVES_PER_ARM {
+                let d = &mut fb.drives[arm * DRIVES_PER_ARM + k];
+                d.fresh = 1;
+                d.actual_counts = if k < 6 {
+                    (q[k] * 1e6).round() as i32
+                } else {
+                    0
+                };
+            }
+        }
+        Latest {
+            value: Some(fb),
+            rx_ns: 0,
+            received: 1,
+        }
+    }
+
+    fn not_permitted() -> Latest<SafetySample> {
+        Latest {
+            value: Some(SafetySample::default()),
+            rx_ns: 0,
+            received: 1,
+        }
+    }
+
+    #[test]
+    fn the_first_motion_after_a_hold_starts_from_the_seed_the_hold_showed() {
+        let cfg = Config::default_description().unwrap();
+        let mut s = IkService::new(&cfg, Micro);
+        let q_a: [f64; 6] =
+            core::array::from_fn(|k| 0.5 * (cfg.limits.q_min[k] + cfg.limits.q_max[k]));
+        let max0 = cfg.slave_ik.rotary_velocity_limit_rad_s[0]
+            * f64::from(cfg.pipeline.cycle_period_us)
+            * 1e-6;
+        // A hold (the arm not engaged), motion not permitted, the drives at q_a: seeded there.
+        let side = (not_permitted(), feedback(&q_a));
+        let hold = TargetSample::default();
+        let mut out = JointSample::default();
+        s.prepare(&side, 0);
+        s.step(Some(&hold), &side, 0, &mut out);
+        for k in 0..6 {
+            assert!(
+                (out.arms[0].q[k] - q_a[k]).abs() < 1e-5,
+                "{:?}",
+                out.arms[0].q
+            );
+        }
+        assert_ne!(out.arms[0].flags & flags::HOLD, 0);
+        // The drives have since crept by 3 velocity-limit steps, and this stage has not yet
+        // seen the permit; the teleop stage, which has, engages with a target at q_a. The
+        // first motion starts from the seed the hold showed: no step beyond the limit.
+        let mut q_b = q_a;
+        q_b[0] += 3.0 * max0;
+        let side = (not_permitted(), feedback(&q_b));
+        let kin = SlaveKinematics::new(&cfg.slave, &cfg.limits);
+        let g = kin.fk(&q_a);
+        let mut go = TargetSample::default();
+        for arm in 0..ARMS {
+            go.arms[arm].pose = Pose::from_parts(&g.r, &g.p);
+            go.arms[arm].flags = flags::VALID;
+        }
+        s.prepare(&side, 1_000_000);
+        s.step(Some(&go), &side, 1_000_000, &mut out);
+        assert_ne!(out.arms[0].flags & flags::VALID, 0);
+        assert_eq!(out.arms[0].flags & flags::HOLD, 0);
+        for k in 0..6 {
+            assert!(
+                (out.arms[0].q[k] - q_a[k]).abs() <= max0 * 1.000_001,
+                "joint {k}: {} from the shown seed {}",
+                out.arms[0].q[k],
+                q_a[k]
+            );
+        }
     }
 }

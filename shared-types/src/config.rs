@@ -224,6 +224,10 @@ pub enum MasterSource {
     Udp,
 }
 
+/// The built-in synthetic scripts (`master_acquisition.synthetic_script`; the master crate's
+/// `synthetic::Script::by_name` knows each).
+pub const SYNTHETIC_SCRIPTS: [&str; 4] = ["washer", "circle", "clutch", "hold"];
+
 /// Master acquisition service.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -236,8 +240,17 @@ pub struct MasterAcquisition {
     pub replay_file: String,
     /// UDP bind address, used when `source = "udp"`.
     pub udp_bind: String,
-    /// A datagram source silent for longer than this is stale: the arm is invalid and held, µs.
+    /// A datagram source silent for longer than this is stale: the arm is invalid and held, µs
+    /// (one cycle..=1 s).
     pub stale_timeout_us: u32,
+    /// Largest step of a datagram sequence number over the last accepted one of its arm
+    /// (1 = no datagram may be lost; 1..=1,000,000). A bigger jump is refused: a corrupted or
+    /// hostile number can never push the session out of reach of the real sender.
+    pub max_sequence_jump: u32,
+    /// Consecutive in-order datagrams, the last with the clutch pressed, after which a sender
+    /// whose numbers broke the session (restarted from 0, or jumped) is accepted as a new session
+    /// (2..=1000). Until then its arm holds.
+    pub session_restart_datagrams: u32,
 }
 
 /// Orientation engage mode.
@@ -1277,6 +1290,16 @@ impl Pipeline {
 impl MasterAcquisition {
     fn validate(&self, p: &Pipeline) -> Result<(), ConfigError> {
         let ma = self;
+        if !SYNTHETIC_SCRIPTS.contains(&ma.synthetic_script.as_str()) {
+            return Err(invalid(
+                "master_acquisition.synthetic_script",
+                format!(
+                    "unknown script {:?} (known: {})",
+                    ma.synthetic_script,
+                    SYNTHETIC_SCRIPTS.join(", ")
+                ),
+            ));
+        }
         if ma.source == MasterSource::Replay && ma.replay_file.is_empty() {
             return Err(invalid(
                 "master_acquisition.replay_file",
@@ -1289,10 +1312,25 @@ impl MasterAcquisition {
                 format!("{:?} is not an address:port", ma.udp_bind),
             ));
         }
-        if ma.stale_timeout_us < p.cycle_period_us {
+        if ma.stale_timeout_us < p.cycle_period_us || ma.stale_timeout_us > 1_000_000 {
             return Err(invalid(
                 "master_acquisition.stale_timeout_us",
-                "must be at least one cycle",
+                format!(
+                    "{} µs is outside one cycle ({} µs)..=1,000,000 µs",
+                    ma.stale_timeout_us, p.cycle_period_us
+                ),
+            ));
+        }
+        if !(1..=1_000_000).contains(&ma.max_sequence_jump) {
+            return Err(invalid(
+                "master_acquisition.max_sequence_jump",
+                format!("{} is outside 1..=1000000", ma.max_sequence_jump),
+            ));
+        }
+        if !(2..=1000).contains(&ma.session_restart_datagrams) {
+            return Err(invalid(
+                "master_acquisition.session_restart_datagrams",
+                format!("{} is outside 2..=1000", ma.session_restart_datagrams),
             ));
         }
         Ok(())
@@ -1380,18 +1418,31 @@ impl Teleop {
 impl SlaveIk {
     fn validate(&self) -> Result<(), ConfigError> {
         for (i, v) in self.rotary_velocity_limit_rad_s.iter().enumerate() {
-            positive(&format!("slave_ik.rotary_velocity_limit_rad_s[{i}]"), *v)?;
+            in_range_open(
+                &format!("slave_ik.rotary_velocity_limit_rad_s[{i}]"),
+                *v,
+                MAX_ROTARY_VELOCITY_RAD_S,
+            )?;
         }
-        positive(
+        in_range_open(
             "slave_ik.insertion_velocity_limit_m_s",
             self.insertion_velocity_limit_m_s,
+            MAX_INSERTION_VELOCITY_M_S,
         )?;
-        positive(
+        in_range_open(
             "slave_ik.grip_velocity_limit_rad_s",
             self.grip_velocity_limit_rad_s,
+            MAX_ROTARY_VELOCITY_RAD_S,
         )
     }
 }
+
+/// Upper bound of the slave's rotary and grip velocity limits, rad/s: far above what a surgical
+/// wrist does (the paper's drives reach a few rad/s), low enough that a typo cannot disable the
+/// limiter.
+pub const MAX_ROTARY_VELOCITY_RAD_S: f64 = 50.0;
+/// Upper bound of the slave's insertion velocity limit, m/s.
+pub const MAX_INSERTION_VELOCITY_M_S: f64 = 1.0;
 
 impl Can {
     fn validate(&self) -> Result<(), ConfigError> {
@@ -1553,6 +1604,15 @@ fn in_range(key: &str, v: f64, lo: f64, hi: f64) -> Result<(), ConfigError> {
         Err(invalid(key, format!("{v} is outside {lo}..={hi}")))
     }
 }
+/// `v` in `0 < v <= hi`, finite.
+fn in_range_open(key: &str, v: f64, hi: f64) -> Result<(), ConfigError> {
+    if v.is_finite() && v > 0.0 && v <= hi {
+        Ok(())
+    } else {
+        Err(invalid(key, format!("{v} is outside 0 (excluded)..={hi}")))
+    }
+}
+
 fn finite(key: &str, v: f64) -> Result<(), ConfigError> {
     if v.is_finite() {
         Ok(())
@@ -1746,6 +1806,23 @@ mod tests {
         assert_eq!(invalid_key(e), "master.l1_m", "documented 0.05..1");
         let e = typed(|r| r.master.l3_m = f64::NAN).unwrap_err();
         assert_eq!(invalid_key(e), "master.l3_m");
+        let e = typed(|r| r.slave_ik.insertion_velocity_limit_m_s = 1e308).unwrap_err();
+        assert_eq!(invalid_key(e), "slave_ik.insertion_velocity_limit_m_s");
+        let e = typed(|r| r.slave_ik.rotary_velocity_limit_rad_s[2] = 51.0).unwrap_err();
+        assert_eq!(invalid_key(e), "slave_ik.rotary_velocity_limit_rad_s[2]");
+        let e = typed(|r| r.slave_ik.grip_velocity_limit_rad_s = 0.0).unwrap_err();
+        assert_eq!(invalid_key(e), "slave_ik.grip_velocity_limit_rad_s");
+        let e = typed(|r| r.master_acquisition.synthetic_script = "dance".into()).unwrap_err();
+        assert_eq!(invalid_key(e), "master_acquisition.synthetic_script");
+        let e = typed(|r| r.master_acquisition.max_sequence_jump = 0).unwrap_err();
+        assert_eq!(invalid_key(e), "master_acquisition.max_sequence_jump");
+        let e = typed(|r| r.master_acquisition.session_restart_datagrams = 1).unwrap_err();
+        assert_eq!(
+            invalid_key(e),
+            "master_acquisition.session_restart_datagrams"
+        );
+        let e = typed(|r| r.master_acquisition.stale_timeout_us = 5_000_000).unwrap_err();
+        assert_eq!(invalid_key(e), "master_acquisition.stale_timeout_us");
     }
 
     #[test]

@@ -100,6 +100,7 @@ on_topic!(
     crate::sample::UserCommand => COMMAND,
     crate::sample::ProcessStatus => STATUS,
     crate::sample::CommandAck => COMMAND_ACK,
+    crate::sample::LinkStatus => LINK,
 );
 
 /// Watchdog -> consoles ([`crate::sample::CommandAck`]): one acknowledgement per command
@@ -121,6 +122,20 @@ pub const STATUS: TopicSpec = TopicSpec {
     history: 1,
     buffer: 2,
 };
+
+/// A device link's counters ([`crate::sample::LinkStatus`]) under [`link_name`]`(role)`: the
+/// latest report is kept for late joiners.
+pub const LINK: TopicSpec = TopicSpec {
+    name: "link",
+    max_publishers: 1,
+    max_subscribers: MAX_OBSERVERS,
+    history: 1,
+    buffer: 2,
+};
+/// Link counters of process `role` ([`crate::sample::LinkStatus`]).
+pub fn link_name(role: &str) -> String {
+    format!("link/{role}")
+}
 
 /// Sim CAN bus `bus`, master -> drives ([`crate::sample::CanBatch`]).
 pub fn bus_tx_name(bus: usize) -> String {

@@ -557,6 +557,37 @@ pub struct CanBatch {
     pub frames: [RawCanFrame; CAN_BATCH_FRAMES],
 }
 
+/// The counters of a device link (the master's UDP datagrams), published with the process's
+/// status every 100 ms on [`crate::ipc::link_name`]`(role)`. Every datagram that reached the
+/// socket is counted once: `received + kernel_dropped` is what the sender sent (less what is
+/// still queued), and `received = accepted + malformed + refused_value + refused_sequence`.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Serialize, Deserialize, JsonSchema,
+)]
+#[type_name("microhand::LinkStatus::v1")]
+#[repr(C)]
+pub struct LinkStatus {
+    /// Time of this report, ns.
+    pub t_ns: u64,
+    /// Datagrams read from the socket.
+    pub received: u64,
+    /// Accepted (valid, in session).
+    pub accepted: u64,
+    /// Refused as malformed (size, magic, version, CRC, arm index, reserved flags).
+    pub malformed: u64,
+    /// Refused for a non-finite value.
+    pub refused_value: u64,
+    /// Refused by the sequence session (duplicate, out of order, too far ahead).
+    pub refused_sequence: u64,
+    /// Dropped by the kernel because the socket's queue was full (a flood beyond the per-cycle
+    /// budget), from `SO_RXQ_OVFL`.
+    pub kernel_dropped: u64,
+    /// New sessions started (a restarted sender recognised).
+    pub new_sessions: u64,
+    /// Datagrams missing inside sessions (sequence gaps).
+    pub gaps: u64,
+}
+
 /// Liveness/progress report of one process, for `microhand status` and the watchdog.
 #[derive(
     Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Serialize, Deserialize, JsonSchema,
@@ -630,6 +661,8 @@ unsafe impl Message for UserCommand {}
 unsafe impl Message for ProcessStatus {}
 // SAFETY: as above.
 unsafe impl Message for CommandAck {}
+// SAFETY: as above.
+unsafe impl Message for LinkStatus {}
 // SAFETY: no bytes at all. The trigger of a clock-paced stage (no input).
 unsafe impl Message for () {}
 
@@ -714,6 +747,7 @@ const _: () = assert!(core::mem::size_of::<UserCommand>() == 32);
 const _: () = assert!(core::mem::size_of::<RawCanFrame>() == 16);
 const _: () = assert!(core::mem::size_of::<CanBatch>() == 64 + 8 + 32 * 16);
 const _: () = assert!(core::mem::size_of::<ProcessStatus>() == 40);
+const _: () = assert!(core::mem::size_of::<LinkStatus>() == 72);
 
 #[cfg(test)]
 mod tests {

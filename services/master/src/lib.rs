@@ -63,6 +63,8 @@ pub struct Acquisition {
     kin: MasterKinematics,
     seq: u64,
     last: [Option<Reading>; ARMS],
+    /// Why each arm without a current reading is held (reported again on cycles with no news).
+    held: [u32; ARMS],
     rejected: u64,
 }
 
@@ -73,6 +75,7 @@ impl Acquisition {
             kin: MasterKinematics::new(&cfg.master),
             seq: 0,
             last: [None; ARMS],
+            held: [code::STALE; ARMS],
             rejected: 0,
         }
     }
@@ -108,16 +111,21 @@ impl Acquisition {
                     }
                     Err(e) => {
                         self.last[arm] = None;
+                        self.held[arm] = e.code();
                         Err(e.code())
                     }
                 },
-                ArmInput::NoNews => self.last[arm].ok_or(code::STALE),
+                // Nothing new: the last reading, or the reason the arm is held (a cycle without
+                // a datagram after a refusal is not a stale source).
+                ArmInput::NoNews => self.last[arm].ok_or(self.held[arm]),
                 ArmInput::Stale => {
                     self.last[arm] = None;
+                    self.held[arm] = code::STALE;
                     Err(code::STALE)
                 }
                 ArmInput::Rejected(c) => {
                     self.last[arm] = None;
+                    self.held[arm] = c;
                     Err(c)
                 }
             };
@@ -150,6 +158,9 @@ impl Acquisition {
 pub fn describe(code: u32) -> &'static str {
     match code {
         code::STALE => "master source stale",
+        c if c == datagram::CODE_BASE + 8 || c == datagram::CODE_BASE + 9 => {
+            "master datagram outside its sequence session (a restarted sender needs the clutch)"
+        }
         c if (datagram::CODE_BASE..datagram::CODE_BASE + 50).contains(&c) => "bad master datagram",
         _ => "master reading out of range or not finite",
     }

@@ -4,13 +4,18 @@
 //! The script and replay time of a tick is its cycle index times the period (the ticks are on an
 //! absolute grid), not the clock at which the process happened to wake: the same script gives
 //! the same samples on every run and every transport. UDP datagrams are read by the stage's
-//! [`MasterIo`] (at most [`MAX_DATAGRAMS`] per tick, a bounded cost whatever arrives) into
-//! [`Datagrams`]; decoding and the sequence check are the stage's, pure.
+//! [`MasterIo`] (at most [`MAX_DATAGRAMS`] per tick, a bounded cost whatever arrives: a flood
+//! beyond it overflows the socket's queue, and the kernel's drop count comes with the next
+//! datagram, `SO_RXQ_OVFL`) into [`Datagrams`]; decoding and the sequence sessions are the
+//! stage's, pure. Every datagram is counted once ([`LinkStatus`], published with the status).
+//!
+//! A refusal holds the arm it belongs to (both arms for a datagram that cannot be attributed);
+//! the arm stays held with that reason (not "stale") until a valid datagram of its session comes.
 
 use crate::{Acquisition, ArmInput, Reading, datagram, replay::Replay, synthetic::Script};
 use microhand_runtime::{Io, IoError, Outlet, Pacing, Published, Role, Stage, Topic, Transport};
 use microhand_types::config::{Config, MasterSource};
-use microhand_types::sample::{ARMS, MasterSample, stage};
+use microhand_types::sample::{ARMS, LinkStatus, MasterSample, stage};
 
 /// Most datagrams taken per tick (two arms, several readings each); the rest wait in the
 /// socket (or are dropped by the kernel when it is full).
@@ -24,6 +29,8 @@ pub struct Datagrams {
     buf: [[u8; SLOT]; MAX_DATAGRAMS],
     len: [usize; MAX_DATAGRAMS],
     n: usize,
+    /// The socket's count of datagrams the kernel dropped (queue full), since it was opened.
+    pub kernel_dropped: u64,
 }
 
 impl Default for Datagrams {
@@ -32,6 +39,7 @@ impl Default for Datagrams {
             buf: [[0; SLOT]; MAX_DATAGRAMS],
             len: [0; MAX_DATAGRAMS],
             n: 0,
+            kernel_dropped: 0,
         }
     }
 }
@@ -82,8 +90,8 @@ pub enum Source {
     Replay(Replay),
     /// Datagrams of a master device's driver.
     Udp {
-        /// Per-arm sequence check.
-        seq: datagram::SequenceCheck,
+        /// Per-arm sequence sessions.
+        seq: datagram::Sessions,
         /// Last valid datagram per arm, ns.
         last_rx_ns: [u64; ARMS],
         /// Silence after which an arm is stale, ns.
@@ -97,6 +105,8 @@ pub struct MasterService {
     pub acq: Acquisition,
     source: Source,
     udp_bind: String,
+    script: String,
+    replay_file: String,
     period_ns: u64,
     first_tick_ns: Option<u64>,
     tick_ns: u64,
@@ -104,6 +114,9 @@ pub struct MasterService {
     rejected_now: u32,
     last_rejection: Option<datagram::DatagramError>,
     rejections: u64,
+    /// New sessions this tick: (arm, previous last number, first number), for the log.
+    new_sessions: [Option<(u64, u64)>; ARMS],
+    link: LinkStatus,
 }
 
 /// Why the master stage cannot be built. Reaction: the process does not start.
@@ -131,7 +144,10 @@ impl MasterService {
                 Source::Replay(Replay::load(std::path::Path::new(&ma.replay_file))?)
             }
             MasterSource::Udp => Source::Udp {
-                seq: datagram::SequenceCheck::default(),
+                seq: datagram::Sessions::new(
+                    u64::from(ma.max_sequence_jump),
+                    ma.session_restart_datagrams,
+                ),
                 last_rx_ns: [0; ARMS],
                 stale_ns: u64::from(ma.stale_timeout_us) * 1000,
             },
@@ -140,6 +156,8 @@ impl MasterService {
             acq: Acquisition::new(cfg),
             source,
             udp_bind: ma.udp_bind.clone(),
+            script: ma.synthetic_script.clone(),
+            replay_file: ma.replay_file.clone(),
             period_ns: cfg.cycle_ns(),
             first_tick_ns: None,
             tick_ns: 0,
@@ -147,6 +165,8 @@ impl MasterService {
             rejected_now: 0,
             last_rejection: None,
             rejections: 0,
+            new_sessions: [None; ARMS],
+            link: LinkStatus::default(),
         })
     }
 
@@ -212,10 +232,21 @@ impl Stage for MasterService {
                 last_rx_ns,
                 stale_ns,
             } => {
+                self.new_sessions = [None; ARMS];
+                let link = &mut self.link;
+                link.kernel_dropped = side.kernel_dropped;
+                let mut held = [None; ARMS];
                 for bytes in side.iter() {
-                    match datagram::decode(bytes).and_then(|d| seq.accept(&d).map(|_| d)) {
-                        Ok(d) => {
+                    link.received += 1;
+                    let verdict =
+                        datagram::decode(bytes).and_then(|d| seq.accept(&d).map(|v| (d, v)));
+                    match verdict {
+                        Ok((d, v)) => {
+                            link.accepted += 1;
                             last_rx_ns[d.arm] = now_ns;
+                            if let datagram::Verdict::NewSession { previous } = v {
+                                self.new_sessions[d.arm] = Some((previous, d.seq));
+                            }
                             inputs[d.arm] = ArmInput::Reading(Reading {
                                 q_rad: d.q_rad,
                                 grip_rad: d.grip_rad,
@@ -223,18 +254,30 @@ impl Stage for MasterService {
                             });
                         }
                         Err(e) => {
+                            match e.class() {
+                                datagram::RefusalClass::Malformed => link.malformed += 1,
+                                datagram::RefusalClass::Value => link.refused_value += 1,
+                                datagram::RefusalClass::Sequence => link.refused_sequence += 1,
+                            }
                             self.rejected_now += 1;
                             self.rejections += 1;
                             self.last_rejection = Some(e);
-                            // Which arm is unknown for a malformed datagram: hold both.
-                            for i in inputs.iter_mut() {
-                                *i = ArmInput::Rejected(e.code());
+                            // The arm of a datagram with a good CRC is known: only it holds.
+                            // One that cannot be attributed holds both (the link is corrupt).
+                            match arm_of(bytes).filter(|_| e.arm_known()) {
+                                Some(arm) => held[arm] = Some(e.code()),
+                                None => held = [Some(e.code()); ARMS],
                             }
                         }
                     }
                 }
+                link.gaps = seq.gaps;
+                link.new_sessions = seq.restarts;
                 for arm in 0..ARMS {
-                    if matches!(inputs[arm], ArmInput::NoNews)
+                    // Any refusal in the tick holds its arm, whatever the order of arrival.
+                    if let Some(c) = held[arm] {
+                        inputs[arm] = ArmInput::Rejected(c);
+                    } else if matches!(inputs[arm], ArmInput::NoNews)
                         && now_ns.saturating_sub(last_rx_ns[arm]) > *stale_ns
                     {
                         inputs[arm] = ArmInput::Stale;
@@ -246,6 +289,16 @@ impl Stage for MasterService {
     }
 
     fn after(&mut self, out: &MasterSample, _now_ns: u64) {
+        for (arm, n) in self.new_sessions.iter().enumerate() {
+            if let Some((previous, first)) = n {
+                tracing::warn!(
+                    arm,
+                    previous,
+                    first,
+                    "master sender restarted: new sequence session accepted with the clutch pressed"
+                );
+            }
+        }
         if self.rejected_now > 0 {
             if let Some(e) = &self.last_rejection {
                 tracing::warn!(count = self.rejected_now, error = %e, "master datagram rejected; arm holds");
@@ -274,8 +327,30 @@ impl Stage for MasterService {
     }
 
     fn counters(&self) -> Vec<(String, u64)> {
-        vec![("master.datagrams_rejected".into(), self.rejections)]
+        let l = &self.link;
+        vec![
+            ("master.datagrams_rejected".into(), self.rejections),
+            ("master.datagrams_received".into(), l.received),
+            ("master.datagrams_accepted".into(), l.accepted),
+            ("master.datagrams_malformed".into(), l.malformed),
+            ("master.datagrams_refused_value".into(), l.refused_value),
+            (
+                "master.datagrams_refused_sequence".into(),
+                l.refused_sequence,
+            ),
+            ("master.datagrams_kernel_dropped".into(), l.kernel_dropped),
+            ("master.sessions_restarted".into(), l.new_sessions),
+        ]
     }
+
+    fn link(&self) -> Option<LinkStatus> {
+        matches!(self.source, Source::Udp { .. }).then_some(self.link)
+    }
+}
+
+/// The arm byte of a datagram long enough to have one (its validity is the decoder's).
+fn arm_of(bytes: &[u8]) -> Option<usize> {
+    bytes.get(6).map(|a| usize::from(*a)).filter(|a| *a < ARMS)
 }
 
 /// The master's ports: its output topic and, for the UDP source, the socket.
@@ -290,6 +365,17 @@ impl<T: Transport> Io<T, MasterService> for MasterIo<T> {
             Source::Udp { .. } => Some(open_udp(&stage.udp_bind)?),
             _ => None,
         };
+        match &stage.source {
+            Source::Synthetic(_) => {
+                tracing::info!(script = %stage.script, "master source: synthetic")
+            }
+            Source::Replay(r) => {
+                tracing::info!(file = %stage.replay_file, end_s = r.end_s(), "master source: replay")
+            }
+            Source::Udp { .. } => {
+                tracing::info!(bind = %stage.udp_bind, "master source: udp datagrams")
+            }
+        }
         Ok(Self {
             out: t.outlet(&Topic::of::<MasterSample>())?,
             udp,
@@ -302,10 +388,15 @@ impl<T: Transport> Io<T, MasterService> for MasterIo<T> {
             return false;
         };
         let mut buf = [0u8; SLOT];
+        // The per-tick budget: the rest waits in the socket, or overflows it (counted by the
+        // kernel, read below), so a flood costs each tick at most MAX_DATAGRAMS reads.
         while side.len() < MAX_DATAGRAMS {
-            match sock.recv_from(&mut buf) {
-                Ok((n, _)) => {
+            match recv_counting_drops(sock, &mut buf) {
+                Ok((n, drops)) => {
                     side.push(&buf[..n.min(SLOT)]);
+                    if let Some(d) = drops {
+                        side.kernel_dropped = side.kernel_dropped.max(u64::from(d));
+                    }
                 }
                 Err(_) => break,
             }
@@ -332,11 +423,164 @@ impl<T: Transport> Io<T, MasterService> for MasterIo<T> {
 }
 
 fn open_udp(addr: &str) -> Result<std::net::UdpSocket, IoError> {
+    use std::os::fd::AsRawFd;
     let dev = |detail: String| IoError::Device {
         what: format!("master UDP socket {addr}"),
         detail,
     };
     let s = std::net::UdpSocket::bind(addr).map_err(|e| dev(e.to_string()))?;
     s.set_nonblocking(true).map_err(|e| dev(e.to_string()))?;
+    let on: libc::c_int = 1;
+    // SAFETY: setsockopt on our socket with a c_int option value of the size given.
+    let rc = unsafe {
+        libc::setsockopt(
+            s.as_raw_fd(),
+            libc::SOL_SOCKET,
+            libc::SO_RXQ_OVFL,
+            (&on as *const libc::c_int).cast(),
+            core::mem::size_of::<libc::c_int>() as libc::socklen_t,
+        )
+    };
+    if rc != 0 {
+        return Err(dev(format!(
+            "SO_RXQ_OVFL (the kernel's drop count): {}",
+            std::io::Error::last_os_error()
+        )));
+    }
     Ok(s)
+}
+
+/// One datagram (non-blocking) and, when the kernel dropped datagrams on this socket since it
+/// was opened, its cumulative drop count (`SO_RXQ_OVFL`).
+fn recv_counting_drops(
+    sock: &std::net::UdpSocket,
+    buf: &mut [u8],
+) -> std::io::Result<(usize, Option<u32>)> {
+    use std::os::fd::AsRawFd;
+    let mut iov = libc::iovec {
+        iov_base: buf.as_mut_ptr().cast(),
+        iov_len: buf.len(),
+    };
+    // Room for one cmsg with a u32, 8-byte aligned.
+    let mut control = [0u64; 8];
+    // SAFETY: msghdr is plain data; zeroed is a valid empty header.
+    let mut msg: libc::msghdr = unsafe { core::mem::zeroed() };
+    msg.msg_iov = &mut iov;
+    msg.msg_iovlen = 1;
+    msg.msg_control = control.as_mut_ptr().cast();
+    msg.msg_controllen = core::mem::size_of_val(&control) as _;
+    // SAFETY: msg points at a live iovec over `buf` and a control buffer of the size given.
+    let n = unsafe { libc::recvmsg(sock.as_raw_fd(), &mut msg, libc::MSG_DONTWAIT) };
+    if n < 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    let mut drops = None;
+    // SAFETY: the CMSG macros walk the control buffer the kernel filled, within
+    // msg_controllen; the data of an SO_RXQ_OVFL message is one u32.
+    unsafe {
+        let mut c = libc::CMSG_FIRSTHDR(&msg);
+        while !c.is_null() {
+            if (*c).cmsg_level == libc::SOL_SOCKET && (*c).cmsg_type == libc::SO_RXQ_OVFL {
+                drops = Some(core::ptr::read_unaligned(libc::CMSG_DATA(c).cast::<u32>()));
+            }
+            c = libc::CMSG_NXTHDR(&msg, c);
+        }
+    }
+    Ok((n as usize, drops))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::datagram::{Datagram, encode};
+    use microhand_types::sample::flags;
+
+    fn udp_stage() -> MasterService {
+        let cfg = Config::default_description()
+            .unwrap()
+            .with(|r| {
+                r.master_acquisition.source = MasterSource::Udp;
+                r.master_acquisition.max_sequence_jump = 100;
+                r.master_acquisition.session_restart_datagrams = 3;
+            })
+            .unwrap();
+        MasterService::new(&cfg).unwrap()
+    }
+
+    fn dg(arm: usize, seq: u64, clutch: bool) -> [u8; datagram::LEN] {
+        encode(&Datagram {
+            arm,
+            seq,
+            device_time_ns: 0,
+            q_rad: [0.0, 0.3, 0.0, 0.0, 0.0, 0.0],
+            grip_rad: 0.3,
+            clutch,
+        })
+    }
+
+    fn tick(m: &mut MasterService, t_ms: u64, dgs: &[&[u8]]) -> MasterSample {
+        let mut side = Datagrams::default();
+        for d in dgs {
+            side.push(d);
+        }
+        let now = t_ms * 1_000_000;
+        m.woke(now, now);
+        let mut out = MasterSample::default();
+        m.step(None, &side, now, &mut out);
+        out
+    }
+
+    fn valid(s: &MasterSample, arm: usize) -> bool {
+        s.arms[arm].flags & flags::VALID != 0
+    }
+
+    #[test]
+    fn one_arms_refusals_never_hold_the_other_and_the_reason_is_kept() {
+        let mut m = udp_stage();
+        let o = tick(&mut m, 1, &[&dg(0, 10, false), &dg(1, 10, false)]);
+        assert!(valid(&o, 0) && valid(&o, 1));
+        // A hostile arm-0 number, then arm 1 as usual.
+        let o = tick(&mut m, 2, &[&dg(0, u64::MAX, false), &dg(1, 11, false)]);
+        assert!(!valid(&o, 0), "arm 0 holds for its refused datagram");
+        assert_eq!(o.arms[0].error, datagram::CODE_BASE + 9);
+        assert!(valid(&o, 1), "arm 1 never holds for arm 0's refusal");
+        // A tick without datagrams: still held for the refusal, not "stale".
+        let o = tick(&mut m, 3, &[]);
+        assert_eq!(o.arms[0].error, datagram::CODE_BASE + 9);
+        // The real sender continues: arm 0 valid again (the window did not move).
+        let o = tick(&mut m, 4, &[&dg(0, 11, false), &dg(1, 12, false)]);
+        assert!(valid(&o, 0) && valid(&o, 1));
+        // Garbage cannot be attributed: both hold.
+        let mut bad = dg(0, 12, false);
+        bad[30] ^= 1;
+        let o = tick(&mut m, 5, &[&bad, &dg(1, 13, false)]);
+        assert!(!valid(&o, 0) && !valid(&o, 1));
+        let l = m.link().unwrap();
+        assert_eq!(l.received, 8);
+        assert_eq!(
+            l.accepted + l.malformed + l.refused_sequence + l.refused_value,
+            8
+        );
+        assert_eq!((l.malformed, l.refused_sequence), (1, 1));
+    }
+
+    #[test]
+    fn a_restarted_sender_is_followed_after_the_clutch() {
+        let mut m = udp_stage();
+        for k in 1..=20 {
+            tick(&mut m, k, &[&dg(0, 1000 + k, false)]);
+        }
+        // Restart from 0, clutch released: held.
+        for k in 0..10 {
+            let o = tick(&mut m, 30 + k, &[&dg(0, k, false)]);
+            assert!(!valid(&o, 0));
+        }
+        // Clutch pressed: a new session, valid with the clutch flag.
+        let o = tick(&mut m, 40, &[&dg(0, 10, true)]);
+        assert!(valid(&o, 0));
+        assert_ne!(o.arms[0].flags & flags::CLUTCH, 0);
+        let o = tick(&mut m, 41, &[&dg(0, 11, false)]);
+        assert!(valid(&o, 0));
+        assert_eq!(m.link().unwrap().new_sessions, 1);
+    }
 }

@@ -110,7 +110,7 @@ pub enum Script {
 }
 
 /// Names accepted by [`Script::by_name`].
-pub const NAMES: [&str; 4] = ["washer", "circle", "clutch", "hold"];
+pub const NAMES: [&str; 4] = microhand_types::config::SYNTHETIC_SCRIPTS;
 
 impl Script {
     /// The built-in script of that name.

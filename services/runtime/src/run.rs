@@ -15,7 +15,7 @@ use crate::transport::Inlet;
 use crate::transport::{Outlet, Topic, Transport, TransportError};
 use crate::waiter::{Os, Waiter};
 use microhand_types::config::Config;
-use microhand_types::sample::{Message, ProcessStatus};
+use microhand_types::sample::{LinkStatus, Message, ProcessStatus};
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
 
@@ -54,6 +54,7 @@ pub struct Runner<S: Stage, T: Transport, C: Clock = Monotonic> {
     io: S::Io<T>,
     inlet: Option<T::Inlet<S::Input>>,
     status_out: T::Outlet<ProcessStatus>,
+    link_out: Option<T::Outlet<LinkStatus>>,
     status: ProcessStatus,
     next_status_ns: u64,
     side: S::Side,
@@ -88,6 +89,13 @@ impl<S: Stage, T: Transport, C: Clock> Runner<S, T, C> {
             None => None,
         };
         let status_out = t.outlet::<ProcessStatus>(&Topic::status(role.name().as_str()))?;
+        let link_out = match stage.link() {
+            Some(_) => Some(t.outlet::<LinkStatus>(&Topic::named(
+                microhand_types::ipc::LINK,
+                microhand_types::ipc::link_name(role.name().as_str()),
+            ))?),
+            None => None,
+        };
         let waiter = Waiter::new(cfg, role.chain_stage(), role.priority(cfg), t.pollable());
         let now = clock.now_ns();
         let period_ns = cfg.cycle_ns();
@@ -102,6 +110,7 @@ impl<S: Stage, T: Transport, C: Clock> Runner<S, T, C> {
             io,
             inlet,
             status_out,
+            link_out,
             status: ProcessStatus {
                 pid: std::process::id(),
                 ..ProcessStatus::default()
@@ -373,6 +382,11 @@ impl<S: Stage, T: Transport, C: Clock> Runner<S, T, C> {
             self.status.errors = self.stage.errors();
             self.status_out.publish(&self.status);
             self.status_out.notify();
+            if let (Some(out), Some(mut link)) = (self.link_out.as_mut(), self.stage.link()) {
+                link.t_ns = now;
+                out.publish(&link);
+                out.notify();
+            }
         }
     }
 

@@ -120,6 +120,12 @@ pub trait Stage: Sized {
     fn counters(&self) -> Vec<(String, u64)> {
         Vec::new()
     }
+    /// The counters of the stage's device link, if it has one: published with the status (every
+    /// 100 ms) on `link/<role>`. Whether the stage has a link is decided at start (the first
+    /// answer); no allocation.
+    fn link(&self) -> Option<microhand_types::sample::LinkStatus> {
+        None
+    }
 }
 
 /// What [`Io::publish`] published.

@@ -7,6 +7,7 @@
 //! * [`record`]: `microhand record` (the flight recorder) and `microhand export`;
 //! * [`hmi`]: `microhand console`, the surgeon's terminal console;
 //! * [`doctor`]: `microhand doctor`, whether this host can run a configuration;
+//! * [`preflight`]: the checks made before anything starts (`config check`, `up`);
 //! * [`kinematics_cli`], [`stability_cli`]: the offline tools.
 
 pub mod bench;
@@ -16,6 +17,7 @@ pub mod doctor;
 pub mod experiment;
 pub mod hmi;
 pub mod kinematics_cli;
+pub mod preflight;
 pub mod record;
 pub mod service;
 pub mod stability_cli;

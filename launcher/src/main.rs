@@ -130,13 +130,16 @@ fn main() -> std::process::ExitCode {
     match run(cli) {
         Ok(code) => std::process::ExitCode::from(code),
         Err(e) => {
-            eprintln!("error: {e:#}");
+            // One line, no backtrace; a closed stderr does not turn it into a panic.
+            use std::io::Write;
+            let _ = writeln!(std::io::stderr().lock(), "error: {e:#}");
             std::process::ExitCode::from(2)
         }
     }
 }
 
 fn run(cli: Cli) -> anyhow::Result<u8> {
+    use std::io::Write;
     let stdout = std::io::stdout();
     match cli.cmd {
         Cmd::Up(args) => Ok(u8::try_from(supervisor::up(&args)?).unwrap_or(1)),
@@ -216,22 +219,26 @@ fn run(cli: Cli) -> anyhow::Result<u8> {
         Cmd::Config { what } => match what {
             ConfigCmd::Show { config } => {
                 let cfg = Config::load(config.as_deref())?;
-                println!("{}", serde_json::to_string_pretty(&cfg.to_paper_json())?);
+                writeln!(
+                    stdout.lock(),
+                    "{}",
+                    serde_json::to_string_pretty(&cfg.to_paper_json())?
+                )?;
                 Ok(0)
             }
             ConfigCmd::Check { file } => match Config::load(Some(&file)) {
-                Ok(cfg) => match microhand_can::busload::check(&cfg) {
+                Ok(cfg) => match microhand::preflight::check_config(&cfg) {
                     Ok(_) => {
-                        println!("{}: ok", file.display());
+                        writeln!(stdout.lock(), "{}: ok", file.display())?;
                         Ok(0)
                     }
                     Err(e) => {
-                        println!("{}: {e}", file.display());
+                        writeln!(stdout.lock(), "{}: {e}", file.display())?;
                         Ok(1)
                     }
                 },
                 Err(e) => {
-                    println!("{e}");
+                    writeln!(stdout.lock(), "{e}")?;
                     Ok(1)
                 }
             },

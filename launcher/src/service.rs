@@ -206,6 +206,7 @@ fn run_local(cfg: &Config, opts: &Options, args: &ServiceArgs) -> anyhow::Result
     let mut exec = Executor::new(tasks, Monotonic, cfg.cycle_ns());
     exec.start();
     exec.run(&term);
+    process::log_report();
     tracing::info!("pipeline stopped");
     Ok(())
 }

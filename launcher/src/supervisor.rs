@@ -148,17 +148,7 @@ pub fn effective_config(args: &UpArgs) -> anyhow::Result<Config> {
         }
     }
     raw.set_all(&args.set)?;
-    let cfg = raw.validate()?;
-    if microhand_master::synthetic::Script::by_name(&cfg.master_acquisition.synthetic_script)
-        .is_none()
-    {
-        bail!(
-            "config key `master_acquisition.synthetic_script`: unknown script {:?} (known: {:?})",
-            cfg.master_acquisition.synthetic_script,
-            microhand_master::synthetic::NAMES
-        );
-    }
-    Ok(cfg)
+    Ok(raw.validate()?)
 }
 
 struct Running {
@@ -314,8 +304,13 @@ fn start_one(
 
 /// Runs `microhand up`. Returns the process exit code.
 pub fn up(args: &UpArgs) -> anyhow::Result<i32> {
+    crate::preflight::check_duration(args.duration)?;
     let cfg = effective_config(args)?;
-    let loads = microhand_can::busload::check(&cfg)?;
+    let loads = crate::preflight::check_config(&cfg)?;
+    crate::preflight::check_can_log(args.can_log.as_deref())?;
+    if args.transport == TransportKind::Iceoryx2 {
+        crate::preflight::check_prefix_free(&cfg.pipeline.service_prefix)?;
+    }
     for l in &loads {
         tracing::info!("{l}");
     }
@@ -367,7 +362,10 @@ pub fn up(args: &UpArgs) -> anyhow::Result<i32> {
     }
     if failed.is_none() {
         tracing::info!(prefix = %prefix, transport = args.transport.name(), run_dir = %run_dir.display(), "pipeline running");
-        println!("{READY_LINE}");
+        // A closed stdout (`| head -1`) must not stop the pipeline: the line is dropped.
+        let mut out = std::io::stdout().lock();
+        let _ = writeln!(out, "{READY_LINE}").and_then(|()| out.flush());
+        drop(out);
         let start = Instant::now();
         'run: loop {
             std::thread::sleep(Duration::from_millis(10));
@@ -445,6 +443,7 @@ pub fn up(args: &UpArgs) -> anyhow::Result<i32> {
             bad = true;
         }
     }
+    process::log_report();
     Ok(if bad { 1 } else { 0 })
 }
 

@@ -517,6 +517,30 @@ pub fn list_nodes(prefix: &str) -> Vec<(String, bool)> {
     out
 }
 
+/// Every alive node of this prefix: (name, process id).
+pub fn alive_nodes(prefix: &str) -> Vec<(String, u32)> {
+    let mut out = Vec::new();
+    let want = format!("{prefix}.");
+    let _ = Node::<Svc>::list(Config::global_config(), |state| {
+        if let NodeState::Alive(v) = &state {
+            if let Some(d) = v.details() {
+                let name = d.name().as_str().to_string();
+                if name.starts_with(&want) {
+                    let pid = v
+                        .id()
+                        .pid::<Svc>()
+                        .ok()
+                        .and_then(|p| u32::try_from(p.value()).ok())
+                        .unwrap_or(0);
+                    out.push((name, pid));
+                }
+            }
+        }
+        CallbackProgression::Continue
+    });
+    out
+}
+
 /// Names of every service under this prefix that still exists (for leak checks in tests).
 pub fn list_services(prefix: &str) -> Vec<String> {
     use iceoryx2::service::Service as _;

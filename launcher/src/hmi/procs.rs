@@ -86,6 +86,9 @@ pub fn classify(
 ) -> ProcState {
     let Some(st) = status else {
         return match node {
+            // A frozen process never delivers its report to a new subscriber: its kernel state
+            // (the pid from its node) tells.
+            Some(true) if stat.is_some_and(|s| s.state == RunState::Stopped) => ProcState::Stopped,
             // Up (its node's lock is held) and not reporting yet: a report is delivered at the
             // publisher's next one, up to 100 ms after subscribing.
             Some(true) => ProcState::Alive,
@@ -136,6 +139,8 @@ pub struct ProcessRow {
 struct Entry {
     status: Option<ProcessStatus>,
     node: Option<bool>,
+    /// The process id of its alive node (known before, or without, a report).
+    node_pid: Option<u32>,
     stat: Option<ProcStat>,
     cpu_prev: Option<(u32, u64, u64)>,
     cpu_percent: Option<f64>,
@@ -181,13 +186,22 @@ impl ProcessTable {
         }
     }
 
-    /// The pid of role `i` from its latest report.
+    /// The process ids of the prefix's alive nodes: (node name, pid).
+    pub fn on_node_pids(&mut self, prefix: &str, nodes: &[(String, u32)]) {
+        for (role, e) in self.roles.iter().zip(self.entries.iter_mut()) {
+            let name = format!("{prefix}.{role}");
+            e.node_pid = nodes
+                .iter()
+                .find(|(n, _)| *n == name)
+                .map(|(_, p)| *p)
+                .filter(|p| *p != 0);
+        }
+    }
+
+    /// The pid of role `i` from its latest report, else from its alive node.
     pub fn pid(&self, i: usize) -> Option<u32> {
-        self.entries
-            .get(i)
-            .and_then(|e| e.status)
-            .map(|s| s.pid)
-            .filter(|p| *p != 0)
+        let e = self.entries.get(i)?;
+        e.status.map(|s| s.pid).filter(|p| *p != 0).or(e.node_pid)
     }
 
     /// A `/proc` reading of role `i`'s process (None = no such process) at `now_ns`.
@@ -229,7 +243,7 @@ impl ProcessTable {
                 ProcessRow {
                     role: role.clone(),
                     state: classify(e.node, st, e.stat.as_ref(), now_ns),
-                    pid: st.map(|s| s.pid).filter(|p| *p != 0),
+                    pid: st.map(|s| s.pid).filter(|p| *p != 0).or(e.node_pid),
                     kernel_state: e.stat.map(|s| s.letter),
                     cycles: st.map(|s| s.cycles),
                     output_age_ms: st.and_then(|s| output_age_ns(s, now_ns)).map(ms),
@@ -290,6 +304,8 @@ impl StatusMonitor {
     pub fn poll_slow(&mut self) {
         let nodes = ipc::list_nodes(&self.prefix);
         self.table.on_nodes(&self.prefix, &nodes);
+        let pids = ipc::alive_nodes(&self.prefix);
+        self.table.on_node_pids(&self.prefix, &pids);
         self.poll_proc();
     }
 
@@ -308,6 +324,65 @@ impl StatusMonitor {
     }
 }
 
+/// An output age for the table: µs below 1 ms (a live 1 kHz stage's age is a few µs at its
+/// report), else ms.
+pub fn age_text(ms: f64) -> String {
+    if ms < 1.0 {
+        format!("{:.0}µs", ms * 1000.0)
+    } else {
+        format!("{ms:.1}ms")
+    }
+}
+
+/// The master's datagram link counters, if it runs a UDP source (its latest report; None when
+/// the pipeline has no such link: the topic is never created by looking).
+pub fn link(cfg: &Config) -> anyhow::Result<Option<microhand_types::sample::LinkStatus>> {
+    let prefix = &cfg.pipeline.service_prefix;
+    let name = ipc::link_name("master");
+    if !ipc::list_services(prefix)
+        .iter()
+        .any(|s| s.ends_with(&name))
+    {
+        return Ok(None);
+    }
+    let node = ipc::node(prefix, &format!("status-link-{}", std::process::id()))?;
+    let r = Reader::<microhand_types::sample::LinkStatus>::open(
+        &node,
+        prefix,
+        &ipc::LINK,
+        Some(&ipc::link_name("master")),
+    )?;
+    let start = monotonic_ns();
+    loop {
+        if let Ok((Some(l), _)) = r.latest() {
+            return Ok(Some(l));
+        }
+        if monotonic_ns() - start > 300_000_000 {
+            return Ok(None);
+        }
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+}
+
+/// The link counters as one line: every datagram that reached the socket is in one count.
+pub fn write_link(
+    l: &microhand_types::sample::LinkStatus,
+    out: &mut dyn std::io::Write,
+) -> std::io::Result<()> {
+    writeln!(
+        out,
+        "master link: {} received = {} accepted + {} malformed + {} bad value + {} out of sequence; {} dropped by the kernel (queue full); {} new session(s), {} gap(s)",
+        l.received,
+        l.accepted,
+        l.malformed,
+        l.refused_value,
+        l.refused_sequence,
+        l.kernel_dropped,
+        l.new_sessions,
+        l.gaps
+    )
+}
+
 /// Prints the table as text.
 pub fn write_table(rows: &[ProcessRow], out: &mut dyn std::io::Write) -> std::io::Result<()> {
     writeln!(
@@ -324,7 +399,7 @@ pub fn write_table(rows: &[ProcessRow], out: &mut dyn std::io::Write) -> std::io
             r.state.word(),
             opt(r.pid.map(|p| p.to_string())),
             opt(r.cycles.map(|c| c.to_string())),
-            opt(r.output_age_ms.map(|a| format!("{a:.1}ms"))),
+            opt(r.output_age_ms.map(age_text)),
             opt(r.errors.map(|e| e.to_string())),
             opt(r.cpu_percent.map(|c| format!("{c:.1}"))),
         )?;
@@ -358,15 +433,20 @@ pub fn snapshot(cfg: &Config) -> anyhow::Result<Vec<ProcessRow>> {
 pub fn status(cfg: &Config, json: bool, out: &mut dyn std::io::Write) -> anyhow::Result<bool> {
     let rows = snapshot(cfg)?;
     let all_alive = rows.iter().all(|r| r.state == ProcState::Alive);
+    let link = link(cfg)?;
     if json {
         let v = serde_json::json!({
             "prefix": cfg.pipeline.service_prefix,
             "all_alive": all_alive,
             "processes": rows,
+            "master_link": link,
         });
         writeln!(out, "{}", serde_json::to_string(&v)?)?;
     } else {
         write_table(&rows, out)?;
+        if let Some(l) = &link {
+            write_link(l, out)?;
+        }
     }
     Ok(all_alive)
 }
@@ -476,6 +556,11 @@ mod tests {
             "not reporting yet"
         );
         assert_eq!(classify(Some(false), None, None, now), ProcState::Dead);
+        assert_eq!(
+            classify(Some(true), None, Some(&stop), now),
+            ProcState::Stopped,
+            "frozen before a new observer got its report (pid from its node)"
+        );
     }
 
     #[test]

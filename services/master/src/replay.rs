@@ -31,7 +31,7 @@ pub struct Row {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ReplayError {
     /// Cannot read the file.
-    #[error("cannot read replay file: {0}")]
+    #[error("cannot read it: {0}")]
     Io(String),
     /// The file has no rows.
     #[error("replay file has no readings")]
@@ -209,8 +209,7 @@ impl Replay {
 
     /// Reads and parses a file.
     pub fn load(path: &std::path::Path) -> Result<Self, ReplayError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| ReplayError::Io(format!("{}: {e}", path.display())))?;
+        let text = std::fs::read_to_string(path).map_err(|e| ReplayError::Io(e.to_string()))?;
         Self::parse(&text)
     }
 

@@ -125,9 +125,14 @@ pub enum MasterServiceError {
     /// `master_acquisition.synthetic_script` names no script.
     #[error("unknown synthetic script {0:?} (known: {known:?})", known = crate::synthetic::NAMES)]
     UnknownScript(String),
-    /// The replay file could not be loaded.
-    #[error(transparent)]
-    Replay(#[from] crate::replay::ReplayError),
+    /// The replay file could not be loaded (unreadable or malformed).
+    #[error("replay file {path}: {error}")]
+    Replay {
+        /// The file.
+        path: String,
+        /// What is wrong.
+        error: crate::replay::ReplayError,
+    },
 }
 
 impl MasterService {
@@ -141,7 +146,12 @@ impl MasterService {
                 })?)
             }
             MasterSource::Replay => {
-                Source::Replay(Replay::load(std::path::Path::new(&ma.replay_file))?)
+                Source::Replay(Replay::load(std::path::Path::new(&ma.replay_file)).map_err(
+                    |error| MasterServiceError::Replay {
+                        path: ma.replay_file.clone(),
+                        error,
+                    },
+                )?)
             }
             MasterSource::Udp => Source::Udp {
                 seq: datagram::Sessions::new(

@@ -23,6 +23,7 @@
 
 pub mod clock;
 pub mod latency;
+pub mod log;
 pub mod process;
 pub mod role;
 pub mod run;

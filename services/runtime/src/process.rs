@@ -14,22 +14,55 @@ use std::sync::atomic::{AtomicBool, Ordering};
 pub const READY_LINE: &str = "microhand-ready";
 
 /// Sets up `tracing` to stderr (`RUST_LOG` filters, default `info`) and quiets iceoryx2's own
-/// logger to errors. A real-time loop never blocks on its log: lines go through a bounded queue
-/// to a writer thread (spawned here, before the process turns real-time, so it runs at normal
-/// priority); when the reader of stderr falls behind, lines are dropped, not waited for.
+/// logger to errors. Logging can neither block nor stop the process ([`crate::log`]): lines go
+/// through a bounded queue to a writer thread (spawned here, before the process turns
+/// real-time, so it runs at normal priority) and are dropped, not waited for, when the reader
+/// of stderr falls behind; a failed write (closed pipe, full disk) is counted and dropped; the
+/// same statement writes at most [`crate::log::BURST`] lines a second, the rest summarised.
+/// Colours only on a terminal.
 #[must_use = "dropping the guard stops the log writer; keep it until main returns"]
 pub fn init_logging(role: &str) -> tracing_appender::non_blocking::WorkerGuard {
+    use std::io::IsTerminal;
+    use tracing_subscriber::Layer;
+    use tracing_subscriber::layer::SubscriberExt;
+    use tracing_subscriber::util::SubscriberInitExt;
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let (writer, guard) = tracing_appender::non_blocking(std::io::stderr());
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(writer)
+    let ansi = std::io::stderr().is_terminal();
+    let (writer, guard) = tracing_appender::non_blocking(crate::log::Forgiving(std::io::stderr()));
+    let shared: crate::log::Shared = Default::default();
+    crate::log::set_global(std::sync::Arc::clone(&shared), writer.clone());
+    let fmt = tracing_subscriber::fmt::layer()
+        .with_writer(crate::log::Summarising::new(
+            writer,
+            std::sync::Arc::clone(&shared),
+        ))
         .with_target(false)
+        .with_ansi(ansi)
+        .with_filter(crate::log::RepeatLimit(shared));
+    let _ = tracing_subscriber::registry()
+        .with(filter)
+        .with(fmt)
         .try_init();
     iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
     tracing::debug!(role, "logging up");
     guard
+}
+
+/// At exit: the pending rate-limit summaries, and a line with the log's own losses if any.
+pub fn log_report() {
+    crate::log::flush_summaries();
+    let failed = crate::log::write_failures();
+    let dropped = crate::log::queue_dropped();
+    let suppressed = crate::log::suppressed();
+    if dropped > 0 || suppressed > 0 {
+        tracing::info!(
+            suppressed,
+            queue_dropped = dropped,
+            write_failures = failed,
+            "log lines not written (rate limit, full queue)"
+        );
+    }
 }
 
 /// Set by SIGINT or SIGTERM; every loop checks it once per cycle.

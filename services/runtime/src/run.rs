@@ -397,6 +397,15 @@ impl<S: Stage, T: Transport, C: Clock> Runner<S, T, C> {
         let r = self.role.name();
         extra.push((format!("polled.{r}"), self.waiter.polled));
         extra.push((format!("poll_fallbacks.{r}"), self.waiter.fallbacks));
+        extra.push((format!("log_suppressed.{r}"), crate::log::suppressed()));
+        extra.push((
+            format!("log_queue_dropped.{r}"),
+            crate::log::queue_dropped(),
+        ));
+        extra.push((
+            format!("log_write_failures.{r}"),
+            crate::log::write_failures(),
+        ));
         self.lat.finish(&self.seq, &extra);
     }
 }
@@ -471,6 +480,7 @@ pub fn run_process<S: Stage, T: Transport>(
         r.poll();
     }
     r.finish();
+    process::log_report();
     tracing::info!("{role} stopped");
     Ok(())
 }

@@ -5,8 +5,9 @@
 //!   for).
 //! * **Never stops**: a failed write (closed pipe, full disk) is counted and the line dropped
 //!   ([`Forgiving`]); nothing in the log path panics or returns the error to the process.
-//! * **Never floods**: the same log statement (callsite) passes at most [`BURST`] times per
-//!   [`WINDOW_NS`]; the rest are counted and summarised in one line when the window is over
+//! * **Never floods**: the same line (the same statement with the same text, numbers aside: a
+//!   word with a digit in it does not count) passes at most [`BURST`] times per [`WINDOW_NS`];
+//!   the rest are counted and summarised in one line when the window is over
 //!   ("412117 more like this in the last 1.0 s: ...", [`RepeatLimit`]), written before the next
 //!   line that passes, or at exit ([`flush_summaries`]).
 //!
@@ -38,8 +39,8 @@ pub const BURST: u32 = 10;
 pub const WINDOW_NS: u64 = 1_000_000_000;
 /// Log statements tracked at once (the oldest quiet one is reused beyond).
 const SLOTS: usize = 64;
-/// Bytes of a suppressed statement's message kept for its summary.
-const TEXT: usize = 120;
+/// Bytes of a suppressed line's text kept for its summary.
+const TEXT: usize = 160;
 
 static WRITE_FAILURES: AtomicU64 = AtomicU64::new(0);
 static SUPPRESSED: AtomicU64 = AtomicU64::new(0);
@@ -216,14 +217,62 @@ pub type Shared = Arc<Mutex<Limiter>>;
 #[derive(Debug, Clone)]
 pub struct RepeatLimit(pub Shared);
 
-/// Collects an event's message into a fixed buffer (no allocation).
-struct MessageText {
+/// Collects an event's text (message, then `name=value` fields) into a fixed buffer, and hashes
+/// it without the words that hold a digit (sequence numbers, CRCs, times): the key of "the same
+/// line". No allocation.
+struct LineKey {
     buf: [u8; TEXT],
     len: usize,
+    hash: u64,
+    word: u64,
+    word_has_digit: bool,
 }
 
-impl std::fmt::Write for MessageText {
+impl LineKey {
+    fn new(callsite: usize) -> Self {
+        Self {
+            buf: [0; TEXT],
+            len: 0,
+            hash: 0xcbf2_9ce4_8422_2325 ^ callsite as u64,
+            word: 0,
+            word_has_digit: false,
+        }
+    }
+
+    fn end_word(&mut self) {
+        if !self.word_has_digit {
+            self.hash = (self.hash ^ self.word).wrapping_mul(0x0100_0000_01b3);
+        }
+        self.word = 0;
+        self.word_has_digit = false;
+    }
+
+    fn byte(&mut self, b: u8) {
+        if b.is_ascii_alphanumeric() || b == b'.' || b == b'_' {
+            self.word_has_digit |= b.is_ascii_digit();
+            self.word = (self.word ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
+        } else {
+            self.end_word();
+            self.hash = (self.hash ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
+        }
+    }
+
+    fn key(mut self) -> (usize, Self) {
+        self.end_word();
+        // 0 marks a free slot.
+        ((self.hash as usize).max(1), self)
+    }
+
+    fn text(&self) -> &str {
+        std::str::from_utf8(&self.buf[..self.len]).unwrap_or("")
+    }
+}
+
+impl std::fmt::Write for LineKey {
     fn write_str(&mut self, s: &str) -> std::fmt::Result {
+        for b in s.bytes() {
+            self.byte(b);
+        }
         for c in s.chars() {
             let mut b = [0u8; 4];
             let e = c.encode_utf8(&mut b);
@@ -237,10 +286,12 @@ impl std::fmt::Write for MessageText {
     }
 }
 
-impl tracing::field::Visit for MessageText {
+impl tracing::field::Visit for LineKey {
     fn record_debug(&mut self, field: &tracing::field::Field, value: &dyn std::fmt::Debug) {
         if field.name() == "message" {
             let _ = std::fmt::write(self, format_args!("{value:?}"));
+        } else {
+            let _ = std::fmt::write(self, format_args!(" {}={value:?}", field.name()));
         }
     }
 }
@@ -251,20 +302,15 @@ impl<S> Filter<S> for RepeatLimit {
     }
 
     fn event_enabled(&self, event: &Event<'_>, _cx: &Context<'_, S>) -> bool {
-        let meta = event.metadata();
-        let key = meta as *const Metadata<'_> as usize;
+        let callsite = event.metadata() as *const Metadata<'_> as usize;
+        let mut line = LineKey::new(callsite);
+        event.record(&mut line);
+        let (key, line) = line.key();
         let now = microhand_types::time::monotonic_ns();
         let Ok(mut l) = self.0.lock() else {
             return true;
         };
-        let mut text = MessageText {
-            buf: [0; TEXT],
-            len: 0,
-        };
-        l.admit(key, now, || {
-            event.record(&mut text);
-            std::str::from_utf8(&text.buf[..text.len]).unwrap_or("")
-        })
+        l.admit(key, now, || line.text())
     }
 }
 
@@ -379,6 +425,27 @@ mod tests {
         let mut counted = 0;
         l.take_summaries(WINDOW_NS, |n, _, _| counted += n);
         assert_eq!(counted, suppressed);
+    }
+
+    #[test]
+    fn the_same_line_is_the_same_text_but_for_its_numbers() {
+        use std::fmt::Write as _;
+        let key = |text: &str| {
+            let mut k = LineKey::new(7);
+            k.write_str(text).unwrap();
+            k.key().0
+        };
+        let a = key("rejected error=sequence 143832 is not after 18446744073709551615");
+        let b = key("rejected error=sequence 9 is not after 12");
+        let c = key("rejected error=CRC mismatch: datagram says 0x1a2b3c4d");
+        let d = key("rejected error=CRC mismatch: datagram says 0x99ffee00");
+        assert_eq!(a, b);
+        assert_eq!(c, d);
+        assert_ne!(a, c);
+        let mut k = LineKey::new(8);
+        k.write_str("rejected error=sequence 9 is not after 12")
+            .unwrap();
+        assert_ne!(k.key().0, b, "another statement");
     }
 
     #[test]

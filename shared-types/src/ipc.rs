@@ -100,6 +100,7 @@ on_topic!(
     crate::sample::UserCommand => COMMAND,
     crate::sample::ProcessStatus => STATUS,
     crate::sample::CommandAck => COMMAND_ACK,
+    crate::sample::LinkStatus => LINK,
 );
 
 /// Watchdog -> consoles ([`crate::sample::CommandAck`]): one acknowledgement per command
@@ -121,6 +122,20 @@ pub const STATUS: TopicSpec = TopicSpec {
     history: 1,
     buffer: 2,
 };
+
+/// A device link's counters ([`crate::sample::LinkStatus`]) under [`link_name`]`(role)`: the
+/// latest report is kept for late joiners.
+pub const LINK: TopicSpec = TopicSpec {
+    name: "link",
+    max_publishers: 1,
+    max_subscribers: MAX_OBSERVERS,
+    history: 1,
+    buffer: 2,
+};
+/// Link counters of process `role` ([`crate::sample::LinkStatus`]).
+pub fn link_name(role: &str) -> String {
+    format!("link/{role}")
+}
 
 /// Sim CAN bus `bus`, master -> drives ([`crate::sample::CanBatch`]).
 pub fn bus_tx_name(bus: usize) -> String {
@@ -495,6 +510,30 @@ pub fn list_nodes(prefix: &str) -> Vec<(String, bool)> {
             let name = d.name().as_str().to_string();
             if name.starts_with(&want) {
                 out.push((name, alive));
+            }
+        }
+        CallbackProgression::Continue
+    });
+    out
+}
+
+/// Every alive node of this prefix: (name, process id).
+pub fn alive_nodes(prefix: &str) -> Vec<(String, u32)> {
+    let mut out = Vec::new();
+    let want = format!("{prefix}.");
+    let _ = Node::<Svc>::list(Config::global_config(), |state| {
+        if let NodeState::Alive(v) = &state {
+            if let Some(d) = v.details() {
+                let name = d.name().as_str().to_string();
+                if name.starts_with(&want) {
+                    let pid = v
+                        .id()
+                        .pid::<Svc>()
+                        .ok()
+                        .and_then(|p| u32::try_from(p.value()).ok())
+                        .unwrap_or(0);
+                    out.push((name, pid));
+                }
             }
         }
         CallbackProgression::Continue

@@ -128,17 +128,21 @@ fn every_process_killed_or_frozen_is_detected_and_stopped_safely() {
     let _ = st;
 
     // The CAN log: a sample already in flight when the fault struck (produced before it) may
-    // still reach the bus within IN_FLIGHT_US; from then until the operator's reset (at least
-    // 20 ms later) every RPDO quick-stops the drive (0x02) or repeats the target sent before:
-    // nothing new is computed from data older than the fault and sent as motion.
-    const IN_FLIGHT_US: u64 = 2_000;
+    // still reach the bus, and a permit received just before it is honoured for
+    // `can.permit_max_age_cycles` egress cycles, the last of which may end a cycle later; from
+    // then until the operator's reset (at least 20 ms later) every RPDO quick-stops the drive
+    // (0x02) or repeats the target sent before: nothing is sent as new motion on a stale permit
+    // or from data older than the fault.
+    let cfg = microhand_types::config::Config::default_description().unwrap();
+    let in_flight_us: u64 =
+        u64::from(cfg.can.permit_max_age_cycles + 1) * u64::from(cfg.pipeline.cycle_period_us);
     let text = std::fs::read_to_string(&log).unwrap();
     let frames = rpdos(&text);
     assert!(!frames.is_empty());
     let mut quick_stops = 0;
     for x in &trials {
         let kill = x["kill_wall_us"].as_u64().unwrap();
-        let from = kill + IN_FLIGHT_US;
+        let from = kill + in_flight_us;
         for (drive, v) in &frames {
             let before = v.iter().rev().find(|(t, _, _)| *t < from);
             let Some(&(_, _, last_target)) = before else {

@@ -21,9 +21,13 @@
 //! ```
 //! use microhand::doctor::probe::plan;
 //! use microhand::doctor::verdict::Role;
-//! let mut cfg = microhand_types::config::Config::default_description().unwrap();
-//! cfg.pipeline.chain_cpus = vec![0];
-//! cfg.pipeline.support_cpus = vec![1];
+//! let cfg = microhand_types::config::Config::default_description()
+//!     .unwrap()
+//!     .with(|r| {
+//!         r.pipeline.chain_cpus = vec![0];
+//!         r.pipeline.support_cpus = vec![1];
+//!     })
+//!     .unwrap();
 //! let p = plan(&cfg, &[0, 1]);
 //! assert_eq!((p[0].cpu, p[0].role), (0, Role::Chain));
 //! assert_eq!((p[1].cpu, p[1].role), (1, Role::Support));

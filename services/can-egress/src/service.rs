@@ -133,12 +133,21 @@ impl Stage for EgressService {
                 age_cycles: 0,
             })
         } else {
-            side.safety.get().map(|s| Permit {
-                motion_permitted: s.motion_permitted == 1,
-                age_cycles: u32::try_from(
-                    now_ns.saturating_sub(side.safety.rx_ns) / self.period_ns,
-                )
-                .unwrap_or(u32::MAX),
+            side.safety.get().map(|s| {
+                // The permit's age from the watchdog's own publish stamp (the same monotonic
+                // clock), rounded up: "at most N cycles old" means N periods, not N + 0.99.
+                let from = if s.t_ns > 0 && s.t_ns <= now_ns {
+                    s.t_ns
+                } else {
+                    side.safety.rx_ns
+                };
+                Permit {
+                    motion_permitted: s.motion_permitted == 1,
+                    age_cycles: u32::try_from(
+                        now_ns.saturating_sub(from).div_ceil(self.period_ns.max(1)),
+                    )
+                    .unwrap_or(u32::MAX),
+                }
             })
         };
         if self.stopping {

@@ -14,6 +14,13 @@ pub const CW_SHUTDOWN: u16 = 0x0006;
 pub const CW_SWITCH_ON: u16 = 0x0007;
 /// Controlword "Enable operation" (transitions 4, 16; from Ready to switch on: 3 + 4).
 pub const CW_ENABLE_OPERATION: u16 = 0x000F;
+/// Controlword bit 8 "Halt": in Operation enabled the drive stops as its halt option code
+/// 0x605D says (1..=4: slow down on the slow-down ramp / quick-stop ramp / current / voltage
+/// limit) and holds, **staying in Operation enabled**; clearing the bit resumes the mode of
+/// operation. A temporary stop, unlike quick stop.
+pub const CW_HALT_BIT: u16 = 1 << 8;
+/// Controlword "Enable operation" with Halt (0x010F): the drives stop and hold, enabled.
+pub const CW_HALT: u16 = CW_ENABLE_OPERATION | CW_HALT_BIT;
 /// Controlword "Quick stop" (transitions 7, 10, 11): bit 2 is active low.
 pub const CW_QUICK_STOP: u16 = 0x0002;
 /// Controlword "Disable voltage" (transitions 7, 9, 10, 12): power stage off at once.
@@ -23,6 +30,8 @@ pub const CW_FAULT_RESET: u16 = 0x0080;
 
 /// Statusword bit 9: remote (the drive is controlled over the fieldbus).
 pub const SW_REMOTE: u16 = 1 << 9;
+/// Statusword bit 10: target reached; with Halt set, "the axis has stopped" (CiA 402).
+pub const SW_TARGET_REACHED: u16 = 1 << 10;
 /// Statusword bit 4: voltage enabled.
 pub const SW_VOLTAGE_ENABLED: u16 = 1 << 4;
 /// Statusword bit 3: fault.
@@ -261,6 +270,13 @@ mod tests {
             Some(Command::EnableOperation)
         );
         assert_eq!(Command::decode(CW_QUICK_STOP), Some(Command::QuickStop));
+        // Halt (bit 8) does not change the device command: still Enable operation.
+        assert_eq!(CW_HALT, 0x010F);
+        assert_eq!(Command::decode(CW_HALT), Some(Command::EnableOperation));
+        assert_eq!(
+            State402::from_statusword(State402::OperationEnabled.statusword() | SW_TARGET_REACHED),
+            Some(State402::OperationEnabled)
+        );
         assert_eq!(Command::decode(0x000B), Some(Command::QuickStop));
         assert_eq!(
             Command::decode(CW_DISABLE_VOLTAGE),

@@ -6,12 +6,21 @@
 //! [`EgressOutput`] kept inside the [`Egress`] and returned by reference.
 //!
 //! ```text
-//!              start             all OE              !go                 go
-//!  [Enabling] ─────walk────▶ [Running] ──────────▶ [QuickStop] ─────▶ [Reenabling]
-//!       │ timeout                ▲                     ▲  !go                │ walk, all OE
-//!       ▼                        └─────────────────────┼─────────────────────┘
-//!   [Failed] ── fault_reset() ──▶ Enabling             │ timeout ──▶ [Failed]
+//!                          hold ┌──────────┐ go
+//!                       ┌──────▶│ [Halted] │───────┐
+//!              start    │       └──────────┘       ▼      stop              !stop
+//!  [Enabling] ──walk──▶ all OE ──────go──────▶ [Running] ──────▶ [QuickStop] ─────▶ [Reenabling]
+//!       │ timeout                                 ▲    (Halted: stop too)  ▲ stop        │ walk,
+//!       ▼                                         └────────────────────────┼─────────────┘ all OE
+//!   [Failed] ── fault_reset() ──▶ Enabling                                 │ timeout ──▶ [Failed]
 //! ```
+//!
+//! Two tiers, as the watchdog's:
+//! * **hold** (not go, not stop): controlword 0x010F, CiA 402 **Halt** (bit 8) with every target
+//!   frozen at the last one sent; the drives decelerate by their halt option code 0x605D and
+//!   stay in Operation enabled. When go returns, Halt is cleared (0x0F) and the next command
+//!   must pass the jump check against the frozen target: no jump, no re-enable walk.
+//! * **stop**: quick stop (0x02), latched until the cause is gone, then the enable walk.
 //!
 //! * **Frames per bus and cycle**, in this order: NMT start (0x000, `[0x01, node]`) for every drive
 //!   not yet seen Operational (only while enabling), one RPDO1 (controlword 0x6040 + target
@@ -24,11 +33,15 @@
 //!   actual one and is held afterwards: there is never a jump at enable.
 //! * **go** = motion permitted by a watchdog permit at most `can.permit_max_age_cycles` old, AND a
 //!   motor command received at most [`COMMAND_MAX_AGE_CYCLES`] cycles ago with no out-of-order or
-//!   repeated sequence number this cycle, AND no drive faulted (statusword Fault, EMCY, reboot;
-//!   latched until [`Egress::fault_reset`]), AND no drive silent for [`TPDO_TIMEOUT_CYCLES`].
-//!   Without go every drive gets quick stop (0x02) with its last target (hold, no jump); the
-//!   quick stop is latched until go returns, then the drives are re-enabled through the state
-//!   machine (with quick-stop option code 0x605A = 2 they are in Switch on disabled by then).
+//!   repeated sequence number this cycle, AND no drive faulted, AND no drive silent for
+//!   [`TPDO_TIMEOUT_CYCLES`]. Without go the drives are halted (hold).
+//! * **stop** = the watchdog's e-stop is latched, OR no permit / no motor command at all or none
+//!   for longer than `watchdog.latch_after_ms` (the egress's own protection when the watchdog or
+//!   the chain is gone), OR a drive faulted (statusword Fault, EMCY, reboot; latched until
+//!   [`Egress::fault_reset`]), OR a drive silent for longer than `watchdog.latch_after_ms`. Every
+//!   drive then gets quick stop (0x02) with its last target (no jump); the quick stop is latched
+//!   until the cause is gone, then the drives are re-enabled through the state machine (with
+//!   quick-stop option code 0x605A = 2 they are in Switch on disabled by then).
 //! * **No jump at resume**: a command whose target differs from the held (last sent) target of
 //!   any drive by more than [`max_step_counts`] is refused as a whole (every drive holds, the
 //!   tendon pairs stay consistent), not clamped. Upstream must bring its command to the feedback
@@ -40,21 +53,23 @@
 //!
 //! The drives must be configured (not checked here, no SDO yet) with: mode 0x6060 = 8 (CSP), the
 //! PDO1 mappings of [`crate::canopen`] with transmission type 1, quick-stop option code 0x605A = 2,
-//! and a SYNC / heartbeat-consumer timeout with fault reaction (0x6007 = 1), so a dead master
-//! stops the drives.
+//! halt option code 0x605D = 2 (quick-stop ramp, stay in Operation enabled), and a SYNC /
+//! heartbeat-consumer timeout with fault reaction (0x6007 = 1) **above** `watchdog.latch_after_ms`,
+//! so a dead master stops the drives and a host transient (a hold) never faults them.
 
 use crate::busload;
 use crate::canopen::{self, DecodeError, Emcy, Message, NmtCommand, NmtState, Rpdo1};
-use crate::cia402::{self, CW_FAULT_RESET, CW_QUICK_STOP, State402};
+use crate::cia402::{self, CW_FAULT_RESET, CW_HALT, CW_HALT_BIT, CW_QUICK_STOP, State402};
 use crate::frame::{CanFrame, FrameList};
 use microhand_types::config::{ARM_NAMES, Config, ConfigError, DRIVE_AXES, DriveSlot};
 use microhand_types::sample::{
     DRIVES, DRIVES_PER_ARM, DriveFeedback, FeedbackSample, Header, MotorSample,
 };
 
-/// A motor command older than this many cycles (by receive time) stops the drives.
+/// A motor command older than this many cycles (by receive time) halts the drives (hold).
 pub const COMMAND_MAX_AGE_CYCLES: u64 = 2;
-/// A drive without a TPDO for this many cycles is lost: quick stop, reported in `lost_mask`.
+/// A drive without a TPDO for this many cycles is lost: halt (hold), reported in `lost_mask`;
+/// silent for longer than `watchdog.latch_after_ms` it is dead: quick stop (`dead_mask`).
 pub const TPDO_TIMEOUT_CYCLES: u64 = 5;
 /// Most buses one egress drives (every drive on its own bus).
 pub const MAX_BUSES: usize = DRIVES;
@@ -67,6 +82,8 @@ pub const JUMP_MARGIN: f64 = 2.0;
 pub struct Permit {
     /// `SafetySample::motion_permitted == 1`.
     pub motion_permitted: bool,
+    /// `SafetySample::estop_latched == 1`: quick stop (not only a halt).
+    pub latched: bool,
     /// Cycles since that sample was received (0 = this cycle).
     pub age_cycles: u32,
 }
@@ -92,6 +109,8 @@ pub enum Phase {
     Enabling,
     /// All drives in Operation enabled; targets follow the command while go.
     Running,
+    /// A hold: Halt (0x010F) with the targets frozen, drives in Operation enabled, until go.
+    Halted,
     /// Latched quick stop (0x02) until go returns.
     QuickStop,
     /// After a quick stop: the enable walk again, then Running.
@@ -108,7 +127,7 @@ pub enum CommandVerdict {
     None,
     /// A newer sequence number: accepted.
     Accepted,
-    /// Sequence number not above the last accepted one: rejected, counted, quick stop.
+    /// Sequence number not above the last accepted one: rejected, counted, halt this cycle.
     RejectedSeq {
         /// Received.
         seq: u64,
@@ -126,14 +145,19 @@ pub struct CycleReport {
     pub permit_ok: bool,
     /// Command fresh and in order this cycle.
     pub command_ok: bool,
+    /// A stop condition this cycle (see the module docs): quick stop.
+    pub stop: bool,
     /// This cycle's command verdict.
     pub command: CommandVerdict,
     /// A command was refused because of a jump (first offending drive and its step, counts).
     pub jump_refused: Option<(usize, i64)>,
     /// Bit d: drive d faulted (latched) or in Fault / Fault reaction active.
     pub fault_mask: u16,
-    /// Bit d: drive d silent for [`TPDO_TIMEOUT_CYCLES`] (or never heard).
+    /// Bit d: drive d silent for [`TPDO_TIMEOUT_CYCLES`] (or never heard): halt.
     pub lost_mask: u16,
+    /// Bit d: drive d heard once, then silent for longer than `watchdog.latch_after_ms`:
+    /// quick stop.
+    pub dead_mask: u16,
     /// Bit d: drive d in Operation enabled.
     pub enabled_mask: u16,
     /// EMCY received this cycle, per drive.
@@ -146,6 +170,8 @@ pub struct CycleReport {
     pub foreign_frames: u32,
     /// Fault reset (0x80) sent this cycle.
     pub fault_reset_sent: bool,
+    /// Halt (controlword bit 8) sent this cycle: a hold.
+    pub halt: bool,
     /// Frames that did not fit the per-bus list (cannot happen with a checked configuration).
     pub tx_overflow: u32,
 }
@@ -165,6 +191,10 @@ pub struct Counters {
     pub emcy: u64,
     /// Cycles in quick stop.
     pub quick_stop_cycles: u64,
+    /// Cycles with Halt sent (holds).
+    pub halt_cycles: u64,
+    /// Holds begun (Running -> Halted).
+    pub halts: u64,
     /// Foreign frames.
     pub foreign_frames: u64,
 }
@@ -328,6 +358,8 @@ pub struct Egress {
     node_map: [[u8; 128]; MAX_BUSES],
     cycle_ns: u64,
     permit_max_age: u32,
+    /// `watchdog.latch_after_ms` in cycles: longer silences stop, shorter ones hold.
+    latch_cycles: u64,
     enable_timeout_ns: u64,
     enable_timeout_ms: u32,
     phase: Phase,
@@ -392,6 +424,9 @@ impl Egress {
             node_map,
             cycle_ns: cfg.cycle_ns().max(1),
             permit_max_age: cfg.can.permit_max_age_cycles,
+            latch_cycles: (u64::from(cfg.watchdog.latch_after_ms) * 1_000_000)
+                .div_ceil(cfg.cycle_ns().max(1))
+                .max(1),
             enable_timeout_ns: u64::from(cfg.can.enable_timeout_ms) * 1_000_000,
             enable_timeout_ms: cfg.can.enable_timeout_ms,
             phase: Phase::Enabling,
@@ -535,6 +570,12 @@ impl Egress {
         let permit_ok = input
             .permit
             .is_some_and(|p| p.motion_permitted && p.age_cycles <= self.permit_max_age);
+        let latch_ns = self.latch_cycles * self.cycle_ns;
+        let permit_stop = input
+            .permit
+            .is_none_or(|p| p.latched || u64::from(p.age_cycles) > self.latch_cycles);
+        let command_stop =
+            self.last_cmd.is_none() || now_ns.saturating_sub(self.last_cmd_rx_ns) > latch_ns;
         report.command_ok = command_ok;
         report.permit_ok = permit_ok;
 
@@ -547,6 +588,9 @@ impl Egress {
             if !d.known || now_ns.saturating_sub(d.last_tpdo_ns) > timeout {
                 report.lost_mask |= bit;
             }
+            if d.known && now_ns.saturating_sub(d.last_tpdo_ns) > latch_ns {
+                report.dead_mask |= bit;
+            }
             if d.known && d.state == Some(State402::OperationEnabled) {
                 report.enabled_mask |= bit;
             }
@@ -557,63 +601,100 @@ impl Egress {
             (1u16 << DRIVES) - 1
         };
         let all_enabled = report.enabled_mask == all_mask;
-        let go = permit_ok && command_ok && report.fault_mask == 0 && report.lost_mask == 0;
+        let stop = permit_stop || command_stop || report.fault_mask != 0 || report.dead_mask != 0;
+        let go = !stop && permit_ok && command_ok && report.lost_mask == 0;
+        report.stop = stop;
 
         // 4. Phase transitions and controlwords.
         let mut moving = false;
+        // Running is judged below, also right after a resume from Halted (same cycle).
+        let mut run = self.phase == Phase::Running;
         match self.phase {
             Phase::Enabling | Phase::Reenabling => {
-                if self.phase == Phase::Reenabling && !go {
+                // Start-up walks whatever the permit (there may be none yet); a re-enable
+                // after a quick stop walks only while no stop condition holds.
+                if self.phase == Phase::Reenabling && stop {
                     self.enter(Phase::QuickStop, now_ns);
                     self.quick_stop_all();
                 } else {
                     self.walk();
                     if all_enabled {
                         self.following = false;
-                        self.enter(Phase::Running, now_ns);
+                        if stop {
+                            self.enter(Phase::QuickStop, now_ns);
+                            self.quick_stop_all();
+                        } else if go {
+                            self.enter(Phase::Running, now_ns);
+                        } else {
+                            self.enter(Phase::Halted, now_ns);
+                            self.halt_all();
+                        }
                     } else if now_ns.saturating_sub(self.phase_since_ns.unwrap_or(now_ns))
                         > self.enable_timeout_ns
                     {
                         self.fail_enable();
                         self.quick_stop_all();
+                    } else if !go {
+                        self.halt_enabled();
                     }
                 }
             }
-            Phase::Running => {
-                if !go || !all_enabled {
+            Phase::Halted => {
+                if stop || !all_enabled {
                     self.enter(Phase::QuickStop, now_ns);
                     self.quick_stop_all();
+                } else if go {
+                    // Resume: clear Halt at the frozen target; this cycle's command follows
+                    // below only if it passes the jump check against that target.
+                    self.enter(Phase::Running, now_ns);
+                    run = true;
                 } else {
-                    for d in &mut self.drives {
-                        d.controlword = cia402::CW_ENABLE_OPERATION;
-                    }
-                    if accepted && let Some(cmd) = self.last_cmd {
-                        match self.jump(&cmd) {
-                            Some(j) => {
-                                report.jump_refused = Some(j);
-                                self.counters.jumps_refused += 1;
-                                self.following = false;
-                            }
-                            None => {
-                                for (i, d) in self.drives.iter_mut().enumerate() {
-                                    d.target = target_of(&cmd, i);
-                                }
-                                self.following = true;
-                            }
-                        }
-                    }
-                    moving = self.following;
+                    self.halt_all();
                 }
             }
+            Phase::Running => {}
             Phase::QuickStop => {
-                if go {
+                if !stop {
                     self.enter(Phase::Reenabling, now_ns);
                     self.walk();
+                    if !go {
+                        self.halt_enabled();
+                    }
                 } else {
                     self.quick_stop_all();
                 }
             }
             Phase::Failed => self.quick_stop_all(),
+        }
+        if run {
+            if stop || !all_enabled {
+                self.enter(Phase::QuickStop, now_ns);
+                self.quick_stop_all();
+            } else if !go {
+                self.enter(Phase::Halted, now_ns);
+                self.counters.halts += 1;
+                self.halt_all();
+            } else {
+                for d in &mut self.drives {
+                    d.controlword = cia402::CW_ENABLE_OPERATION;
+                }
+                if accepted && let Some(cmd) = self.last_cmd {
+                    match self.jump(&cmd) {
+                        Some(j) => {
+                            report.jump_refused = Some(j);
+                            self.counters.jumps_refused += 1;
+                            self.following = false;
+                        }
+                        None => {
+                            for (i, d) in self.drives.iter_mut().enumerate() {
+                                d.target = target_of(&cmd, i);
+                            }
+                            self.following = true;
+                        }
+                    }
+                }
+                moving = self.following;
+            }
         }
         for d in &mut self.drives {
             if d.reset_now {
@@ -629,6 +710,7 @@ impl Egress {
         }
         let mut overflow = 0u32;
         let mut quick_stop = false;
+        let mut halt = false;
         for d in &self.drives {
             let Some(list) = out.tx.get_mut(d.slot.bus) else {
                 continue;
@@ -651,6 +733,7 @@ impl Egress {
                 };
                 overflow += u32::from(list.push(pdo.encode(d.slot.node_id)).is_err());
                 quick_stop |= d.controlword == CW_QUICK_STOP;
+                halt |= d.controlword & CW_HALT_BIT != 0;
             }
         }
         for l in &mut out.tx[..self.buses] {
@@ -674,6 +757,10 @@ impl Egress {
         if quick_stop {
             self.counters.quick_stop_cycles += 1;
         }
+        if halt {
+            self.counters.halt_cycles += 1;
+        }
+        report.halt = halt;
 
         // 6. Feedback.
         let fb = &mut out.feedback;
@@ -795,6 +882,23 @@ impl Egress {
         }
     }
 
+    /// During a walk without go: the drives already in Operation enabled wait halted.
+    fn halt_enabled(&mut self) {
+        for d in &mut self.drives {
+            if d.controlword == cia402::CW_ENABLE_OPERATION {
+                d.controlword = CW_HALT;
+            }
+        }
+    }
+
+    /// Halt with every target frozen (the drives stay in Operation enabled).
+    fn halt_all(&mut self) {
+        for d in &mut self.drives {
+            d.controlword = CW_HALT;
+        }
+        self.following = false;
+    }
+
     fn quick_stop_all(&mut self) {
         for d in &mut self.drives {
             d.controlword = CW_QUICK_STOP;
@@ -847,10 +951,13 @@ const fn blank_report(phase: Phase) -> CycleReport {
         phase,
         permit_ok: false,
         command_ok: false,
+        stop: false,
+        halt: false,
         command: CommandVerdict::None,
         jump_refused: None,
         fault_mask: 0,
         lost_mask: 0,
+        dead_mask: 0,
         enabled_mask: 0,
         emcy: [None; DRIVES],
         decode_errors: 0,

@@ -1,7 +1,7 @@
 //! The CAN egress process's stage: the CANopen master. Each step takes the tendon allocation's
 //! newest drive targets, the watchdog's permit and the frames the drives sent, runs
-//! [`Egress::step_into`] (RPDOs then SYNC on every bus, quick stop when the permit or the command
-//! is stale), and its [`EgressIo`] writes the frames to the configured backend and publishes the
+//! [`Egress::step_into`] (RPDOs then SYNC on every bus; Halt when the permit is withdrawn or the
+//! permit or the command is late, quick stop on a latch), and its [`EgressIo`] writes the frames to the configured backend and publishes the
 //! drives' feedback.
 //!
 //! Timing: a step runs as soon as the cycle's command arrives (lowest latency); if none arrives
@@ -127,14 +127,16 @@ impl Stage for EgressService {
             self.last_generation = Some(s.generation);
         }
         let permit = if self.stopping {
-            // Shutting down: withdraw the permit so every drive gets a quick stop.
+            // Shutting down: as a latched e-stop, so every drive gets a quick stop.
             Some(Permit {
                 motion_permitted: false,
+                latched: true,
                 age_cycles: 0,
             })
         } else {
             side.safety.get().map(|s| Permit {
                 motion_permitted: s.motion_permitted == 1,
+                latched: s.estop_latched == 1,
                 age_cycles: u32::try_from(
                     now_ns.saturating_sub(side.safety.rx_ns) / self.period_ns,
                 )
@@ -170,7 +172,7 @@ impl Stage for EgressService {
             if report.permit_ok {
                 tracing::info!("motion permit fresh: drives follow the command");
             } else {
-                tracing::warn!("no fresh motion permit: quick stop, holding");
+                tracing::warn!("no fresh motion permit: halt (hold), or quick stop on a latch");
             }
             self.last_permit_ok = report.permit_ok;
         }
@@ -211,6 +213,8 @@ impl Stage for EgressService {
         vec![
             ("egress.jumps_refused".into(), c.jumps_refused),
             ("egress.quick_stop_cycles".into(), c.quick_stop_cycles),
+            ("egress.halt_cycles".into(), c.halt_cycles),
+            ("egress.halts".into(), c.halts),
             ("egress.decode_errors".into(), c.decode_errors),
             ("egress.emcy".into(), c.emcy),
         ]

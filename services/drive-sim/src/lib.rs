@@ -17,6 +17,12 @@
 //! * **Quick stop** (0x02 in Operation enabled, transition 11): Quick stop active, braking at the
 //!   torque limit; quick-stop option code 0x605A = 2: once stopped the drive goes to Switch on
 //!   disabled (transition 12) with the power stage off.
+//! * **Halt** (controlword bit 8 in Operation enabled, e.g. 0x010F): the drive stops as halt
+//!   option code 0x605D = [`HALT_OPTION_CODE`] says (2: on the quick-stop ramp, here the torque
+//!   limit) and then holds the standstill position with its position loop, **staying in
+//!   Operation enabled**; targets received meanwhile are not followed. Statusword bit 10
+//!   (target reached) is set once the axis stands still. Clearing the bit resumes CSP from the
+//!   target of that RPDO, with no feed-forward spike. A temporary stop, unlike quick stop.
 //! * **Fault**: latched; only a rising edge of controlword bit 7 (transition 15) leaves it, to
 //!   Switch on disabled, with an EMCY "error reset" (code 0x0000). Fault reaction is immediate
 //!   (power stage off), so Fault reaction active is never reported.
@@ -40,10 +46,15 @@ use microhand_can::canopen::{
     self, DecodeError, ERROR_REGISTER_COMMUNICATION, ERROR_REGISTER_GENERIC, Emcy, Message,
     NmtCommand, NmtState, Rpdo1, Tpdo1,
 };
-use microhand_can::cia402::{Command, State402, fault_reset_edge};
+use microhand_can::cia402::{CW_HALT_BIT, Command, SW_TARGET_REACHED, State402, fault_reset_edge};
 use microhand_can::frame::{CanFrame, FrameList};
 use microhand_types::config::{Config, DriveSim as DriveSimParams};
 use motor::{Drive, Motor};
+
+/// The halt option code 0x605D the simulator implements: 2 = slow down on the quick-stop ramp
+/// and stay in Operation enabled (CiA 402; 1 would use the slow-down ramp, 3 the current limit,
+/// 4 the voltage limit; the simulated quick-stop ramp is the torque limit).
+pub const HALT_OPTION_CODE: u16 = 2;
 
 /// A simulator that cannot be built.
 ///
@@ -83,6 +94,8 @@ pub struct SimCounters {
     pub sync_timeouts: u64,
     /// Frames that did not fit the output list.
     pub tx_overflow: u64,
+    /// SYNCs processed halted (controlword bit 8 in Operation enabled).
+    pub halted_syncs: u64,
 }
 
 /// One simulated CiA 402 drive (one CANopen node).
@@ -102,6 +115,10 @@ pub struct DriveSim {
     target: i32,
     /// Target applied at the SYNC before (start of the interpolation), counts.
     prev_target: i32,
+    /// Halt (controlword bit 8) in force.
+    halt: bool,
+    /// Where the halted axis stood still, rad (None: still braking, or not halted).
+    hold_rad: Option<f64>,
     last_sync_ns: Option<u64>,
     sync_timeout_ns: u64,
     heartbeat_ns: u64,
@@ -162,6 +179,8 @@ impl DriveSim {
             pending: None,
             target: initial_counts,
             prev_target: initial_counts,
+            halt: false,
+            hold_rad: None,
             last_sync_ns: None,
             sync_timeout_ns: u64::from(params.sync_timeout_cycles).saturating_mul(cycle_ns),
             heartbeat_ns: u64::from(params.heartbeat_period_ms).saturating_mul(1_000_000),
@@ -190,9 +209,16 @@ impl DriveSim {
         self.state
     }
 
-    /// Statusword (0x6041) as the TPDO reports it.
+    /// Statusword (0x6041) as the TPDO reports it: the state's, with bit 10 (target reached)
+    /// while halted at standstill.
     pub const fn statusword(&self) -> u16 {
-        self.state.statusword()
+        let halted_still = self.halted() && self.hold_rad.is_some();
+        self.state.statusword() | if halted_still { SW_TARGET_REACHED } else { 0 }
+    }
+
+    /// Halted: Operation enabled with controlword bit 8 set.
+    pub const fn halted(&self) -> bool {
+        self.halt && matches!(self.state, State402::OperationEnabled)
     }
 
     /// NMT state (BootUp before the first step).
@@ -310,18 +336,34 @@ impl DriveSim {
         self.counters.syncs += 1;
         self.last_sync_ns = Some(now_ns);
         let was = self.state;
+        let was_halted = self.halted();
         if let Some(p) = self.pending.take() {
             self.apply_controlword(p.controlword, tx);
+            self.halt = p.controlword & CW_HALT_BIT != 0;
             self.prev_target = self.target;
             self.target = p.target;
         } else {
             self.prev_target = self.target;
         }
-        if self.state == State402::OperationEnabled && was != State402::OperationEnabled {
-            // Enabled this cycle: start the loop at the target, no feed-forward spike.
+        if self.state == State402::OperationEnabled
+            && (was != State402::OperationEnabled || was_halted)
+        {
+            // Enabled or un-halted this cycle: start the loop at the target, no feed-forward
+            // spike.
             self.prev_target = self.target;
         }
+        if !self.halted() {
+            self.hold_rad = None;
+        }
         let drive = match self.state {
+            State402::OperationEnabled if self.halted() => match self.hold_rad {
+                // Halt option code 2: brake on the quick-stop ramp, then hold.
+                None => Drive::Brake,
+                Some(at) => Drive::Position {
+                    from_rad: at,
+                    to_rad: at,
+                },
+            },
             State402::OperationEnabled => Drive::Position {
                 from_rad: f64::from(self.prev_target) * self.rad_per_count,
                 to_rad: f64::from(self.target) * self.rad_per_count,
@@ -330,12 +372,18 @@ impl DriveSim {
             _ => Drive::Off,
         };
         self.motor.advance(drive, self.cycle_s);
+        if self.halted() {
+            self.counters.halted_syncs += 1;
+            if self.hold_rad.is_none() && self.motor.stopped() {
+                self.hold_rad = Some(f64::from(self.motor.encoder_counts()) * self.rad_per_count);
+            }
+        }
         if self.state == State402::QuickStopActive && self.motor.stopped() {
             // Quick-stop option code 2: stopped -> Switch on disabled (transition 12).
             self.state = State402::SwitchOnDisabled;
         }
         let t = Tpdo1 {
-            statusword: self.state.statusword(),
+            statusword: self.statusword(),
             actual: self.motor.encoder_counts(),
         };
         self.push(tx, t.encode(self.node));

@@ -1,7 +1,8 @@
 use super::*;
 use microhand_can::canopen::{EMCY_HEARTBEAT, heartbeat_id, nmt, rpdo1_id, sync, tpdo1_id};
 use microhand_can::cia402::{
-    CW_ENABLE_OPERATION, CW_FAULT_RESET, CW_QUICK_STOP, CW_SHUTDOWN, CW_SWITCH_ON,
+    CW_ENABLE_OPERATION, CW_FAULT_RESET, CW_HALT, CW_QUICK_STOP, CW_SHUTDOWN, CW_SWITCH_ON,
+    SW_TARGET_REACHED,
 };
 
 const CYCLE: u64 = 1_000_000;
@@ -180,16 +181,17 @@ fn csp_follows_a_ramp_with_bounded_error() {
 fn sync_loss_faults_with_emcy_latched_until_fault_reset() {
     let mut h = H::enabled(100);
     h.cycle(CW_ENABLE_OPERATION, 100);
-    // No SYNC: faults after sync_timeout_cycles = 5 cycles (on the 6th step without SYNC).
+    // No SYNC: faults after sync_timeout_cycles (on the next step without SYNC).
+    let n = cfg().drive_sim.sync_timeout_cycles;
     let mut emcy = None;
-    for k in 1..=6 {
+    for k in 1..=n + 1 {
         let tx = h.run(&[]);
         if let Some(f) = tx.iter().find(|f| f.id() == 0x081) {
             emcy = Some((k, *f));
         }
     }
     let (k, f) = emcy.unwrap();
-    assert_eq!(k, 6);
+    assert_eq!(k, n + 1);
     assert_eq!(f.data(), &[0x30, 0x81, 0x11, 0, 0, 0, 0, 0]);
     assert_eq!(Emcy::decode(&f).unwrap().1.error_code, EMCY_HEARTBEAT);
     assert_eq!(h.d.state(), State402::Fault);
@@ -215,7 +217,7 @@ fn sync_loss_faults_with_emcy_latched_until_fault_reset() {
     let (t, _) = h.cycle(CW_ENABLE_OPERATION, 100);
     assert_eq!(t.statusword, 0x0237);
     // A second fault needs a new edge: 0x80 low in between (it was, in the walk).
-    for _ in 0..6 {
+    for _ in 0..=n {
         h.run(&[]);
     }
     assert_eq!(h.d.state(), State402::Fault);
@@ -258,6 +260,88 @@ fn quick_stop_brakes_then_switch_on_disabled() {
         "stays where it stopped, no snap to the target"
     );
     assert!((last - target).abs() < 60, "{last} vs {target}");
+}
+
+/// Halt (0x605D = 2): from cruise speed the axis brakes on the quick-stop ramp and holds where
+/// it stopped, in Operation enabled, ignoring targets; bit 10 says "stopped". Clearing Halt
+/// resumes CSP at the RPDO's target without a torque spike beyond the limit.
+#[test]
+fn halt_decelerates_holds_and_stays_enabled() {
+    let mut h = H::enabled(0);
+    let mut target = 0;
+    for k in 0..80 {
+        target += (k + 1).min(40);
+        h.cycle(CW_ENABLE_OPERATION, target);
+    }
+    assert!(h.d.motor().vel_rad_s > 100.0);
+    // The master freezes the target at the last one sent.
+    let (t1, _) = h.cycle(CW_HALT, target);
+    assert_eq!(
+        State402::from_statusword(t1.statusword),
+        Some(State402::OperationEnabled)
+    );
+    assert_eq!(t1.statusword & SW_TARGET_REACHED, 0, "still braking");
+    let mut stopped_at = None;
+    for k in 0..5 {
+        let (t, _) = h.cycle(CW_HALT, target);
+        if t.statusword & SW_TARGET_REACHED != 0 {
+            stopped_at = Some((k, t.actual));
+            break;
+        }
+    }
+    let (k, at) = stopped_at.unwrap();
+    assert!(k <= 2, "stops within the quick-stop ramp: {k}");
+    assert_eq!(t1.statusword | SW_TARGET_REACHED, 0x0637);
+    // Holds there, enabled, even if a later RPDO carries another target.
+    for far in [target, target + 500, target - 500] {
+        let (t, other) = h.cycle(CW_HALT, far);
+        assert_eq!(t.statusword, 0x0637);
+        assert!((t.actual - at).abs() <= 1, "{} vs {at}", t.actual);
+        assert!(other.is_empty(), "no EMCY: a halt is no fault");
+    }
+    assert!(h.d.halted());
+    assert!(h.d.counters().halted_syncs >= 5);
+    // Resume at the frozen target (a few counts from the stop point): converges, no spike.
+    let mut last = 0;
+    for _ in 0..50 {
+        let (t, _) = h.cycle(CW_ENABLE_OPERATION, target);
+        assert_eq!(t.statusword, 0x0237);
+        assert!(h.d.motor().torque_n_m.abs() <= cfg().drive_sim.torque_limit_n_m);
+        last = t.actual;
+    }
+    assert!(!h.d.halted());
+    assert!((last - target).abs() <= 1, "{last} vs {target}");
+}
+
+#[test]
+fn halt_at_rest_reports_target_reached_at_once_and_quick_stop_still_works() {
+    let mut h = H::enabled(500);
+    let (t, _) = h.cycle(CW_HALT, 500);
+    assert_eq!(t.statusword, 0x0637);
+    assert_eq!(t.actual, 500);
+    // Halted, a quick stop (a latch) still applies: at rest it completes within the SYNC
+    // (Quick stop active -> Switch on disabled, option code 0x605A = 2).
+    let (t, _) = h.cycle(CW_QUICK_STOP, 500);
+    assert_eq!(t.statusword, 0x0240);
+    assert!(!h.d.halted());
+}
+
+/// A transient (a hold, at most `watchdog.latch_after_ms`) must never fault a drive: the
+/// default SYNC-loss timeout is above the latch threshold.
+#[test]
+fn default_sync_timeout_is_above_the_latch_threshold() {
+    let c = cfg();
+    let timeout_us =
+        u64::from(c.drive_sim.sync_timeout_cycles) * u64::from(c.pipeline.cycle_period_us);
+    assert!(timeout_us > u64::from(c.watchdog.latch_after_ms) * 1000);
+    let mut h = H::enabled(0);
+    h.cycle(CW_ENABLE_OPERATION, 0);
+    let latch_cycles = c.watchdog.latch_after_ms * 1000 / c.pipeline.cycle_period_us;
+    for _ in 0..latch_cycles {
+        assert!(h.run(&[]).iter().all(|f| f.id() != 0x081), "no EMCY");
+    }
+    assert_eq!(h.d.state(), State402::OperationEnabled);
+    assert_eq!(h.d.counters().sync_timeouts, 0);
 }
 
 #[test]
@@ -375,6 +459,7 @@ fn closed_loop_with_the_egress() {
     let mut rx = vec![FrameList::new(); buses.len()];
     let permit = Some(Permit {
         motion_permitted: true,
+        latched: false,
         age_cycles: 0,
     });
     let mut now = 0;
@@ -437,13 +522,67 @@ fn closed_loop_with_the_egress() {
         assert!((actual(&buses, d) - (init(d) + 200)).abs() <= 1);
     }
 
-    // Permit withdrawn: quick stop everywhere, the drives end disabled where they are.
+    // Permit withdrawn, not latched (a hold): Halt, every drive stays enabled and stands still
+    // at the target; then permitted again: the same target is followed with no step.
+    let held: Vec<i32> = (0..DRIVES).map(|d| actual(&buses, d)).collect();
+    for k in 0..20 {
+        now += CYCLE;
+        seq += 1;
+        let mut cmd = MotorSample::default();
+        cmd.header.seq = seq;
+        for d in 0..DRIVES {
+            // Upstream keeps the target: it is held during the hold.
+            cmd.arms[d / DRIVES_PER_ARM].target_counts[d % DRIVES_PER_ARM] = init(d) + 200;
+        }
+        let hold = k < 10;
+        let input = EgressInput {
+            command: Some(cmd),
+            command_rx_ns: now,
+            permit: Some(Permit {
+                motion_permitted: !hold,
+                latched: false,
+                age_cycles: 0,
+            }),
+            rx: &rx,
+        };
+        let out = egress.step(&input, now).clone();
+        assert_eq!(
+            out.report.phase,
+            if hold { Phase::Halted } else { Phase::Running },
+            "cycle {k}"
+        );
+        assert_eq!(out.feedback.quick_stop, 0);
+        for (b, bus) in buses.iter_mut().enumerate() {
+            rx[b].clear();
+            bus.step(out.tx(b), now, &mut rx[b]);
+        }
+        for d in 0..DRIVES {
+            assert!(
+                (actual(&buses, d) - held[d]).abs() <= 1,
+                "cycle {k} drive {d}"
+            );
+        }
+        if hold && k > 2 {
+            for bus in &buses {
+                for d in bus.drives() {
+                    assert!(d.halted());
+                    assert_ne!(d.statusword() & SW_TARGET_REACHED, 0);
+                }
+            }
+        }
+    }
+
+    // Latched: quick stop everywhere, the drives end disabled where they are.
     for _ in 0..10 {
         now += CYCLE;
         let input = EgressInput {
             command: None,
             command_rx_ns: now,
-            permit: None,
+            permit: Some(Permit {
+                motion_permitted: false,
+                latched: true,
+                age_cycles: 0,
+            }),
             rx: &rx,
         };
         let out = egress.step(&input, now).clone();

@@ -28,6 +28,8 @@ struct Script {
     malformed: bool,
     /// Largest |target - actual| seen at any SYNC while following (a jump detector).
     max_jump: i64,
+    /// SYNCs spent halted in Operation enabled.
+    halted_cycles: u32,
 }
 
 impl Script {
@@ -46,6 +48,7 @@ impl Script {
             talk: true,
             malformed: false,
             max_jump: 0,
+            halted_cycles: 0,
         }
     }
 
@@ -138,7 +141,12 @@ impl Script {
             self.max_jump = self
                 .max_jump
                 .max((i64::from(p.target) - i64::from(self.actual)).abs());
-            self.actual = p.target;
+            if cw & cia402::CW_HALT_BIT == 0 {
+                self.actual = p.target;
+            } else {
+                // Halt: stopped, holding where it is; the target is not followed.
+                self.halted_cycles += 1;
+            }
         }
         self.prev_cw = cw;
     }
@@ -181,6 +189,25 @@ impl Rig {
     fn permit() -> Option<Permit> {
         Some(Permit {
             motion_permitted: true,
+            latched: false,
+            age_cycles: 0,
+        })
+    }
+
+    /// Motion withdrawn, not latched: a hold.
+    fn withdrawn() -> Option<Permit> {
+        Some(Permit {
+            motion_permitted: false,
+            latched: false,
+            age_cycles: 0,
+        })
+    }
+
+    /// The watchdog's e-stop latched.
+    fn latched() -> Option<Permit> {
+        Some(Permit {
+            motion_permitted: false,
+            latched: true,
             age_cycles: 0,
         })
     }
@@ -271,17 +298,18 @@ fn enable_sequence_walks_by_statusword() {
         // Order per bus: RPDO of every drive, SYNC last.
         let ids: Vec<u16> = out.tx(3).iter().map(|f| f.id()).collect();
         assert_eq!(ids, vec![0x201, 0x202, 0x080]);
-        if out.report.phase == Phase::Running {
+        if out.report.phase != Phase::Enabling {
             break;
         }
     }
-    assert_eq!(rig.egress.phase(), Phase::Running);
+    // No permit and no command ever: quick stop as soon as every drive is enabled.
+    assert_eq!(rig.egress.phase(), Phase::QuickStop);
     // Drive 0: nothing, then Shutdown until the drive reports Ready (3 extra cycles), then
-    // Switch on, then Enable operation.
+    // Switch on, then Enable operation (with Halt: there is no go), then quick stop.
     let cw: Vec<u16> = rig.cw0.iter().flatten().copied().collect();
     assert_eq!(
         &cw[..7],
-        &[0x06, 0x06, 0x06, 0x06, 0x07, 0x0F, 0x0F],
+        &[0x06, 0x06, 0x06, 0x06, 0x07, 0x010F, 0x02],
         "{cw:x?}"
     );
     assert_eq!(rig.cw0[0], None);
@@ -317,16 +345,157 @@ fn runs_and_moves_with_permit_and_fresh_commands() {
                 .all(|p| p.controlword == 0x0F)
         );
     }
-    // One missing command is tolerated (hold), a second late cycle too; the third stops.
+    // One missing command is tolerated (the target stays), a second late cycle too; the
+    // third halts the drives (a hold), enabled, at the same target.
     let held = rig.cycle(None, Rig::permit());
     assert_eq!(held.report.phase, Phase::Running);
     let held2 = rig.cycle(None, Rig::permit());
     assert_eq!(held2.report.phase, Phase::Running);
     assert_eq!(held2.feedback.sent_counts, held.feedback.sent_counts);
-    let stop = rig.cycle(None, Rig::permit());
-    assert_eq!(stop.report.phase, Phase::QuickStop);
-    assert!(!stop.report.command_ok);
-    assert_eq!(stop.feedback.quick_stop, 1);
+    let halt = rig.cycle(None, Rig::permit());
+    assert_halt_hold(&halt, &rig, &held.feedback.sent_counts);
+    assert!(!halt.report.command_ok);
+    assert!(!halt.report.stop);
+    assert_eq!(rig.egress.counters().halts, 1);
+    // Silent for longer than watchdog.latch_after_ms (30 cycles): quick stop.
+    let mut stopped_after = None;
+    for k in 4..=40 {
+        let out = rig.cycle(None, Rig::permit());
+        if out.report.phase == Phase::QuickStop {
+            assert!(out.report.stop);
+            assert_eq!(out.feedback.quick_stop, 1);
+            stopped_after = Some(k);
+            break;
+        }
+        assert_halt_hold(&out, &rig, &held.feedback.sent_counts);
+    }
+    assert_eq!(
+        stopped_after,
+        Some(31),
+        "the first cycle more than 30 ms after the command"
+    );
+}
+
+fn assert_halt_hold(out: &EgressOutput, rig: &Rig, held: &[i32; DRIVES]) {
+    assert_eq!(out.report.phase, Phase::Halted);
+    assert!(out.report.halt);
+    assert_eq!(out.feedback.quick_stop, 0);
+    assert_eq!(out.feedback.moving, 0);
+    assert_eq!(
+        out.feedback.all_enabled, 1,
+        "a hold keeps the drives enabled"
+    );
+    for (i, p) in all_sent(out, &rig.slots).iter().enumerate() {
+        assert_eq!(p.controlword, 0x010F, "drive {i}: Halt");
+        assert_eq!(p.target, held[i], "drive {i} must hold its last target");
+    }
+}
+
+#[test]
+fn halt_on_a_withdrawn_or_stale_permit_then_resume_without_jump() {
+    let mut rig = Rig::new();
+    rig.enable();
+    let mut t = rig.actuals();
+    t.iter_mut().for_each(|x| *x += 20);
+    let c = rig.cmd(t);
+    rig.cycle(c, Rig::permit());
+    // Permit too old (permit_max_age_cycles = 2), then withdrawn: Halt at the frozen target,
+    // even though the command moves on.
+    let mut ahead = t;
+    ahead.iter_mut().for_each(|x| *x += 10);
+    let c = rig.cmd(ahead);
+    let out = rig.cycle(
+        c,
+        Some(Permit {
+            motion_permitted: true,
+            latched: false,
+            age_cycles: 3,
+        }),
+    );
+    assert!(!out.report.permit_ok);
+    assert_halt_hold(&out, &rig, &t);
+    for _ in 0..10 {
+        let c = rig.cmd(ahead);
+        let out = rig.cycle(c, Rig::withdrawn());
+        assert_halt_hold(&out, &rig, &t);
+    }
+    assert!(
+        rig.drives
+            .iter()
+            .all(|d| d.state == State402::OperationEnabled)
+    );
+    assert_eq!(rig.actuals(), t, "halted: the drives did not move");
+    assert!(rig.drives.iter().all(|d| d.halted_cycles == 11));
+    // Permit back: Halt cleared at once (no re-enable walk), the command within the step limit
+    // is followed, no jump.
+    for d in &mut rig.drives {
+        d.max_jump = 0;
+    }
+    let c = rig.cmd(ahead);
+    let out = rig.cycle(c, Rig::permit());
+    assert_eq!(out.report.phase, Phase::Running);
+    assert!(!out.report.halt);
+    assert_eq!(out.feedback.moving, 1);
+    assert_eq!(out.feedback.sent_counts, ahead);
+    assert!(
+        all_sent(&out, &rig.slots)
+            .iter()
+            .all(|p| p.controlword == 0x0F)
+    );
+    assert!(rig.drives.iter().all(|d| d.max_jump <= 10));
+    assert_eq!(rig.egress.counters().halts, 1);
+    assert_eq!(
+        rig.egress.counters().quick_stop_cycles,
+        0,
+        "a hold is no quick stop"
+    );
+}
+
+#[test]
+fn a_command_far_from_the_frozen_target_is_refused_at_resume() {
+    let mut rig = Rig::new();
+    rig.enable();
+    let t = rig.actuals();
+    let c = rig.cmd(t);
+    rig.cycle(c, Rig::withdrawn());
+    // Upstream replayed the master's motion during the hold: a jump, refused as a whole.
+    let mut far = t;
+    far[1] += rig.egress.max_steps()[1] + 1;
+    let c = rig.cmd(far);
+    let out = rig.cycle(c, Rig::permit());
+    assert_eq!(out.report.phase, Phase::Running);
+    assert_eq!(
+        out.report.jump_refused,
+        Some((1, i64::from(rig.egress.max_steps()[1] + 1)))
+    );
+    assert_eq!(out.feedback.sent_counts, t);
+    assert_eq!(out.feedback.moving, 0);
+}
+
+#[test]
+fn a_drive_enabled_first_waits_halted_while_there_is_no_go() {
+    let mut rig = Rig::new();
+    rig.drives[0].sod_delay = 4;
+    let mut halted_seen = false;
+    for _ in 0..12 {
+        let c = rig.cmd(rig.actuals());
+        let out = rig.cycle(c, Rig::withdrawn());
+        if out.report.phase == Phase::Enabling
+            && let Some(p) = sent(&out, &rig.slots, 3)
+            && p.controlword == 0x010F
+        {
+            halted_seen = true;
+        }
+        if out.report.phase != Phase::Enabling {
+            break;
+        }
+    }
+    assert!(
+        halted_seen,
+        "drive 3 enabled before drive 0 and waited halted"
+    );
+    assert_eq!(rig.egress.phase(), Phase::Halted);
+    assert!(rig.drives.iter().all(|d| d.max_jump == 0));
 }
 
 fn assert_quick_stop_hold(out: &EgressOutput, rig: &Rig, held: &[i32; DRIVES]) {
@@ -340,7 +509,7 @@ fn assert_quick_stop_hold(out: &EgressOutput, rig: &Rig, held: &[i32; DRIVES]) {
 }
 
 #[test]
-fn quick_stop_on_stale_permit_then_reenable_without_jump() {
+fn quick_stop_on_a_latch_then_reenable_without_jump() {
     let mut rig = Rig::new();
     rig.enable();
     for d in &mut rig.drives {
@@ -350,21 +519,22 @@ fn quick_stop_on_stale_permit_then_reenable_without_jump() {
     t.iter_mut().for_each(|x| *x += 20);
     let c = rig.cmd(t);
     rig.cycle(c, Rig::permit());
-    // Permit too old (permit_max_age_cycles = 2).
+    // The watchdog latched its e-stop.
     let c = rig.cmd(t);
-    let out = rig.cycle(
-        c,
-        Some(Permit {
-            motion_permitted: true,
-            age_cycles: 3,
-        }),
-    );
+    let out = rig.cycle(c, Rig::latched());
     assert!(!out.report.permit_ok);
+    assert!(out.report.stop);
     assert_quick_stop_hold(&out, &rig, &t);
-    // Latched while the permit stays away (also with a fresh command).
-    for _ in 0..5 {
+    // Latched while the e-stop stays latched, or the permit is missing or older than the latch
+    // threshold (also with a fresh command).
+    let old = Some(Permit {
+        motion_permitted: true,
+        latched: false,
+        age_cycles: 31,
+    });
+    for p in [Rig::latched(), None, old, Rig::latched(), None] {
         let c = rig.cmd(t);
-        let out = rig.cycle(c, None);
+        let out = rig.cycle(c, p);
         assert_quick_stop_hold(&out, &rig, &t);
     }
     assert!(
@@ -407,7 +577,7 @@ fn quick_stop_on_stale_permit_then_reenable_without_jump() {
 }
 
 #[test]
-fn quick_stop_on_out_of_order_or_repeated_seq() {
+fn halt_on_out_of_order_or_repeated_seq() {
     let mut rig = Rig::new();
     rig.enable();
     let t = rig.actuals();
@@ -424,7 +594,7 @@ fn quick_stop_on_out_of_order_or_repeated_seq() {
             last: rig.seq
         }
     );
-    assert_quick_stop_hold(&out, &rig, &t);
+    assert_halt_hold(&out, &rig, &t);
     assert_eq!(rig.egress.counters().seq_rejected, 1);
     // Out of order.
     let old = sample(rig.seq - 3, t);
@@ -434,7 +604,12 @@ fn quick_stop_on_out_of_order_or_repeated_seq() {
         CommandVerdict::RejectedSeq { .. }
     ));
     assert_eq!(rig.egress.counters().seq_rejected, 2);
-    assert_quick_stop_hold(&out, &rig, &t);
+    assert_halt_hold(&out, &rig, &t);
+    // A good command resumes.
+    let c = rig.cmd(t);
+    let out = rig.cycle(c, Rig::permit());
+    assert_eq!(out.report.phase, Phase::Running);
+    assert_eq!(out.feedback.moving, 1);
 }
 
 #[test]
@@ -611,18 +786,27 @@ fn malformed_tpdo_is_counted_and_ignored_then_drive_is_lost() {
         "last good value kept"
     );
     assert_eq!(out.report.phase, Phase::Running);
+    // Silent for TPDO_TIMEOUT_CYCLES: lost, a hold (Halt); for longer than latch_after_ms:
+    // dead, quick stop.
     let mut lost_at = None;
-    for k in 0..10 {
+    let mut dead_at = None;
+    for k in 0..40 {
         let c = rig.cmd(t);
         let out = rig.cycle(c, Rig::permit());
-        if out.report.lost_mask != 0 {
+        if out.report.lost_mask != 0 && lost_at.is_none() {
             assert_eq!(out.report.lost_mask, 1 << 2);
-            assert_eq!(out.report.phase, Phase::QuickStop);
+            assert_halt_hold(&out, &rig, &t);
             lost_at = Some(k);
+        }
+        if out.report.dead_mask != 0 {
+            assert_eq!(out.report.dead_mask, 1 << 2);
+            assert_eq!(out.report.phase, Phase::QuickStop);
+            dead_at = Some(k);
             break;
         }
     }
-    assert!(lost_at.is_some());
+    let (lost, dead) = (lost_at.unwrap(), dead_at.unwrap());
+    assert!(dead > lost + 20, "lost at {lost}, dead at {dead}");
     assert!(rig.egress.counters().decode_errors >= 5);
 }
 

@@ -330,7 +330,7 @@ proptest! {
 
     #[test]
     fn whole_samples_round_trip(seq in any::<u64>(), t in any::<u64>(), v in finite(), n in 0u32..=32, ids in any::<[u32; 32]>()) {
-        let s = SafetySample { seq, t_ns: t, motion_scale: v, reason: ids[0], motion_permitted: 1, estop_latched: 0, mode: 1, console_clutch: 1, generation: ids[1], _pad: 0 };
+        let s = SafetySample { seq, t_ns: t, motion_scale: v, reason: ids[0], motion_permitted: 1, estop_latched: 0, mode: 1, console_clutch: 1, generation: ids[1], ..SafetySample::default() };
         let c = UserCommand { seq, t_ns: t, value: v, kind: ids[2], source: ids[3] };
         let st = ProcessStatus { cycles: seq, t_last_output_ns: t, t_ns: t / 2, errors: seq / 3, pid: ids[4], _pad: 0 };
         let mut b = CanBatch { header: Header::new(seq, t), bus: ids[5], count: n, ..CanBatch::default() };

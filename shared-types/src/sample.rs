@@ -354,19 +354,33 @@ pub mod reason {
     pub const ESTOP_COMMAND: u32 = 1 << 0;
     /// A pipeline process died.
     pub const PROCESS_DEAD: u32 = 1 << 1;
-    /// A pipeline stage missed its output deadline (hung or stalled).
+    /// A pipeline stage was silent for longer than `watchdog.latch_after_ms` (hung or dead):
+    /// latches. (Older than `watchdog.stage_timeout_us` only is [`STAGE_LATE`], a hold.)
     pub const STAGE_DEADLINE: u32 = 1 << 2;
     /// A drive reported a fault.
     pub const DRIVE_FAULT: u32 = 1 << 3;
     /// The system has not been started/engaged since start or reset.
     pub const NOT_READY: u32 = 1 << 4;
+    /// Hold (not latched): a stage output older than `watchdog.stage_timeout_us`.
+    pub const STAGE_LATE: u32 = 1 << 5;
+    /// Hold (not latched): a drive's feedback missing for a few cycles (shorter than
+    /// `watchdog.latch_after_ms`).
+    pub const DRIVE_LATE: u32 = 1 << 6;
+    /// Latch: more than `watchdog.max_holds_per_min` holds within the last minute (the host
+    /// cannot run this configuration).
+    pub const HOLD_BUDGET: u32 = 1 << 7;
+    /// The bits that only hold (never latch).
+    pub const HOLD_BITS: u32 = STAGE_LATE | DRIVE_LATE;
     /// Names, bit order.
-    pub const NAMES: [&str; 5] = [
+    pub const NAMES: [&str; 8] = [
         "estop_command",
         "process_dead",
         "stage_deadline",
         "drive_fault",
         "not_ready",
+        "stage_late",
+        "drive_late",
+        "hold_budget",
     ];
 }
 
@@ -396,7 +410,7 @@ pub mod param {
 #[derive(
     Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Serialize, Deserialize, JsonSchema,
 )]
-#[type_name("microhand::SafetySample::v2")]
+#[type_name("microhand::SafetySample::v3")]
 #[repr(C)]
 pub struct SafetySample {
     /// Watchdog cycle number.
@@ -428,9 +442,28 @@ pub struct SafetySample {
     pub orientation_mode: u8,
     /// [`param`] bits: which run-time parameters an operator set.
     pub params: u8,
+    /// 1 = a hold is in force: motion withdrawn, **not** latched (the drives are halted,
+    /// enabled); it ends by itself once every stage is fresh again.
+    pub hold: u8,
     /// Padding.
     #[serde(skip)]
-    pub _pad: [u8; 2],
+    pub _pad: u8,
+    /// [`reason`] hold bits ([`reason::HOLD_BITS`]) of the hold in force (0 = none).
+    pub hold_reason: u32,
+    /// Holds since the watchdog started.
+    pub holds: u32,
+    /// Total time in holds since start, µs.
+    pub hold_total_us: u64,
+    /// Longest hold since start, µs.
+    pub hold_longest_us: u64,
+    /// Pipeline cycles (watchdog time / cycle period) in which teleoperation was engaged.
+    pub engaged_cycles: u64,
+    /// Of those, the cycles in which motion was permitted (availability = this / engaged).
+    pub engaged_permitted_cycles: u64,
+    /// E-stop latches since start.
+    pub latches: u32,
+    /// [`reason`] bits of every latch since start (the causes, accumulated).
+    pub latch_causes: u32,
 }
 
 /// Kinds of operator command ([`UserCommand::kind`]).
@@ -708,7 +741,7 @@ const _: () = assert!(core::mem::size_of::<MotorArm>() == 32 + 56 + 32 + 8);
 const _: () = assert!(core::mem::size_of::<MotorSample>() == 64 + 2 * 128);
 const _: () = assert!(core::mem::size_of::<DriveFeedback>() == 12);
 const _: () = assert!(core::mem::size_of::<FeedbackSample>() == 64 + 14 * 12 + 14 * 4 + 8);
-const _: () = assert!(core::mem::size_of::<SafetySample>() == 56);
+const _: () = assert!(core::mem::size_of::<SafetySample>() == 104);
 const _: () = assert!(core::mem::size_of::<CommandAck>() == 40);
 const _: () = assert!(core::mem::size_of::<UserCommand>() == 32);
 const _: () = assert!(core::mem::size_of::<RawCanFrame>() == 16);

@@ -13,6 +13,13 @@
 //!   console clutch, motion permitted by the watchdog, and the slave's pose known from feedback;
 //! * engaging needs an operator action: a clutch release seen while everything else is ready.
 //!   After start, an e-stop, a reset or a lost permit, nothing re-engages by itself;
+//! * a watchdog **hold** (`SafetySample::hold`: permit withdrawn by a transient, not latched)
+//!   only *suspends* an engaged arm ([`Engage::Suspended`]): the target stays where it is (the
+//!   drives are halted there) and the arm stays engaged for the operator. When the permit
+//!   returns in the same generation it resumes with no jump and no replay of the master motion
+//!   made during the hold: in `relative` mode it re-anchors as at a clutch release (master
+//!   reference and orientation offset captured again, the first increment is zero); in
+//!   `absolute` mode it waits for the alignment gate, as at engagement;
 //! * at engagement the master position reference is captured (the first increment is zero);
 //!   in `relative` mode the orientation offset is captured too; in `absolute` mode the arm engages
 //!   only when the master orientation is within tolerance of the slave's, and the remaining
@@ -180,6 +187,9 @@ pub enum Engage {
     Aligning,
     /// Following the master.
     Engaged,
+    /// Engaged (or aligning) when a watchdog hold withdrew the permit: the target is held; on
+    /// resume the arm re-anchors (relative) or aligns (absolute) without operator action.
+    Suspended,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -239,6 +249,10 @@ pub struct Events {
     pub engaged: [bool; ARMS],
     /// Arms that disengaged this step.
     pub disengaged: [bool; ARMS],
+    /// Arms suspended by a watchdog hold this step.
+    pub suspended: [bool; ARMS],
+    /// Arms that resumed after a hold this step (re-anchored, or aligning in absolute mode).
+    pub resumed: [bool; ARMS],
     /// A run-time scale request and its outcome.
     pub scale_change: Option<(f64, Result<(), TeleopErrorKind>)>,
     /// A run-time grip amplitude request and its outcome.
@@ -479,8 +493,11 @@ impl Teleop {
     }
 
     fn disengage(a: &mut Arm, armed: bool, ev: &mut bool) {
-        if a.state == Engage::Engaged || a.state == Engage::Aligning {
-            *ev = a.state == Engage::Engaged;
+        if matches!(
+            a.state,
+            Engage::Engaged | Engage::Aligning | Engage::Suspended
+        ) {
+            *ev = matches!(a.state, Engage::Engaged | Engage::Suspended);
         }
         if a.state != Engage::Uninitialised {
             a.state = Engage::Holding { armed };
@@ -496,6 +513,8 @@ impl Teleop {
     ) -> (TargetSample, Events) {
         let mut ev = Events::default();
         let permitted = safety.is_some_and(|s| s.motion_permitted == 1);
+        // A hold (transient, not latched): engaged arms are suspended, not disengaged.
+        let hold = safety.is_some_and(|s| s.hold == 1 && s.estop_latched == 0);
         let console_clutch = safety.is_some_and(|s| s.console_clutch == 1);
         // A new watchdog generation (reset) requires a fresh engagement by the operator.
         let gen_changed = match (safety, self.generation) {
@@ -526,7 +545,8 @@ impl Teleop {
         let step = GRIP_AMPLITUDE_RATE_PER_S * self.dt_s;
         self.grip_amplitude +=
             (self.grip_amplitude_target - self.grip_amplitude).clamp(-step, step);
-        self.resync = !permitted;
+        // While suspended the drives are halted at the held target: no resync to the feedback.
+        self.resync = !permitted && !hold;
         let mut out = TargetSample {
             header: master.header,
             arms: [TargetArm::default(); ARMS],
@@ -543,7 +563,19 @@ impl Teleop {
             let valid = m.flags & flags::VALID != 0 && m.pose.is_finite() && m.grip_rad.is_finite();
             let clutch = m.flags & flags::CLUTCH != 0 || console_clutch;
             let mut extra = 0u32;
-            if !valid || !permitted || gen_changed {
+            if hold && valid && !gen_changed {
+                if clutch {
+                    // The operator clutches during the hold: as any clutch press.
+                    Self::disengage(a, true, &mut ev.disengaged[i]);
+                } else if matches!(a.state, Engage::Engaged | Engage::Aligning) {
+                    ev.suspended[i] = a.state == Engage::Engaged;
+                    a.state = Engage::Suspended;
+                }
+                // A holding arm stays as it is (armed or not).
+                if a.state == Engage::Suspended {
+                    extra |= flags::NOT_PERMITTED;
+                }
+            } else if !valid || !permitted || gen_changed {
                 // Not following. Invalid master data or a permit loss arms the next release only
                 // if the clutch is seen pressed afterwards (the operator must act).
                 Self::disengage(a, false, &mut ev.disengaged[i]);
@@ -555,7 +587,11 @@ impl Teleop {
             } else {
                 // Ready, clutch released.
                 let r_map = a.map * m.pose.rotation();
-                if a.state == (Engage::Holding { armed: true }) {
+                let resuming = a.state == Engage::Suspended;
+                if resuming {
+                    ev.resumed[i] = true;
+                }
+                if a.state == (Engage::Holding { armed: true }) || resuming {
                     a.state = match self.mode {
                         OrientationMode::Relative => Engage::Engaged,
                         OrientationMode::Absolute => Engage::Aligning,
@@ -570,8 +606,9 @@ impl Teleop {
                     }
                 }
                 if a.state == Engage::Engaged && !was_engaged {
-                    // Just engaged: capture references (no jump).
-                    ev.engaged[i] = true;
+                    // Just engaged, or resumed after a hold: capture references (no jump; the
+                    // master motion made meanwhile is not replayed).
+                    ev.engaged[i] = !resuming;
                     a.recapture = false;
                     let p = m.pose.position();
                     for k in 0..3 {
@@ -641,7 +678,8 @@ impl Teleop {
                     }
                 }
             }
-            let engaged = a.state == Engage::Engaged;
+            // A suspended arm is still engaged for the operator (and for availability).
+            let engaged = matches!(a.state, Engage::Engaged | Engage::Suspended);
             out.arms[i] = TargetArm {
                 pose: a.target,
                 grip_rad: a.grip_rad,

@@ -136,6 +136,12 @@ impl microhand_runtime::Stage for TeleopService {
             if ev.disengaged[arm] {
                 tracing::info!(arm, "disengaged: holding");
             }
+            if ev.suspended[arm] {
+                tracing::info!(arm, "suspended by a watchdog hold: target held");
+            }
+            if ev.resumed[arm] {
+                tracing::info!(arm, "resumed after the hold: re-anchored (no replay)");
+            }
             if out.before[arm] != out.after[arm] {
                 tracing::debug!(arm, from = ?out.before[arm], to = ?out.after[arm], "engage state");
             }

@@ -458,3 +458,122 @@ fn parameters_cleared_by_a_restarted_watchdog_keep_the_values_in_force() {
     }
     assert_eq!(t.grip_amplitude(), 1.5);
 }
+
+fn held(generation: u32) -> SafetySample {
+    SafetySample {
+        motion_permitted: 0,
+        hold: 1,
+        hold_reason: microhand_types::sample::reason::STAGE_LATE,
+        generation,
+        ..SafetySample::default()
+    }
+}
+
+#[test]
+fn a_hold_suspends_and_relative_resume_re_anchors_without_replaying_the_master() {
+    let c = no_filter();
+    let (mut t, mut seq) = engaged(&c);
+    let ok = safety(true, 0);
+    // Moving: the slave follows.
+    let mut p = [0.2, -0.25, 0.0];
+    for _ in 0..10 {
+        p[0] += 1e-4;
+        one(&mut t, &mut seq, p, &ok);
+    }
+    let (before, _) = one(&mut t, &mut seq, p, &ok);
+    let held_pose = before.arms[1].pose;
+    // A hold: suspended (still engaged for the operator), the target does not move while the
+    // master moves 5 mm; feedback is not taken over (the drives are halted at the target).
+    let (out, ev) = one(&mut t, &mut seq, p, &held(0));
+    assert!(ev.suspended[1] && !ev.disengaged[1]);
+    assert_eq!(t.state(1), Engage::Suspended);
+    for _ in 0..50 {
+        p[1] += 1e-4;
+        let (o, _) = one(&mut t, &mut seq, p, &held(0));
+        assert_eq!(o.arms[1].pose, held_pose);
+        assert_ne!(o.arms[1].flags & flags::ENGAGED, 0);
+        assert_ne!(o.arms[1].flags & flags::NOT_PERMITTED, 0);
+    }
+    t.observe_slave(1, &slave_home(), 0.2);
+    assert_eq!(out.arms[1].pose, held_pose);
+    // Resume: no operator action needed; the first target is the held one (zero increment),
+    // the 5 mm made during the hold are not replayed; later increments are followed.
+    let (o, ev) = one(&mut t, &mut seq, p, &ok);
+    assert!(ev.resumed[1] && !ev.engaged[1]);
+    assert_eq!(t.state(1), Engage::Engaged);
+    assert!((o.arms[1].pose.position() - held_pose.position()).norm() < 1e-12);
+    assert!(
+        rotation_angle(&(o.arms[1].pose.rotation().transpose() * held_pose.rotation())) < 1e-12
+    );
+    p[0] += 1e-4;
+    let (o, _) = one(&mut t, &mut seq, p, &ok);
+    let d = o.arms[1].pose.position() - held_pose.position();
+    assert!(
+        (d.norm() - c.teleop.motion_scale * 1e-4).abs() < 1e-12,
+        "{d:?}"
+    );
+}
+
+#[test]
+fn a_latch_or_a_reset_during_a_hold_needs_a_new_engagement() {
+    let c = no_filter();
+    let (mut t, mut seq) = engaged(&c);
+    let p = [0.2, -0.25, 0.0];
+    one(&mut t, &mut seq, p, &held(0));
+    assert_eq!(t.state(1), Engage::Suspended);
+    // The hold escalated to a latch: disengaged.
+    let latched = SafetySample {
+        estop_latched: 1,
+        ..held(0)
+    };
+    let (_, ev) = one(&mut t, &mut seq, p, &latched);
+    assert!(ev.disengaged[1]);
+    assert!(matches!(t.state(1), Engage::Holding { armed: false }));
+    // Permitted again after the reset: nothing engages by itself.
+    let (o, _) = one(&mut t, &mut seq, p, &safety(true, 1));
+    assert_eq!(o.arms[1].flags & flags::ENGAGED, 0);
+    // Clutch pressed during a hold: disengaged, armed (a release engages as usual).
+    let (mut t, mut seq) = engaged(&c);
+    seq += 1;
+    t.step(
+        &master(seq, p, Matrix3::identity(), true),
+        Some(&held(0)),
+        seq,
+    );
+    assert_eq!(t.state(1), Engage::Holding { armed: true });
+}
+
+#[test]
+fn absolute_mode_resumes_through_the_alignment_gate() {
+    let c = no_filter()
+        .with(|r| r.teleop.orientation_mode = OrientationMode::Absolute)
+        .unwrap();
+    let mut t = Teleop::new(&c).unwrap();
+    t.observe_slave(1, &slave_home(), 0.2);
+    let mut seq = 0;
+    let ok = safety(true, 0);
+    let aligned = Matrix3::identity();
+    let far = rpy([0.0, 0.0, 0.5]);
+    let mut step = |t: &mut Teleop, r: Matrix3<f64>, clutch: bool, s: &SafetySample| {
+        seq += 1;
+        t.step(&master(seq, [0.2, -0.25, 0.0], r, clutch), Some(s), seq)
+    };
+    step(&mut t, aligned, true, &ok);
+    step(&mut t, aligned, false, &ok);
+    assert_eq!(t.state(1), Engage::Engaged);
+    let (o, _) = step(&mut t, aligned, false, &ok);
+    let held_pose = o.arms[1].pose;
+    step(&mut t, aligned, false, &held(0));
+    assert_eq!(t.state(1), Engage::Suspended);
+    // The master rotated away during the hold: resume waits for the alignment gate.
+    let (o, ev) = step(&mut t, far, false, &ok);
+    assert!(ev.resumed[1]);
+    assert_eq!(t.state(1), Engage::Aligning);
+    assert_ne!(o.arms[1].flags & flags::ALIGNING, 0);
+    assert_eq!(o.arms[1].pose, held_pose);
+    // Aligned again: engaged at the held target (no jump).
+    let (o, _) = step(&mut t, aligned, false, &ok);
+    assert_eq!(t.state(1), Engage::Engaged);
+    assert!((o.arms[1].pose.position() - held_pose.position()).norm() < 1e-12);
+    assert!(rotation_angle(&(o.arms[1].pose.rotation().transpose() * held_pose.rotation())) < 1e-9);
+}

@@ -5,6 +5,22 @@
 //! and the redundant operator commands (the paper's HMI buttons and pedals, `microhand cmd`).
 //! Every cycle it publishes a [`SafetySample`].
 //!
+//! Two tiers (a non-real-time host stalls for milliseconds several times a minute; a design that
+//! latches on every stall never runs):
+//! * **hold** (not latched): a stage output older than `watchdog.stage_timeout_us`
+//!   ([`reason::STAGE_LATE`]) or drive feedback missing for a few cycles ([`reason::DRIVE_LATE`])
+//!   withdraws the permit at once (the egress halts the drives, enabled, targets frozen). Once
+//!   no hold cause has been seen for `watchdog.resume_after_cycles` cycles, motion is permitted
+//!   again by itself (teleop re-anchors: no jump, master motion during the hold not replayed).
+//! * **latch** (e-stop until `reset`): a process dead ([`reason::PROCESS_DEAD`]); a stage
+//!   silent longer than `watchdog.latch_after_ms` ([`reason::STAGE_DEADLINE`]); a drive fault or
+//!   EMCY ([`reason::DRIVE_FAULT`]); an operator e-stop; more than `watchdog.max_holds_per_min`
+//!   holds within the last minute ([`reason::HOLD_BUDGET`]: the host cannot run this
+//!   configuration).
+//!
+//! The sample carries the hold statistics (count, total, longest) and the availability
+//! counters: engaged cycles, and engaged cycles with motion permitted.
+//!
 //! Priorities, most conservative first:
 //! * an e-stop (command or fault) wins over everything and stays latched until `reset`;
 //! * `reset` is refused while the cause persists, and never re-engages by itself: it bumps the
@@ -52,8 +68,11 @@ pub struct Observation {
     pub last_output_ns: [Option<u64>; STAGES],
     /// Each stage's process was found dead (iceoryx2 node monitor) or gone.
     pub dead: [bool; STAGES],
-    /// A drive reported a fault or EMCY, or its feedback is stale.
+    /// A drive reported a fault or EMCY, or its feedback is missing for longer than
+    /// `watchdog.latch_after_ms`: latch.
     pub drive_fault: bool,
+    /// A drive's feedback is missing for a few cycles (less than the latch threshold): hold.
+    pub drive_late: bool,
     /// An arm is engaged (the teleop stage's latest targets): orientation-mode changes wait.
     pub engaged: bool,
 }
@@ -67,6 +86,10 @@ pub struct Transition {
     pub stage: Option<usize>,
     /// Permission changed to this value.
     pub permitted: Option<bool>,
+    /// A hold began: its [`reason`] hold bits, and the late stage if one.
+    pub hold_began: Option<u32>,
+    /// A hold ended (resumed, or escalated to a latch): its duration, ns.
+    pub hold_ended_ns: Option<u64>,
 }
 
 /// What the watchdog did with an operator command: the reason code of a [`CommandAck`]. Codes
@@ -270,10 +293,39 @@ impl Source {
     }
 }
 
+/// The hold tier's state and statistics.
+#[derive(Debug, Clone, Default)]
+struct Holds {
+    /// Start of the hold in force.
+    since_ns: Option<u64>,
+    /// Hold bits seen during the hold in force.
+    bits: u32,
+    /// Last time a hold cause was seen.
+    last_cause_ns: u64,
+    /// Start times of the holds within the last minute (oldest first), at most
+    /// `max_per_min + 1` entries (allocated once, in `new`).
+    recent: std::collections::VecDeque<u64>,
+    count: u32,
+    total_ns: u64,
+    longest_ns: u64,
+}
+
 /// The pure watchdog.
 #[derive(Debug, Clone)]
 pub struct Watchdog {
     timeout_ns: u64,
+    latch_ns: u64,
+    resume_ns: u64,
+    cycle_ns: u64,
+    max_holds_per_min: usize,
+    holds: Holds,
+    last_step_ns: Option<u64>,
+    was_engaged: bool,
+    engaged_ns: u64,
+    engaged_permitted_ns: u64,
+    latches: u32,
+    latch_causes: u32,
+    last_permitted: bool,
     max_stable_scale: f64,
     grip_range: [f64; 2],
     tremor_range: [f64; 2],
@@ -295,13 +347,33 @@ pub struct Watchdog {
 /// not permitted either.
 pub const DRIVE_RESET_GRACE_NS: u64 = 300_000_000;
 
+/// The window of `watchdog.max_holds_per_min`, ns.
+pub const HOLD_WINDOW_NS: u64 = 60_000_000_000;
+
 impl Watchdog {
     /// A watchdog with the configured stage timeout and run-time parameter ranges. It computes
     /// the largest motion scale that keeps the `[stability]` loop absolutely stable once, here
     /// (a bisection over Llewellyn verdicts, milliseconds): a command is then one comparison.
     pub fn new(cfg: &Config) -> Self {
+        let cycle_ns = cfg.cycle_ns().max(1);
+        let max_holds = usize::try_from(cfg.watchdog.max_holds_per_min).unwrap_or(usize::MAX);
         Self {
             timeout_ns: u64::from(cfg.watchdog.stage_timeout_us) * 1000,
+            latch_ns: u64::from(cfg.watchdog.latch_after_ms) * 1_000_000,
+            resume_ns: u64::from(cfg.watchdog.resume_after_cycles) * cycle_ns,
+            cycle_ns,
+            max_holds_per_min: max_holds,
+            holds: Holds {
+                recent: std::collections::VecDeque::with_capacity(max_holds.saturating_add(1)),
+                ..Holds::default()
+            },
+            last_step_ns: None,
+            was_engaged: false,
+            engaged_ns: 0,
+            engaged_permitted_ns: 0,
+            latches: 0,
+            latch_causes: 0,
+            last_permitted: false,
             max_stable_scale: microhand_teleop::stability::max_stable_scale(&cfg.stability),
             grip_range: cfg.teleop.grip_amplitude_range,
             tremor_range: cfg.teleop.tremor_filter_cutoff_range_hz,
@@ -322,7 +394,16 @@ impl Watchdog {
     /// Latches an e-stop (e.g. a restarted watchdog starts latched: it cannot know what happened
     /// while it was away). Cleared only by `reset`.
     pub fn latch(&mut self, bits: u32) {
+        if self.latched == 0 && bits != 0 {
+            self.latches = self.latches.saturating_add(1);
+        }
+        self.latch_causes |= bits;
         self.latched |= bits;
+    }
+
+    /// Every stage has produced output once: faults latch from now on.
+    pub fn armed(&self) -> bool {
+        self.seen.iter().all(|s| *s)
     }
 
     /// Latched e-stop reasons (0 = none).
@@ -335,35 +416,84 @@ impl Watchdog {
         self.max_stable_scale
     }
 
-    fn faults(&self, obs: &Observation, now_ns: u64) -> (u32, Option<usize>) {
-        let mut bits = 0;
+    /// The causes seen in `obs`: (latch bits, hold bits, the first stage involved).
+    fn causes(&self, obs: &Observation, now_ns: u64) -> (u32, u32, Option<usize>) {
+        let (mut latch, mut hold) = (0, 0);
         let mut stage = None;
         // Armed only once every stage has produced output: start-up is not a fault (the
         // launcher reports a process that fails to start), and motion is not permitted yet.
         if !self.seen.iter().all(|s| *s) {
-            return (0, None);
+            return (0, 0, None);
         }
         for i in 0..STAGES {
-            if !self.seen[i] {
-                continue;
-            }
             if obs.dead[i] {
-                bits |= reason::PROCESS_DEAD;
+                latch |= reason::PROCESS_DEAD;
                 stage = stage.or(Some(i));
             }
-            let stale = match obs.last_output_ns[i] {
-                Some(t) => now_ns.saturating_sub(t) > self.timeout_ns,
-                None => true,
-            };
-            if stale {
-                bits |= reason::STAGE_DEADLINE;
+            let age = obs.last_output_ns[i].map_or(u64::MAX, |t| now_ns.saturating_sub(t));
+            if age > self.latch_ns {
+                latch |= reason::STAGE_DEADLINE;
+                stage = stage.or(Some(i));
+            } else if age > self.timeout_ns {
+                hold |= reason::STAGE_LATE;
                 stage = stage.or(Some(i));
             }
         }
         if obs.drive_fault {
-            bits |= reason::DRIVE_FAULT;
+            latch |= reason::DRIVE_FAULT;
         }
-        (bits, stage)
+        if obs.drive_late {
+            hold |= reason::DRIVE_LATE;
+        }
+        (latch, hold, stage)
+    }
+
+    fn faults(&self, obs: &Observation, now_ns: u64) -> (u32, Option<usize>) {
+        let (latch, _, stage) = self.causes(obs, now_ns);
+        (latch, stage)
+    }
+
+    /// Ends the hold in force at `now_ns`, if any, and returns its duration.
+    fn end_hold(&mut self, now_ns: u64) -> Option<u64> {
+        let since = self.holds.since_ns.take()?;
+        let d = now_ns.saturating_sub(since);
+        self.holds.total_ns = self.holds.total_ns.saturating_add(d);
+        self.holds.longest_ns = self.holds.longest_ns.max(d);
+        self.holds.bits = 0;
+        Some(d)
+    }
+
+    /// The hold tier for this tick's hold bits; returns HOLD_BUDGET when the new hold is one
+    /// too many within the last minute.
+    fn track_hold(&mut self, hold_bits: u32, now_ns: u64, tr: &mut Transition) -> u32 {
+        let h = &mut self.holds;
+        if hold_bits != 0 {
+            h.last_cause_ns = now_ns;
+            h.bits |= hold_bits;
+            if h.since_ns.is_none() {
+                h.since_ns = Some(now_ns);
+                h.count = h.count.saturating_add(1);
+                tr.hold_began = Some(hold_bits);
+                while h
+                    .recent
+                    .front()
+                    .is_some_and(|t| now_ns.saturating_sub(*t) >= HOLD_WINDOW_NS)
+                {
+                    h.recent.pop_front();
+                }
+                if h.recent.len() > self.max_holds_per_min {
+                    // Capacity is max + 1: never grows in the cycle.
+                    h.recent.pop_front();
+                }
+                h.recent.push_back(now_ns);
+                if h.recent.len() > self.max_holds_per_min {
+                    return reason::HOLD_BUDGET;
+                }
+            }
+        } else if h.since_ns.is_some() && now_ns.saturating_sub(h.last_cause_ns) >= self.resume_ns {
+            tr.hold_ended_ns = self.end_hold(now_ns);
+        }
+        0
     }
 
     /// Applies an operator command. `obs`/`now_ns` let `reset` check that the cause is gone.
@@ -427,6 +557,8 @@ impl Watchdog {
                 self.latched = 0;
                 self.generation = self.generation.wrapping_add(1);
                 self.drive_grace_until_ns = now_ns + DRIVE_RESET_GRACE_NS;
+                // A fresh minute for the hold budget.
+                self.holds.recent.clear();
                 AckCode::ResetDone
             }
             command::CLUTCH => {
@@ -509,18 +641,32 @@ impl Watchdog {
                 self.seen[i] = true;
             }
         }
-        let (mut bits, stage) = self.faults(obs, now_ns);
+        let (mut bits, hold_bits, stage) = self.causes(obs, now_ns);
         let in_grace = now_ns < self.drive_grace_until_ns;
         let drive_wait = in_grace && bits & reason::DRIVE_FAULT != 0;
         if in_grace {
             bits &= !reason::DRIVE_FAULT;
         }
+        if self.latched | bits == 0 {
+            bits |= self.track_hold(hold_bits, now_ns, &mut tr);
+        }
         let new = bits & !self.latched;
         if new != 0 {
             tr.latched = new;
             tr.stage = stage;
+            if self.latched == 0 {
+                self.latches = self.latches.saturating_add(1);
+            }
+            self.latch_causes |= new;
         }
         self.latched |= bits;
+        if self.latched != 0 {
+            // A latch ends the hold (it escalated, or something else latched meanwhile).
+            if let Some(d) = self.end_hold(now_ns) {
+                tr.hold_ended_ns = Some(d);
+            }
+        }
+        let holding = self.holds.since_ns.is_some();
         let ready = self.seen.iter().all(|s| *s);
         let srcs = self.sources.iter().flatten();
         let console_clutch = srcs.clone().any(|s| s.clutch);
@@ -529,11 +675,25 @@ impl Watchdog {
             .filter(|s| s.scale > 0.0)
             .map(|s| s.scale)
             .fold(0.0, |a: f64, b| if a == 0.0 { b } else { a.min(b) });
-        let permitted = self.latched == 0 && ready && !hold && !drive_wait;
+        let permitted = self.latched == 0 && ready && !hold && !drive_wait && !holding;
         if permitted != self.permitted {
             tr.permitted = Some(permitted);
             self.permitted = permitted;
         }
+        // Availability: the time since the last tick is attributed to the previous tick's state.
+        if let Some(last) = self.last_step_ns {
+            let dt = now_ns.saturating_sub(last);
+            if self.was_engaged {
+                self.engaged_ns = self.engaged_ns.saturating_add(dt);
+                if self.last_permitted {
+                    self.engaged_permitted_ns = self.engaged_permitted_ns.saturating_add(dt);
+                }
+            }
+        }
+        self.last_step_ns = Some(now_ns);
+        self.was_engaged = obs.engaged;
+        self.last_permitted = permitted;
+        let h = &self.holds;
         self.seq += 1;
         let s = SafetySample {
             seq: self.seq,
@@ -561,7 +721,16 @@ impl Watchdog {
             } else {
                 0
             },
-            _pad: [0; 2],
+            hold: u8::from(holding),
+            _pad: 0,
+            hold_reason: h.bits,
+            holds: h.count,
+            hold_total_us: (h.total_ns + h.since_ns.map_or(0, |t| now_ns.saturating_sub(t))) / 1000,
+            hold_longest_us: h.longest_ns / 1000,
+            engaged_cycles: self.engaged_ns / self.cycle_ns,
+            engaged_permitted_cycles: self.engaged_permitted_ns / self.cycle_ns,
+            latches: self.latches,
+            latch_causes: self.latch_causes,
         };
         (s, tr)
     }
@@ -684,25 +853,35 @@ mod tests {
     }
 
     #[test]
-    fn a_stale_stage_latches_until_reset_and_reset_needs_the_cause_gone() {
+    fn a_silent_stage_holds_then_latches_after_latch_after_ms_and_reset_needs_the_cause_gone() {
         let c = cfg();
         let timeout = u64::from(c.watchdog.stage_timeout_us) * 1000;
+        let latch = u64::from(c.watchdog.latch_after_ms) * 1_000_000;
         let mut w = Watchdog::new(&c);
         w.step(&fresh(0), 10);
+        // Slave IK hung: late (a hold) first ...
         let mut obs = fresh(timeout + 1000);
-        obs.last_output_ns[2] = Some(0); // slave IK hung
+        obs.last_output_ns[2] = Some(0);
         let (s, tr) = w.step(&obs, timeout + 1000);
-        assert_eq!(s.motion_permitted, 0);
-        assert_eq!(s.estop_latched, 1);
+        assert_eq!((s.motion_permitted, s.estop_latched, s.hold), (0, 0, 1));
+        assert_eq!(s.hold_reason, reason::STAGE_LATE);
+        assert_eq!(tr.hold_began, Some(reason::STAGE_LATE));
+        // ... silent longer than latch_after_ms: latched, and the hold ends with it.
+        let mut obs = fresh(latch + 1000);
+        obs.last_output_ns[2] = Some(0);
+        let (s, tr) = w.step(&obs, latch + 1000);
+        assert_eq!((s.motion_permitted, s.estop_latched, s.hold), (0, 1, 0));
         assert_eq!(tr.stage, Some(2));
-        assert_ne!(tr.latched & reason::STAGE_DEADLINE, 0);
+        assert_eq!(tr.latched, reason::STAGE_DEADLINE);
+        assert_eq!(tr.hold_ended_ns, Some(latch + 1000 - (timeout + 1000)));
+        assert_eq!((s.latches, s.latch_causes), (1, reason::STAGE_DEADLINE));
         // still stale: reset refused
         assert_eq!(
-            w.command(&cmd(command::RESET, 0.0, 7, 1), &obs, timeout + 2000),
+            w.command(&cmd(command::RESET, 0.0, 7, 1), &obs, latch + 2000),
             Outcome::Refused(AckCode::FaultPersists)
         );
         // the stage recovers: still latched until reset
-        let t = 3 * timeout;
+        let t = 3 * latch;
         let (s, _) = w.step(&fresh(t), t);
         assert_eq!(s.motion_permitted, 0);
         assert!(matches!(
@@ -712,6 +891,152 @@ mod tests {
         let (s, _) = w.step(&fresh(t), t + 1);
         assert_eq!(s.motion_permitted, 1);
         assert_eq!(s.generation, 1, "reset bumps the generation: engage again");
+        assert_eq!(s.holds, 1);
+    }
+
+    #[test]
+    fn a_late_stage_holds_and_resumes_after_resume_after_cycles_without_a_latch() {
+        let c = cfg();
+        let timeout = u64::from(c.watchdog.stage_timeout_us) * 1000;
+        let resume = u64::from(c.watchdog.resume_after_cycles) * c.cycle_ns();
+        let mut w = Watchdog::new(&c);
+        w.step(&fresh(0), 10);
+        // Teleop stalls for 10 ms (a host transient): a hold from the stage timeout on.
+        let t0 = 1_000_000;
+        w.step(&fresh(t0), t0);
+        let mut held_at = None;
+        let mut t = t0;
+        while t < t0 + 10_000_000 {
+            t += 250_000;
+            let mut obs = fresh(t);
+            obs.last_output_ns[1] = Some(t0);
+            let (s, _) = w.step(&obs, t);
+            assert_eq!(s.estop_latched, 0, "a transient never latches");
+            if t - t0 > timeout {
+                assert_eq!((s.motion_permitted, s.hold), (0, 1), "t {t}");
+                held_at.get_or_insert(t);
+            } else {
+                assert_eq!(s.motion_permitted, 1, "t {t}");
+            }
+        }
+        let held_at = held_at.unwrap();
+        // Fresh again: still held for resume_after_cycles, then permitted by itself.
+        let back = t;
+        let mut resumed_at = None;
+        while resumed_at.is_none() && t < back + 10 * resume {
+            t += 250_000;
+            let (s, tr) = w.step(&fresh(t), t);
+            if s.motion_permitted == 1 {
+                resumed_at = Some(t);
+                assert_eq!(s.hold, 0);
+                assert_eq!(tr.hold_ended_ns, Some(t - held_at));
+                assert_eq!(s.holds, 1);
+                assert_eq!(s.hold_longest_us, (t - held_at) / 1000);
+                assert_eq!(s.hold_total_us, (t - held_at) / 1000);
+                assert_eq!(s.latches, 0);
+            }
+        }
+        let resumed_at = resumed_at.unwrap();
+        assert!(
+            resumed_at - back >= resume,
+            "not before resume_after_cycles"
+        );
+        assert!(
+            resumed_at - back < resume + 250_000,
+            "at the first tick after it"
+        );
+    }
+
+    #[test]
+    fn a_late_drive_holds_a_failed_drive_latches() {
+        let mut w = Watchdog::new(&cfg());
+        w.step(&fresh(0), 1);
+        let mut o = fresh(2);
+        o.drive_late = true;
+        let (s, _) = w.step(&o, 2);
+        assert_eq!((s.motion_permitted, s.hold, s.estop_latched), (0, 1, 0));
+        assert_eq!(s.hold_reason, reason::DRIVE_LATE);
+        o.drive_late = false;
+        o.drive_fault = true;
+        let (s, _) = w.step(&o, 3);
+        assert_eq!((s.hold, s.estop_latched), (0, 1));
+        assert_eq!(s.reason, reason::DRIVE_FAULT);
+    }
+
+    #[test]
+    fn more_holds_than_the_budget_within_a_minute_latch() {
+        let c = cfg().with(|r| r.watchdog.max_holds_per_min = 5).unwrap();
+        let resume = u64::from(c.watchdog.resume_after_cycles) * c.cycle_ns();
+        let late = u64::from(c.watchdog.stage_timeout_us) * 1000 + 1;
+        let mut w = Watchdog::new(&c);
+        w.step(&fresh(0), 1);
+        // One hold at t: stage 0 late at t, fresh right after, resumed after `resume`.
+        let hold_at = |w: &mut Watchdog, t: u64| {
+            let mut obs = fresh(t);
+            obs.last_output_ns[0] = Some(t - late);
+            let s = w.step(&obs, t).0;
+            let r = w.step(&fresh(t + resume), t + resume).0;
+            (s, r)
+        };
+        // Five holds, 10 s apart: within budget.
+        for k in 1..=5u64 {
+            let (s, r) = hold_at(&mut w, k * 10_000_000_000);
+            assert_eq!((s.hold, s.estop_latched), (1, 0), "hold {k}");
+            assert_eq!(r.motion_permitted, 1, "hold {k} resumed");
+        }
+        // The sixth within the same minute: the host cannot run this configuration.
+        let (s, _) = hold_at(&mut w, 55_000_000_000);
+        assert_eq!(s.estop_latched, 1);
+        assert_eq!(s.reason, reason::HOLD_BUDGET);
+        assert_eq!(s.holds, 6);
+        assert_eq!(
+            reason_names(s.reason).collect::<Vec<_>>(),
+            vec!["hold_budget"]
+        );
+        // Reset starts a fresh minute.
+        let t = 56_000_000_000;
+        assert!(matches!(
+            w.command(&cmd(command::RESET, 0.0, 1, 1), &fresh(t), t),
+            Outcome::Accepted(_)
+        ));
+        let (s, _) = hold_at(&mut w, 57_000_000_000);
+        assert_eq!((s.hold, s.estop_latched), (1, 0));
+        // Holds spread over more than a minute never exhaust the budget.
+        let mut w = Watchdog::new(&c);
+        w.step(&fresh(0), 1);
+        for k in 1..=30u64 {
+            let (s, _) = hold_at(&mut w, k * 15_000_000_000);
+            assert_eq!(s.estop_latched, 0, "hold {k}");
+        }
+    }
+
+    #[test]
+    fn availability_is_the_permitted_share_of_engaged_cycles() {
+        let c = cfg();
+        let cycle = c.cycle_ns();
+        let late = u64::from(c.watchdog.stage_timeout_us) * 1000 + 1;
+        let mut w = Watchdog::new(&c);
+        let mut t = 0;
+        let mut last = SafetySample::default();
+        // 100 cycles not engaged, 1000 engaged with one stage late for 10 ms of them.
+        for k in 0..1100u64 {
+            t += cycle;
+            let mut obs = fresh(t);
+            obs.engaged = k >= 100;
+            if (500..510).contains(&k) {
+                obs.last_output_ns[3] = Some(t - late - (k - 500) * cycle);
+            }
+            last = w.step(&obs, t).0;
+        }
+        assert_eq!(
+            last.engaged_cycles, 999,
+            "attributed from the engaged tick on"
+        );
+        assert_eq!(last.holds, 1);
+        let lost = last.engaged_cycles - last.engaged_permitted_cycles;
+        // 10 late ticks, then fresh: permitted again at the resume_after_cycles-th fresh tick.
+        assert_eq!(lost, 10 + u64::from(c.watchdog.resume_after_cycles) - 1);
+        assert_eq!(last.hold_total_us, lost * cycle / 1000);
     }
 
     #[test]

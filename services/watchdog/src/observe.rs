@@ -2,11 +2,13 @@
 //! newest drive feedback, and iceoryx2's node list. Pure and unit-tested: the process only
 //! gathers these values ([`crate::service`]).
 //!
-//! A drive counts as failed (reason `drive_fault`) when its feedback reports Fault or Fault
-//! reaction active, when it sent an EMCY with an error code (not the "error reset" 0x0000), or
-//! when, after every drive was once in Operation enabled, it was silent (no TPDO) in more than
-//! `max(stage_timeout / cycle, 3)` feedback samples in a row. A stage's process is dead when
-//! its node is listed dead (its owner is gone), or gone after it was seen alive.
+//! A drive counts as failed (reason `drive_fault`, a latch) when its feedback reports Fault or
+//! Fault reaction active, when it sent an EMCY with an error code (not the "error reset"
+//! 0x0000), or when, after every drive was once in Operation enabled, it was silent (no TPDO)
+//! in more than `latch_after_ms / cycle` feedback samples in a row. Silent in more than
+//! `max(stage_timeout / cycle, 3)` samples but fewer it is late (`drive_late`, a hold: a
+//! stalled drive simulator or a lost frame burst). A stage's process is dead when its node is
+//! listed dead (its owner is gone), or gone after it was seen alive.
 
 use crate::{Observation, STAGES};
 use microhand_can::cia402::State402;
@@ -92,6 +94,7 @@ pub struct Seen<'a> {
 #[derive(Debug, Clone)]
 pub struct Observer {
     missing_cycles: u32,
+    dead_cycles: u32,
     silent: [u32; DRIVES],
     enabled_once: bool,
     known: [bool; STAGES],
@@ -105,6 +108,9 @@ impl Observer {
         Self {
             missing_cycles: (cfg.watchdog.stage_timeout_us / cfg.pipeline.cycle_period_us.max(1))
                 .max(MISSING_CYCLES),
+            dead_cycles: (cfg.watchdog.latch_after_ms.saturating_mul(1000)
+                / cfg.pipeline.cycle_period_us.max(1))
+            .max(MISSING_CYCLES + 1),
             silent: [0; DRIVES],
             enabled_once: false,
             known: [false; STAGES],
@@ -119,6 +125,7 @@ impl Observer {
         self.obs.engaged = seen.engaged;
         if let Some(fb) = seen.feedback {
             let mut cause = None;
+            let mut late = false;
             for (k, d) in fb.drives.iter().enumerate() {
                 self.silent[k] = if d.fresh == 1 {
                     0
@@ -138,15 +145,18 @@ impl Observer {
                         code: d.emcy_code,
                     }));
                 }
-                if self.enabled_once && self.silent[k] > self.missing_cycles {
+                if self.enabled_once && self.silent[k] > self.dead_cycles {
                     cause = cause.or(Some(DriveFault::Missing {
                         drive: k,
                         silent: self.silent[k],
                     }));
+                } else if self.enabled_once && self.silent[k] > self.missing_cycles {
+                    late = true;
                 }
             }
             self.enabled_once |= fb.all_enabled == 1;
             self.obs.drive_fault = cause.is_some();
+            self.obs.drive_late = late;
             self.cause = cause;
         }
         if let Some(n) = seen.nodes {
@@ -223,7 +233,8 @@ mod tests {
     #[test]
     fn a_silent_drive_counts_only_after_every_drive_was_enabled_and_after_the_timeout() {
         let c = cfg();
-        let limit = (c.watchdog.stage_timeout_us / c.pipeline.cycle_period_us).max(MISSING_CYCLES);
+        let late = (c.watchdog.stage_timeout_us / c.pipeline.cycle_period_us).max(MISSING_CYCLES);
+        let limit = c.watchdog.latch_after_ms * 1000 / c.pipeline.cycle_period_us;
         let mut o = Observer::new(&c);
         // Before enabling: silence is start-up, not a fault.
         let starting = feedback(State402::SwitchOnDisabled, false);
@@ -234,10 +245,15 @@ mod tests {
         o.observe(&seen(&ok));
         let mut quiet = ok;
         quiet.drives[3].fresh = 0;
+        // Late (a hold) after the stage timeout, failed (a latch) after the latch threshold.
         for n in 1..=limit {
-            assert!(!o.observe(&seen(&quiet)).drive_fault, "silent {n}");
+            let obs = o.observe(&seen(&quiet));
+            assert!(!obs.drive_fault, "silent {n}");
+            assert_eq!(obs.drive_late, n > late, "silent {n}");
         }
-        assert!(o.observe(&seen(&quiet)).drive_fault);
+        let obs = o.observe(&seen(&quiet));
+        assert!(obs.drive_fault);
+        assert!(!obs.drive_late);
         assert!(matches!(
             o.drive_fault(),
             Some(DriveFault::Missing { drive: 3, .. })

@@ -109,6 +109,7 @@ pub struct WatchdogService {
     clock: MonitorClock,
     period_ns: u64,
     stage_timeout_ns: u64,
+    latch_ns: u64,
     anchor: Option<u64>,
     stall_ns: u64,
     feedback_seen: u64,
@@ -130,6 +131,7 @@ impl WatchdogService {
             clock: MonitorClock::new(period_ns),
             period_ns,
             stage_timeout_ns: u64::from(cfg.watchdog.stage_timeout_us) * 1000,
+            latch_ns: u64::from(cfg.watchdog.latch_after_ms) * 1_000_000,
             anchor: None,
             stall_ns: 0,
             feedback_seen: 0,
@@ -169,6 +171,12 @@ impl Stage for WatchdogService {
 
     fn step(&mut self, _input: Option<&()>, side: &WatchdogSide, wall: u64, out: &mut WatchdogOut) {
         let now = self.clock.now(wall);
+        if self.stall_ns > self.latch_ns && self.wd.armed() {
+            // The watchdog itself was away longer than the latch threshold (stopped, or the
+            // host froze): the egress has quick-stopped on its stale permit meanwhile, and the
+            // watchdog cannot know what happened. Latch, as a restarted watchdog does.
+            self.wd.latch(reason::STAGE_DEADLINE);
+        }
         // A stage's output time is its own publish stamp (not our read time), capped at now.
         let at = |t: Option<u64>| t.map(|t| self.clock.at(t.min(wall)));
         let stamps = [
@@ -227,7 +235,12 @@ impl Stage for WatchdogService {
     }
 
     fn after(&mut self, out: &WatchdogOut, wall: u64) {
-        if self.stall_ns > self.stage_timeout_ns {
+        if self.stall_ns > self.latch_ns && self.wd.armed() {
+            tracing::error!(
+                stall_us = self.stall_ns / 1000,
+                "watchdog away longer than watchdog.latch_after_ms: E-STOP latched"
+            );
+        } else if self.stall_ns > self.stage_timeout_ns {
             tracing::warn!(
                 stall_us = self.stall_ns / 1000,
                 "watchdog was not scheduled (host stall): that time is not counted against the stages"
@@ -266,6 +279,23 @@ impl Stage for WatchdogService {
                 stalled_us = self.clock.stalled_ns() / 1000,
                 t_mono_ns = wall,
                 "E-STOP latched"
+            );
+        }
+        if let Some(bits) = tr.hold_began {
+            tracing::warn!(
+                reasons = ?reason_names(bits).collect::<Vec<_>>(),
+                ages_us = ?out.ages_us,
+                "HOLD: motion withdrawn (not latched), drives halted"
+            );
+        }
+        if let Some(d) = tr.hold_ended_ns {
+            let s = &out.safety;
+            tracing::warn!(
+                hold_us = d / 1000,
+                holds = s.holds,
+                longest_us = s.hold_longest_us,
+                latched = s.estop_latched == 1,
+                "hold ended"
             );
         }
         if let Some(p) = tr.permitted {

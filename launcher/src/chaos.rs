@@ -1,18 +1,23 @@
 //! `microhand chaos --trials N`: fault injection on a running pipeline.
 //!
-//! For every process role in turn, and for SIGKILL and SIGSTOP, it waits until the slave is
-//! moving under teleoperation, waits a random moment, then kills (or freezes) the process and
+//! For every process role in turn, and for each signal (`kill`: SIGKILL; `stop`: SIGSTOP for
+//! 200 ms, a hang; `pause`: SIGSTOP for `--pause-ms`, then SIGCONT, a transient), it waits until
+//! the slave is moving under teleoperation, waits a random moment, then attacks the process and
 //! measures, from the pipeline's own samples (all `CLOCK_MONOTONIC`):
-//! * detection: the first watchdog state that withdraws the permit, after the kill (for the
-//!   watchdog itself: the first egress cycle that quick-stops for lack of a fresh permit);
+//! * detection: the first watchdog state that withdraws the permit (a hold, then for a kill or
+//!   a hang the latch), after the attack (for the watchdog itself: the first egress cycle that
+//!   halts or quick-stops for lack of a fresh permit);
 //! * quick stop: the first egress cycle that put quick stop (controlword 0x02) on the bus (for
 //!   the CAN egress itself, which cannot: the first EMCY of a drive that faulted on SYNC loss).
+//!   A kill or a hang must latch and quick-stop (within `watchdog.latch_after_ms` + 10 ms); a
+//!   pause must hold (Halt) and resume by itself, with no latch and no quick stop.
 //!
 //! A frozen process is then killed (a hung stage is treated as dead) and the launcher restarts
 //! it; chaos waits until every stage produces again, resets the e-stop as an operator would,
 //! engages with the console clutch, and checks that the first motion stays within the joint
 //! velocity limits. It prints a table per role: trials, detection and quick-stop times
-//! (min / median / max) and failures.
+//! (min / median / max) and failures. `--soak SECONDS` instead attacks random processes with
+//! random signals until the time is up, reporting every trial.
 
 use anyhow::{Context, bail};
 use microhand_types::config::{Config, RestartPolicy};
@@ -40,8 +45,8 @@ pub struct ChaosArgs {
     /// Roles to attack (default: every role the supervisor restarts).
     #[arg(long, value_delimiter = ',')]
     pub roles: Vec<String>,
-    /// Signals: kill, stop (default both).
-    #[arg(long, value_delimiter = ',', default_values_t = vec!["kill".to_string(), "stop".to_string()])]
+    /// Signals: kill, stop (a 200 ms hang, then kill), pause (`--pause-ms`, then continue).
+    #[arg(long, value_delimiter = ',', default_values_t = vec!["kill".to_string(), "stop".to_string(), "pause".to_string()])]
     pub signals: Vec<String>,
     /// Write every trial as JSON to this file.
     #[arg(long)]
@@ -49,6 +54,14 @@ pub struct ChaosArgs {
     /// Seed of the random kill moments.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Length of a `pause` (SIGSTOP, then SIGCONT), ms: below `watchdog.latch_after_ms` it must
+    /// be a hold, above it a latch.
+    #[arg(long, default_value_t = 10)]
+    pub pause_ms: u64,
+    /// Soak: random processes and signals (of `--roles`, `--signals`) until SECONDS are up,
+    /// instead of `--trials` per role and signal.
+    #[arg(long)]
+    pub soak: Option<f64>,
 }
 
 /// One trial's outcome.
@@ -71,6 +84,14 @@ pub struct Trial {
     pub watchdog_ms: Option<f64>,
     /// Quick stop (or drive fault) on the bus after, ms.
     pub quick_stop_ms: Option<f64>,
+    /// The first Halt (a hold) on the bus after, ms.
+    pub halt_ms: Option<f64>,
+    /// The watchdog latched its e-stop after the attack.
+    pub latched: bool,
+    /// The watchdog reported a hold after the attack.
+    pub held: bool,
+    /// Length of a `pause`, ms (None for kill and stop).
+    pub pause_ms: Option<u64>,
     /// Whether quick stop was measured by the drives' EMCY (egress killed) instead.
     pub by_drive_fault: bool,
     /// Recovery (restart, reset, engagement) succeeded.
@@ -103,6 +124,9 @@ struct Observer {
 struct Seen {
     permit_withdrawn_ns: Option<u64>,
     quick_stop_ns: Option<u64>,
+    halt_ns: Option<u64>,
+    latched_ns: Option<u64>,
+    hold_ns: Option<u64>,
     emcy_ns: Option<u64>,
 }
 
@@ -141,12 +165,21 @@ impl Observer {
             if s.t_ns >= since_ns && s.motion_permitted == 0 && seen.permit_withdrawn_ns.is_none() {
                 seen.permit_withdrawn_ns = Some(s.t_ns);
             }
+            if s.t_ns >= since_ns && s.estop_latched == 1 && seen.latched_ns.is_none() {
+                seen.latched_ns = Some(s.t_ns);
+            }
+            if s.t_ns >= since_ns && s.hold == 1 && seen.hold_ns.is_none() {
+                seen.hold_ns = Some(s.t_ns);
+            }
             self.last_safety = Some(s);
         }
         while let Ok(Some(f)) = self.feedback.receive() {
             let t = f.header.t_stage_ns[microhand_types::sample::stage::EGRESS];
             if f.quick_stop == 1 && t >= since_ns && seen.quick_stop_ns.is_none() {
                 seen.quick_stop_ns = Some(t);
+            }
+            if f.halted == 1 && t >= since_ns && seen.halt_ns.is_none() {
+                seen.halt_ns = Some(t);
             }
             self.last_feedback = Some(f);
         }
@@ -286,6 +319,203 @@ fn step_ratio(js: &[JointSample], lim: &[f64; 6]) -> f64 {
     worst
 }
 
+fn log_trial(log: &mut dyn std::io::Write, t: &Trial, cfg: &Config) {
+    let f = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.2}"));
+    let _ = writeln!(
+        log,
+        "{:<11} {:<5} pid {:<7} detect {:>7} ms  halt {:>7} ms  quick stop {:>7} ms  hold {} latched {} recovered {}{}",
+        t.role,
+        t.signal,
+        t.pid,
+        f(t.detect_ms),
+        f(t.halt_ms),
+        f(t.quick_stop_ms),
+        t.held,
+        t.latched,
+        t.recovered,
+        match (&t.failure, trial_ok(t, cfg)) {
+            (Some(e), _) => format!("  FAILED: {e}"),
+            (None, false) => "  MISSED a requirement".to_string(),
+            (None, true) => String::new(),
+        },
+    );
+}
+
+/// Runs one attack of `role` with `signal` (module docs) and returns its outcome.
+#[allow(clippy::too_many_arguments)]
+fn one_trial(
+    obs: &mut Observer,
+    cfg: &Config,
+    role: &str,
+    signal: &str,
+    sig: i32,
+    pause_ms: u64,
+    lim: &[f64; 6],
+    next_rand: &mut dyn FnMut() -> u64,
+    log: &mut dyn std::io::Write,
+) -> Trial {
+    let mut t = Trial {
+        role: role.to_string(),
+        signal: signal.to_string(),
+        pid: 0,
+        kill_mono_ns: 0,
+        kill_wall_us: 0,
+        detect_ms: None,
+        watchdog_ms: None,
+        quick_stop_ms: None,
+        halt_ms: None,
+        latched: false,
+        held: false,
+        pause_ms: (signal == "pause").then_some(pause_ms),
+        by_drive_fault: false,
+        recovered: false,
+        first_motion_ratio: None,
+        resumed_wall_us: None,
+        failure: None,
+    };
+    if let Err(e) = obs.wait_moving(Duration::from_secs(20)) {
+        t.failure = Some(format!("{e:#}"));
+        return t;
+    }
+    let Some((pid, _)) = obs.pid_of(role) else {
+        t.failure = Some("no status from the process".into());
+        return t;
+    };
+    // A random moment within the next 400 ms, while moving; the slave must still be
+    // moving at that moment, or the measurement would time an earlier stop.
+    let mut armed = false;
+    for _ in 0..10 {
+        let delay = Duration::from_micros(next_rand() % 400_000);
+        let mut seen = Seen::default();
+        let until = monotonic_ns() + delay.as_nanos() as u64;
+        while monotonic_ns() < until {
+            obs.drain(u64::MAX, &mut seen, None);
+            std::thread::sleep(Duration::from_micros(500));
+        }
+        if obs.moving() {
+            armed = true;
+            break;
+        }
+        let _ = obs.wait_moving(Duration::from_secs(10));
+    }
+    if !armed {
+        t.failure = Some("the slave was not moving at the kill moment".into());
+        return t;
+    }
+    t.pid = pid;
+    let mut seen = Seen::default();
+    t.kill_wall_us = realtime_ns() / 1000;
+    t.kill_mono_ns = monotonic_ns();
+    // SAFETY: kill(2) with a pid read from the process's own status report.
+    unsafe {
+        libc::kill(pid as i32, sig);
+    }
+    let pause = signal == "pause";
+    if pause {
+        let until = t.kill_mono_ns + pause_ms * 1_000_000;
+        while monotonic_ns() < until {
+            obs.drain(t.kill_mono_ns, &mut seen, None);
+            std::thread::sleep(Duration::from_micros(200));
+        }
+        // SAFETY: as above.
+        unsafe {
+            libc::kill(pid as i32, libc::SIGCONT);
+        }
+    }
+    let end = t.kill_mono_ns + 200_000_000;
+    while monotonic_ns() < end {
+        obs.drain(t.kill_mono_ns, &mut seen, None);
+        std::thread::sleep(Duration::from_micros(200));
+    }
+    let k = t.kill_mono_ns as f64;
+    let ms = |n: Option<u64>| n.map(|n| (n as f64 - k) / 1e6);
+    t.latched = seen.latched_ns.is_some();
+    t.held = seen.hold_ns.is_some();
+    t.halt_ms = ms(seen.halt_ns);
+    if role == "watchdog" {
+        // The egress's own protection: Halt on a stale permit, quick stop beyond the latch
+        // threshold (and the watchdog latches when it comes back from such a stop).
+        t.detect_ms = match (ms(seen.halt_ns), ms(seen.quick_stop_ns)) {
+            (Some(a), Some(b)) => Some(a.min(b)),
+            (a, b) => a.or(b),
+        };
+        t.quick_stop_ms = ms(seen.quick_stop_ns);
+    } else if role == "can-egress" {
+        t.detect_ms = ms(seen.permit_withdrawn_ns);
+        t.quick_stop_ms = ms(seen.emcy_ns);
+        t.by_drive_fault = true;
+    } else {
+        t.watchdog_ms = ms(seen.permit_withdrawn_ns);
+        t.quick_stop_ms = ms(seen.quick_stop_ns);
+        t.detect_ms = [t.watchdog_ms, t.halt_ms, t.quick_stop_ms]
+            .into_iter()
+            .flatten()
+            .reduce(f64::min);
+    }
+    if role == "can-egress" {
+        t.watchdog_ms = t.detect_ms;
+    }
+    if pause {
+        // A transient: the pipeline resumes by itself (teleop re-anchors), or, when the pause
+        // latched (longer than latch_after_ms), after the operator's reset and engagement.
+        let mut js = Vec::new();
+        match obs.wait_moving(Duration::from_secs(15)) {
+            Ok(()) => {
+                t.recovered = true;
+                t.resumed_wall_us = Some(realtime_ns() / 1000);
+                let end = monotonic_ns() + 1_000_000_000;
+                let mut seen = Seen::default();
+                while monotonic_ns() < end {
+                    obs.drain(u64::MAX, &mut seen, Some(&mut js));
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+                t.first_motion_ratio = Some(step_ratio(&js, lim));
+            }
+            Err(e) => t.failure = Some(format!("no recovery: {e:#}")),
+        }
+        log_trial(log, &t, cfg);
+        return t;
+    }
+    if sig == libc::SIGSTOP {
+        // A hung process is treated as dead: kill it so the launcher restarts it.
+        // SAFETY: as above.
+        unsafe {
+            libc::kill(pid as i32, libc::SIGKILL);
+        }
+    }
+    // Recovery: a new process, then the operator resets and engages.
+    let end = monotonic_ns() + 10_000_000_000;
+    let mut restarted = false;
+    while monotonic_ns() < end {
+        if obs.pid_of(role).is_some_and(|(p, _)| p != pid) {
+            restarted = true;
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    if !restarted {
+        t.failure = Some("not restarted within 10 s".into());
+        return t;
+    }
+    let mut js = Vec::new();
+    match obs.wait_moving(Duration::from_secs(15)) {
+        Ok(()) => {
+            t.recovered = true;
+            t.resumed_wall_us = Some(realtime_ns() / 1000);
+            let end = monotonic_ns() + 1_000_000_000;
+            let mut seen = Seen::default();
+            while monotonic_ns() < end {
+                obs.drain(u64::MAX, &mut seen, Some(&mut js));
+                std::thread::sleep(Duration::from_millis(1));
+            }
+            t.first_motion_ratio = Some(step_ratio(&js, &lim));
+        }
+        Err(e) => t.failure = Some(format!("no recovery: {e:#}")),
+    }
+    log_trial(log, &t, cfg);
+    t
+}
+
 /// Runs the trials against the running pipeline of `cfg`; returns every trial.
 pub fn run_trials(
     args: &ChaosArgs,
@@ -302,6 +532,17 @@ pub fn run_trials(
     } else {
         args.roles.clone()
     };
+    let mut sigs = Vec::new();
+    for signal in &args.signals {
+        sigs.push(match signal.as_str() {
+            "kill" => (signal.clone(), libc::SIGKILL),
+            "stop" | "pause" => (signal.clone(), libc::SIGSTOP),
+            other => bail!("unknown signal {other:?}: kill, stop or pause"),
+        });
+    }
+    if roles.is_empty() || sigs.is_empty() {
+        bail!("no roles or no signals to attack");
+    }
     let lim = limits(cfg);
     let mut rng = args.seed.max(1);
     let mut next_rand = move || {
@@ -314,140 +555,42 @@ pub fn run_trials(
     let mut trials = Vec::new();
     obs.wait_moving(Duration::from_secs(20))
         .context("before the first trial")?;
+    if let Some(secs) = args.soak {
+        if !(secs.is_finite() && secs > 0.0) {
+            bail!("--soak must be a positive number of seconds");
+        }
+        let end = monotonic_ns() + (secs * 1e9) as u64;
+        while monotonic_ns() < end {
+            let role = &roles[(next_rand() % roles.len() as u64) as usize];
+            let (signal, sig) = &sigs[(next_rand() % sigs.len() as u64) as usize];
+            let t = one_trial(
+                &mut obs,
+                cfg,
+                role,
+                signal,
+                *sig,
+                args.pause_ms,
+                &lim,
+                &mut next_rand,
+                log,
+            );
+            trials.push(t);
+        }
+        return Ok(trials);
+    }
     for role in &roles {
-        for signal in &args.signals {
-            let sig = match signal.as_str() {
-                "kill" => libc::SIGKILL,
-                "stop" => libc::SIGSTOP,
-                other => bail!("unknown signal {other:?}: kill or stop"),
-            };
+        for (signal, sig) in &sigs {
             for _ in 0..args.trials {
-                let mut t = Trial {
-                    role: role.clone(),
-                    signal: signal.clone(),
-                    pid: 0,
-                    kill_mono_ns: 0,
-                    kill_wall_us: 0,
-                    detect_ms: None,
-                    watchdog_ms: None,
-                    quick_stop_ms: None,
-                    by_drive_fault: false,
-                    recovered: false,
-                    first_motion_ratio: None,
-                    resumed_wall_us: None,
-                    failure: None,
-                };
-                if let Err(e) = obs.wait_moving(Duration::from_secs(20)) {
-                    t.failure = Some(format!("{e:#}"));
-                    trials.push(t);
-                    continue;
-                }
-                let Some((pid, _)) = obs.pid_of(role) else {
-                    t.failure = Some("no status from the process".into());
-                    trials.push(t);
-                    continue;
-                };
-                // A random moment within the next 400 ms, while moving; the slave must still be
-                // moving at that moment, or the measurement would time an earlier stop.
-                let mut armed = false;
-                for _ in 0..10 {
-                    let delay = Duration::from_micros(next_rand() % 400_000);
-                    let mut seen = Seen::default();
-                    let until = monotonic_ns() + delay.as_nanos() as u64;
-                    while monotonic_ns() < until {
-                        obs.drain(u64::MAX, &mut seen, None);
-                        std::thread::sleep(Duration::from_micros(500));
-                    }
-                    if obs.moving() {
-                        armed = true;
-                        break;
-                    }
-                    let _ = obs.wait_moving(Duration::from_secs(10));
-                }
-                if !armed {
-                    t.failure = Some("the slave was not moving at the kill moment".into());
-                    trials.push(t);
-                    continue;
-                }
-                t.pid = pid;
-                let mut seen = Seen::default();
-                t.kill_wall_us = realtime_ns() / 1000;
-                t.kill_mono_ns = monotonic_ns();
-                // SAFETY: kill(2) with a pid read from the process's own status report.
-                unsafe {
-                    libc::kill(pid as i32, sig);
-                }
-                let end = t.kill_mono_ns + 200_000_000;
-                while monotonic_ns() < end {
-                    obs.drain(t.kill_mono_ns, &mut seen, None);
-                    std::thread::sleep(Duration::from_micros(200));
-                }
-                let k = t.kill_mono_ns as f64;
-                if role == "watchdog" {
-                    t.detect_ms = seen.quick_stop_ns.map(|n| (n as f64 - k) / 1e6);
-                    t.quick_stop_ms = t.detect_ms;
-                } else if role == "can-egress" {
-                    t.detect_ms = seen.permit_withdrawn_ns.map(|n| (n as f64 - k) / 1e6);
-                    t.quick_stop_ms = seen.emcy_ns.map(|n| (n as f64 - k) / 1e6);
-                    t.by_drive_fault = true;
-                } else {
-                    t.watchdog_ms = seen.permit_withdrawn_ns.map(|n| (n as f64 - k) / 1e6);
-                    t.quick_stop_ms = seen.quick_stop_ns.map(|n| (n as f64 - k) / 1e6);
-                    t.detect_ms = match (t.watchdog_ms, t.quick_stop_ms) {
-                        (Some(a), Some(b)) => Some(a.min(b)),
-                        (a, b) => a.or(b),
-                    };
-                }
-                if role == "can-egress" {
-                    t.watchdog_ms = t.detect_ms;
-                }
-                if sig == libc::SIGSTOP {
-                    // A hung process is treated as dead: kill it so the launcher restarts it.
-                    // SAFETY: as above.
-                    unsafe {
-                        libc::kill(pid as i32, libc::SIGKILL);
-                    }
-                }
-                // Recovery: a new process, then the operator resets and engages.
-                let end = monotonic_ns() + 10_000_000_000;
-                let mut restarted = false;
-                while monotonic_ns() < end {
-                    if obs.pid_of(role).is_some_and(|(p, _)| p != pid) {
-                        restarted = true;
-                        break;
-                    }
-                    std::thread::sleep(Duration::from_millis(20));
-                }
-                if !restarted {
-                    t.failure = Some("not restarted within 10 s".into());
-                    trials.push(t);
-                    continue;
-                }
-                let mut js = Vec::new();
-                match obs.wait_moving(Duration::from_secs(15)) {
-                    Ok(()) => {
-                        t.recovered = true;
-                        t.resumed_wall_us = Some(realtime_ns() / 1000);
-                        let end = monotonic_ns() + 1_000_000_000;
-                        let mut seen = Seen::default();
-                        while monotonic_ns() < end {
-                            obs.drain(u64::MAX, &mut seen, Some(&mut js));
-                            std::thread::sleep(Duration::from_millis(1));
-                        }
-                        t.first_motion_ratio = Some(step_ratio(&js, &lim));
-                    }
-                    Err(e) => t.failure = Some(format!("no recovery: {e:#}")),
-                }
-                let _ = writeln!(
+                let t = one_trial(
+                    &mut obs,
+                    cfg,
+                    role,
+                    signal,
+                    *sig,
+                    args.pause_ms,
+                    &lim,
+                    &mut next_rand,
                     log,
-                    "{role:<11} {signal:<4} pid {pid:<7} detect {:>7} ms  watchdog {:>7} ms  quick stop {:>7} ms  recovered {}{}",
-                    t.detect_ms.map_or("-".into(), |v| format!("{v:.2}")),
-                    t.watchdog_ms.map_or("-".into(), |v| format!("{v:.2}")),
-                    t.quick_stop_ms.map_or("-".into(), |v| format!("{v:.2}")),
-                    t.recovered,
-                    t.failure
-                        .as_ref()
-                        .map_or(String::new(), |f| format!("  FAILED: {f}")),
                 );
                 trials.push(t);
             }
@@ -456,14 +599,24 @@ pub fn run_trials(
     Ok(trials)
 }
 
-/// Whether a trial met the requirements: detection within 5 ms, quick stop within 10 ms,
-/// recovery, and a first motion within the velocity limits.
-pub fn trial_ok(t: &Trial) -> bool {
-    t.failure.is_none()
+/// Whether a trial met the requirements: detection (the hold) within 5 ms, recovery, a first
+/// motion within the velocity limits; a kill or a hang latched and quick-stopped within
+/// `watchdog.latch_after_ms` + 10 ms; a pause shorter than `watchdog.latch_after_ms` held
+/// without a latch or a quick stop.
+pub fn trial_ok(t: &Trial, cfg: &Config) -> bool {
+    let latch_ms = f64::from(cfg.watchdog.latch_after_ms);
+    let common = t.failure.is_none()
         && t.recovered
         && t.detect_ms.is_some_and(|d| d <= 5.0)
-        && t.quick_stop_ms.is_some_and(|q| q <= 10.0)
-        && t.first_motion_ratio.is_some_and(|r| r <= 1.0 + 1e-6)
+        && t.first_motion_ratio.is_some_and(|r| r <= 1.0 + 1e-6);
+    if let Some(p) = t.pause_ms {
+        // Shorter than the latch threshold: a hold, never a latch or a quick stop.
+        common && (p as f64 >= latch_ms || (!t.latched && t.quick_stop_ms.is_none()))
+    } else {
+        common
+            && (t.latched || t.role == "watchdog")
+            && t.quick_stop_ms.is_some_and(|q| q <= latch_ms + 10.0)
+    }
 }
 
 /// `microhand chaos`: runs the trials and prints the table. Returns true when all passed.
@@ -481,7 +634,7 @@ pub fn run(args: &ChaosArgs, cfg: &Config, out: &mut dyn std::io::Write) -> anyh
         let ts: Vec<&Trial> = trials.iter().filter(|t| t.role == role).collect();
         let mut d: Vec<f64> = ts.iter().filter_map(|t| t.detect_ms).collect();
         let mut q: Vec<f64> = ts.iter().filter_map(|t| t.quick_stop_ms).collect();
-        let fails = ts.iter().filter(|t| !trial_ok(t)).count();
+        let fails = ts.iter().filter(|t| !trial_ok(t, cfg)).count();
         all_ok &= fails == 0;
         let fmt = |v: &mut Vec<f64>| {
             if v.is_empty() {

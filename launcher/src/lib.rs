@@ -4,11 +4,13 @@
 //!   runtime's, `microhand-runtime`; their computation the service libraries');
 //! * [`supervisor`]: `microhand up`, starting, watching and stopping the pipeline;
 //! * [`console`]: `microhand status` and `microhand cmd`;
+//! * [`availability`]: the safety summary (holds, latches, availability) of status and up;
 //! * [`record`]: `microhand record` (the flight recorder) and `microhand export`;
 //! * [`hmi`]: `microhand console`, the surgeon's terminal console;
 //! * [`doctor`]: `microhand doctor`, whether this host can run a configuration;
 //! * [`kinematics_cli`], [`stability_cli`]: the offline tools.
 
+pub mod availability;
 pub mod bench;
 pub mod chaos;
 pub mod console;

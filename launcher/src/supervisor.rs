@@ -431,7 +431,21 @@ pub fn up(args: &UpArgs) -> anyhow::Result<i32> {
     if let Some(f) = &failed {
         tracing::error!("{f}");
     }
+    // The run's safety summary, read while the watchdog still publishes.
+    let summary = if iceoryx2 {
+        ipc::node(&prefix, &format!("up-summary-{}", std::process::id()))
+            .ok()
+            .and_then(|n| crate::availability::read(&n, &prefix, Duration::from_millis(200)).ok())
+            .flatten()
+            .map(|s| crate::availability::Summary::of(&s))
+    } else {
+        None
+    };
     let results = stop_all(&mut running);
+    if let Some(s) = &summary {
+        tracing::info!(summary = %s, "end of run");
+        println!("{s}");
+    }
     if iceoryx2 {
         let cleaned = ipc::remove_stale(&prefix);
         if cleaned > 0 {

@@ -320,7 +320,7 @@ pub struct DriveFeedback {
 #[derive(
     Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Serialize, Deserialize, JsonSchema,
 )]
-#[type_name("microhand::FeedbackSample::v2")]
+#[type_name("microhand::FeedbackSample::v3")]
 #[repr(C)]
 pub struct FeedbackSample {
     /// Header of the motor command this cycle answered.
@@ -335,9 +335,11 @@ pub struct FeedbackSample {
     pub all_enabled: u8,
     /// 1 when a quick stop was commanded this cycle.
     pub quick_stop: u8,
+    /// 1 when Halt (controlword bit 8, a hold) was commanded this cycle.
+    pub halted: u8,
     /// Padding.
     #[serde(skip)]
-    pub _pad: [u8; 5],
+    pub _pad: [u8; 4],
 }
 
 /// Operating mode published by the watchdog.

@@ -355,18 +355,29 @@ pub fn snapshot(cfg: &Config) -> anyhow::Result<Vec<ProcessRow>> {
 }
 
 /// `microhand status [--json]`: prints the table once. Returns whether every process is alive.
+/// With the watchdog's safety summary (holds, latches, availability; `null` in JSON when no
+/// watchdog publishes).
 pub fn status(cfg: &Config, json: bool, out: &mut dyn std::io::Write) -> anyhow::Result<bool> {
     let rows = snapshot(cfg)?;
     let all_alive = rows.iter().all(|r| r.state == ProcState::Alive);
+    let prefix = &cfg.pipeline.service_prefix;
+    let node = ipc::node(prefix, &format!("status-safety-{}", std::process::id()))?;
+    let safety = crate::availability::read(&node, prefix, std::time::Duration::from_millis(200))?
+        .map(|s| crate::availability::Summary::of(&s));
     if json {
         let v = serde_json::json!({
             "prefix": cfg.pipeline.service_prefix,
             "all_alive": all_alive,
             "processes": rows,
+            "safety": safety,
         });
         writeln!(out, "{}", serde_json::to_string(&v)?)?;
     } else {
         write_table(&rows, out)?;
+        match &safety {
+            Some(s) => writeln!(out, "\n{s}")?,
+            None => writeln!(out, "\nsafety: no watchdog state")?,
+        }
     }
     Ok(all_alive)
 }

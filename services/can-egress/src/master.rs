@@ -783,6 +783,7 @@ impl Egress {
         fb.moving = u8::from(moving);
         fb.all_enabled = u8::from(all_enabled);
         fb.quick_stop = u8::from(quick_stop);
+        fb.halted = u8::from(halt);
         report.phase = self.phase;
         out.report = report;
     }

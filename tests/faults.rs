@@ -21,9 +21,13 @@ use std::time::Duration;
 
 const DEFAULT: &str = include_str!("../config/microhand-a.toml");
 
-/// Loose functional bound on detection and quick stop, ms (the requirement, 5 and 10 ms, is
+/// Loose functional bound on detection (the hold) and, beyond `watchdog.latch_after_ms`
+/// (30 ms), on the quick stop, ms (the requirements, 5 ms and latch_after_ms + 10 ms, are
 /// measured by `microhand chaos`, not asserted in a timed test).
 const REACTION_BOUND_MS: f64 = 50.0;
+/// `watchdog.latch_after_ms` of the default configuration: a kill or a hang latches (quick
+/// stop) after it, a shorter stall is a hold (Halt).
+const LATCH_AFTER_MS: f64 = 30.0;
 
 fn up(t: &TestEnv, config: &std::path::Path, log: &std::path::Path) -> Proc {
     let mut c = Command::new(env!("CARGO_BIN_EXE_microhand"));
@@ -76,12 +80,21 @@ fn every_process_killed_or_frozen_is_detected_and_stopped_safely() {
     let p = up(&t, &config, &log);
     let report = t.path("chaos.json");
     let mut c = Command::new(env!("CARGO_BIN_EXE_microhand"));
-    c.args(["chaos", "--trials", "2", "--seed", "7", "--config"])
-        .arg(&config)
-        .arg("--prefix")
-        .arg(&t.prefix)
-        .arg("--json")
-        .arg(&report);
+    c.args([
+        "chaos",
+        "--trials",
+        "2",
+        "--seed",
+        "7",
+        "--signals",
+        "kill,stop",
+        "--config",
+    ])
+    .arg(&config)
+    .arg("--prefix")
+    .arg(&t.prefix)
+    .arg("--json")
+    .arg(&report);
     let (st, out, err) = run(c, None, Duration::from_secs(600));
     let mut p = p;
     p.signal(libc::SIGTERM);
@@ -120,7 +133,10 @@ fn every_process_killed_or_frozen_is_detected_and_stopped_safely() {
             .as_f64()
             .unwrap_or_else(|| panic!("{what}: no quick stop\n{out}"));
         assert!(d <= REACTION_BOUND_MS, "{what}: detected after {d} ms");
-        assert!(q <= REACTION_BOUND_MS, "{what}: quick stop after {q} ms");
+        assert!(
+            q <= LATCH_AFTER_MS + REACTION_BOUND_MS,
+            "{what}: quick stop after {q} ms"
+        );
         let r = x["first_motion_ratio"].as_f64().unwrap();
         assert!(
             r <= 1.0 + 1e-6,
@@ -134,8 +150,9 @@ fn every_process_killed_or_frozen_is_detected_and_stopped_safely() {
 
     // The CAN log: a sample already in flight when the fault struck (produced before it) may
     // still reach the bus within IN_FLIGHT_US; from then until the operator's reset (at least
-    // 20 ms later) every RPDO quick-stops the drive (0x02) or repeats the target sent before:
-    // nothing new is computed from data older than the fault and sent as motion.
+    // 100 ms later) every RPDO halts (0x010F, the hold) or quick-stops (0x02, the latch) the
+    // drive, or repeats the target sent before: nothing new is computed from data older than
+    // the fault and sent as motion.
     const IN_FLIGHT_US: u64 = 2_000;
     let text = std::fs::read_to_string(&log).unwrap();
     let frames = rpdos(&text);
@@ -151,11 +168,11 @@ fn every_process_killed_or_frozen_is_detected_and_stopped_safely() {
             };
             for &(tt, cw, target) in v
                 .iter()
-                .filter(|(tt, _, _)| *tt >= from && *tt < kill + 20_000)
+                .filter(|(tt, _, _)| *tt >= from && *tt < kill + 100_000)
             {
                 if cw == 0x02 {
                     quick_stops += 1;
-                } else if cw == 0x0F {
+                } else if cw == 0x0F || cw == 0x010F {
                     assert_eq!(
                         target,
                         last_target,

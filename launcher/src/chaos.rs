@@ -508,7 +508,7 @@ fn one_trial(
                 obs.drain(u64::MAX, &mut seen, Some(&mut js));
                 std::thread::sleep(Duration::from_millis(1));
             }
-            t.first_motion_ratio = Some(step_ratio(&js, &lim));
+            t.first_motion_ratio = Some(step_ratio(&js, lim));
         }
         Err(e) => t.failure = Some(format!("no recovery: {e:#}")),
     }

@@ -601,7 +601,8 @@ pub fn run_trials(
 
 /// Whether a trial met the requirements: detection (the hold) within 5 ms, recovery, a first
 /// motion within the velocity limits; a kill or a hang latched and quick-stopped within
-/// `watchdog.latch_after_ms` + 10 ms; a pause shorter than `watchdog.latch_after_ms` held
+/// `watchdog.latch_after_ms` + 10 ms (the drives' SYNC-loss fault within their timeout + 10 ms
+/// when the egress itself is attacked); a pause shorter than `watchdog.latch_after_ms` held
 /// without a latch or a quick stop.
 pub fn trial_ok(t: &Trial, cfg: &Config) -> bool {
     let latch_ms = f64::from(cfg.watchdog.latch_after_ms);
@@ -613,9 +614,17 @@ pub fn trial_ok(t: &Trial, cfg: &Config) -> bool {
         // Shorter than the latch threshold: a hold, never a latch or a quick stop.
         common && (p as f64 >= latch_ms || (!t.latched && t.quick_stop_ms.is_none()))
     } else {
+        // Without the egress the drives stop themselves on SYNC loss, after their timeout
+        // (above the latch threshold, so that a transient never faults them).
+        let bound_ms = if t.by_drive_fault {
+            f64::from(cfg.drive_sim.sync_timeout_cycles) * f64::from(cfg.pipeline.cycle_period_us)
+                / 1000.0
+        } else {
+            latch_ms
+        } + 10.0;
         common
             && (t.latched || t.role == "watchdog")
-            && t.quick_stop_ms.is_some_and(|q| q <= latch_ms + 10.0)
+            && t.quick_stop_ms.is_some_and(|q| q <= bound_ms)
     }
 }
 

@@ -636,8 +636,12 @@ pub fn run(args: &ChaosArgs, cfg: &Config, out: &mut dyn std::io::Write) -> anyh
         "\n{:<11} {:>6} {:>26} {:>26} {:>8}",
         "process", "trials", "detection ms min/med/max", "quick stop ms min/med/max", "failures"
     )?;
-    let mut roles: Vec<&str> = trials.iter().map(|t| t.role.as_str()).collect();
-    roles.dedup();
+    let mut roles: Vec<&str> = Vec::new();
+    for t in &trials {
+        if !roles.contains(&t.role.as_str()) {
+            roles.push(t.role.as_str());
+        }
+    }
     let mut all_ok = true;
     for role in roles {
         let ts: Vec<&Trial> = trials.iter().filter(|t| t.role == role).collect();

@@ -19,9 +19,13 @@ use std::collections::HashMap;
 use std::process::Command;
 use std::time::Duration;
 
-/// Loose functional bound on detection and quick stop, ms (the requirement, 5 and 10 ms, is
+/// Loose functional bound on detection (the hold) and, beyond `watchdog.latch_after_ms`
+/// (30 ms), on the quick stop, ms (the requirements, 5 ms and latch_after_ms + 10 ms, are
 /// measured by `microhand chaos`, not asserted in a timed test).
 const REACTION_BOUND_MS: f64 = 50.0;
+/// `watchdog.latch_after_ms` of the default configuration: a kill or a hang latches (quick
+/// stop) after it, a shorter stall is a hold (Halt).
+const LATCH_AFTER_MS: f64 = 30.0;
 
 fn up(t: &TestEnv, config: &std::path::Path, log: &std::path::Path) -> Proc {
     let mut c = Command::new(env!("CARGO_BIN_EXE_microhand"));
@@ -71,12 +75,21 @@ fn every_process_killed_or_frozen_is_detected_and_stopped_safely() {
     let p = up(&t, &config, &log);
     let report = t.path("chaos.json");
     let mut c = Command::new(env!("CARGO_BIN_EXE_microhand"));
-    c.args(["chaos", "--trials", "2", "--seed", "7", "--config"])
-        .arg(&config)
-        .arg("--prefix")
-        .arg(&t.prefix)
-        .arg("--json")
-        .arg(&report);
+    c.args([
+        "chaos",
+        "--trials",
+        "2",
+        "--seed",
+        "7",
+        "--signals",
+        "kill,stop",
+        "--config",
+    ])
+    .arg(&config)
+    .arg("--prefix")
+    .arg(&t.prefix)
+    .arg("--json")
+    .arg(&report);
     let (st, out, err) = run(c, None, Duration::from_secs(600));
     let mut p = p;
     p.signal(libc::SIGTERM);
@@ -115,7 +128,10 @@ fn every_process_killed_or_frozen_is_detected_and_stopped_safely() {
             .as_f64()
             .unwrap_or_else(|| panic!("{what}: no quick stop\n{out}"));
         assert!(d <= REACTION_BOUND_MS, "{what}: detected after {d} ms");
-        assert!(q <= REACTION_BOUND_MS, "{what}: quick stop after {q} ms");
+        assert!(
+            q <= LATCH_AFTER_MS + REACTION_BOUND_MS,
+            "{what}: quick stop after {q} ms"
+        );
         let r = x["first_motion_ratio"].as_f64().unwrap();
         assert!(
             r <= 1.0 + 1e-6,
@@ -130,9 +146,9 @@ fn every_process_killed_or_frozen_is_detected_and_stopped_safely() {
     // The CAN log: a sample already in flight when the fault struck (produced before it) may
     // still reach the bus, and a permit received just before it is honoured for
     // `can.permit_max_age_cycles` egress cycles, the last of which may end a cycle later; from
-    // then until the operator's reset (at least 20 ms later) every RPDO quick-stops the drive
-    // (0x02) or repeats the target sent before: nothing is sent as new motion on a stale permit
-    // or from data older than the fault.
+    // then until the operator's reset (at least 100 ms later) every RPDO halts (0x010F, the
+    // hold) or quick-stops (0x02, the latch) the drive, or repeats the target sent before:
+    // nothing is sent as new motion on a stale permit or from data older than the fault.
     let cfg = microhand_types::config::Config::default_description().unwrap();
     let in_flight_us: u64 =
         u64::from(cfg.can.permit_max_age_cycles + 1) * u64::from(cfg.pipeline.cycle_period_us);
@@ -150,11 +166,11 @@ fn every_process_killed_or_frozen_is_detected_and_stopped_safely() {
             };
             for &(tt, cw, target) in v
                 .iter()
-                .filter(|(tt, _, _)| *tt >= from && *tt < kill + 20_000)
+                .filter(|(tt, _, _)| *tt >= from && *tt < kill + 100_000)
             {
                 if cw == 0x02 {
                     quick_stops += 1;
-                } else if cw == 0x0F {
+                } else if cw == 0x0F || cw == 0x010F {
                     assert_eq!(
                         target,
                         last_target,

@@ -538,7 +538,9 @@ pub fn up(args: &UpArgs) -> anyhow::Result<i32> {
     let results = stop_all(&mut running);
     if let Some(s) = &summary {
         tracing::info!(summary = %s, "end of run");
-        println!("{s}");
+        // A closed stdout (`up | head -1`) must not turn a clean run into a failed one.
+        let mut out = std::io::stdout().lock();
+        let _ = writeln!(out, "{s}").and_then(|()| out.flush());
     }
     if iceoryx2 {
         let cleaned = ipc::remove_stale(&prefix);

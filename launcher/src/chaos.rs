@@ -458,21 +458,7 @@ fn one_trial(
     if pause {
         // A transient: the pipeline resumes by itself (teleop re-anchors), or, when the pause
         // latched (longer than latch_after_ms), after the operator's reset and engagement.
-        let mut js = Vec::new();
-        match obs.wait_moving(Duration::from_secs(15)) {
-            Ok(()) => {
-                t.recovered = true;
-                t.resumed_wall_us = Some(realtime_ns() / 1000);
-                let end = monotonic_ns() + 1_000_000_000;
-                let mut seen = Seen::default();
-                while monotonic_ns() < end {
-                    obs.drain(u64::MAX, &mut seen, Some(&mut js));
-                    std::thread::sleep(Duration::from_millis(1));
-                }
-                t.first_motion_ratio = Some(step_ratio(&js, lim));
-            }
-            Err(e) => t.failure = Some(format!("no recovery: {e:#}")),
-        }
+        await_recovery(obs, &mut t, lim);
         log_trial(log, &t, cfg);
         return t;
     }
@@ -497,6 +483,14 @@ fn one_trial(
         t.failure = Some("not restarted within 10 s".into());
         return t;
     }
+    await_recovery(obs, &mut t, lim);
+    log_trial(log, &t, cfg);
+    t
+}
+
+/// Waits until the slave moves again (15 s at most), then watches its joints for a second:
+/// the trial's recovery and the largest first-motion step against the velocity limit.
+fn await_recovery(obs: &mut Observer, t: &mut Trial, lim: &[f64; 6]) {
     let mut js = Vec::new();
     match obs.wait_moving(Duration::from_secs(15)) {
         Ok(()) => {
@@ -512,8 +506,6 @@ fn one_trial(
         }
         Err(e) => t.failure = Some(format!("no recovery: {e:#}")),
     }
-    log_trial(log, &t, cfg);
-    t
 }
 
 /// Runs the trials against the running pipeline of `cfg`; returns every trial.

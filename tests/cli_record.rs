@@ -279,6 +279,6 @@ fn up_record_writes_every_topic_of_the_running_pipeline() {
         v["schemas"]["/master/left"],
         "microhand::MasterArmMessage::v1"
     );
-    assert_eq!(v["schemas"]["/safety"], "microhand::SafetySample::v2");
+    assert_eq!(v["schemas"]["/safety"], "microhand::SafetySample::v3");
     t.assert_no_ipc_left();
 }

@@ -835,3 +835,25 @@ fn pipeline_sources_cover_every_topic() {
         ]
     );
 }
+
+#[test]
+fn whole_sample_schemas_carry_the_sample_type_version() {
+    use iceoryx2::prelude::ZeroCopySend;
+    use microhand_types::sample::{CanBatch, ProcessStatus, SafetySample, UserCommand};
+    // SAFETY: type_name only returns the static name given by `#[type_name]`.
+    let names = unsafe {
+        [
+            (Kind::Safety, SafetySample::type_name()),
+            (Kind::Command, UserCommand::type_name()),
+            (Kind::Status, ProcessStatus::type_name()),
+            (Kind::CanTx, CanBatch::type_name()),
+        ]
+    };
+    for (kind, name) in names {
+        assert_eq!(
+            kind.schema_name(),
+            name,
+            "{kind:?}: bump the schema with the sample"
+        );
+    }
+}

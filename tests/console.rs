@@ -315,7 +315,7 @@ fn the_console_shows_the_pipeline_and_its_keys_command_it() {
     let before_reset = wall_us();
     c.keys(&["r"]);
     c.wait_for("the reset", Duration::from_secs(10), &|| p.stderr(), |s| {
-        s.contains("MOTION PERMITTED (gen 1)") && s.contains("reset: generation 1")
+        s.contains("MOTION PERMITTED (gen 1") && s.contains("reset: generation 1")
     });
     // Re-engagement from the console: clutch on, then off (an operator's press and release).
     c.keys(&["c"]);

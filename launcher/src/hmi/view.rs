@@ -153,9 +153,25 @@ fn draw_banner(f: &mut Frame, area: Rect, m: &Model) {
                 if s.console_clutch == 1 {
                     extra.push_str(", console clutch held");
                 }
+                if s.holds > 0 {
+                    extra.push_str(&format!(", {} holds", s.holds));
+                }
+                if s.engaged_cycles > 0 {
+                    let pct = 100.0 * s.engaged_permitted_cycles as f64 / s.engaged_cycles as f64;
+                    extra.push_str(&format!(", availability {pct:.2} %"));
+                }
                 (
                     format!("MOTION PERMITTED ({gen_}{extra})"),
                     Style::default().fg(Color::Black).bg(Color::Green),
+                )
+            } else if s.hold == 1 {
+                (
+                    format!(
+                        "HOLD (not latched): {} -- drives halted, resumes by itself ({gen_}, hold {})",
+                        reasons.join(", "),
+                        s.holds
+                    ),
+                    Style::default().fg(Color::Black).bg(Color::Yellow),
                 )
             } else {
                 let mut why = reasons.join(", ");
@@ -1007,6 +1023,36 @@ mod tests {
             s.contains("largest stable Kp 1.900") && s.contains("motion scale Kp"),
             "{s}"
         );
+    }
+
+    #[test]
+    fn a_hold_is_shown_as_a_hold_and_the_permit_with_holds_and_availability() {
+        let mut m = model();
+        m.on_safety(
+            &SafetySample {
+                hold: 1,
+                reason: microhand_types::sample::reason::STAGE_LATE,
+                holds: 4,
+                ..SafetySample::default()
+            },
+            1,
+            1,
+        );
+        let s = screen(&m, Page::Overview, 200, 60);
+        assert!(s.contains("HOLD (not latched): stage_late"), "{s}");
+        m.on_safety(
+            &SafetySample {
+                motion_permitted: 1,
+                holds: 4,
+                engaged_cycles: 10_000,
+                engaged_permitted_cycles: 9_990,
+                ..SafetySample::default()
+            },
+            2,
+            2,
+        );
+        let s = screen(&m, Page::Overview, 200, 60);
+        assert!(s.contains("4 holds, availability 99.90 %"), "{s}");
     }
 
     #[test]

@@ -253,6 +253,9 @@ struct Logged {
     frame: CanFrame,
 }
 
+/// Bytes of whole log lines gathered before one write.
+const LOG_CHUNK_BYTES: usize = 8192;
+
 /// The candump log: frames go through a bounded queue to a writer thread; when it falls behind,
 /// lines are dropped and counted, never waited for.
 struct CanLog {
@@ -278,15 +281,33 @@ impl CanLog {
             .name("mh-can-log".into())
             .spawn(move || {
                 use std::io::Write;
-                let mut w = std::io::BufWriter::new(file);
-                for l in rx {
+                // Whole lines only reach the file (one `write` of complete lines, O_APPEND):
+                // a killed egress leaves no torn line for its restarted successor to append to.
+                let mut file = file;
+                let mut buf: Vec<u8> = Vec::with_capacity(LOG_CHUNK_BYTES + 128);
+                loop {
+                    let l = match rx.recv_timeout(std::time::Duration::from_millis(50)) {
+                        Ok(l) => l,
+                        Err(mpsc::RecvTimeoutError::Timeout) => {
+                            if !buf.is_empty() {
+                                let _ = file.write_all(&buf);
+                                buf.clear();
+                            }
+                            continue;
+                        }
+                        Err(mpsc::RecvTimeoutError::Disconnected) => break,
+                    };
                     let iface = interfaces
                         .get(usize::from(l.bus))
                         .map(String::as_str)
                         .unwrap_or("?");
-                    let _ = crate::candump::write_line(&mut w, l.wall_ns, iface, &l.frame);
+                    let _ = crate::candump::write_line(&mut buf, l.wall_ns, iface, &l.frame);
+                    if buf.len() >= LOG_CHUNK_BYTES {
+                        let _ = file.write_all(&buf);
+                        buf.clear();
+                    }
                 }
-                let _ = w.flush();
+                let _ = file.write_all(&buf);
             })
             .map_err(|e| IoError::Device {
                 what: "CAN log thread".into(),

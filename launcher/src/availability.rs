@@ -1,6 +1,6 @@
 //! The safety summary of a run, from the watchdog's [`SafetySample`]: the state (permitted,
 //! hold, latched), holds (count, total, longest), latches with their causes, and availability,
-//! the share of engaged cycles in which motion was permitted. Shown by `microhand status`
+//! the share of engaged cycles in which motion was permitted and reached the drives. Shown by `microhand status`
 //! (text and `--json`) and at the end of `microhand up`.
 //!
 //! ```
@@ -112,7 +112,7 @@ impl std::fmt::Display for Summary {
         match self.availability_pct {
             Some(p) => write!(
                 f,
-                "; availability {p:.2} % ({} of {} engaged cycles permitted)",
+                "; availability {p:.2} % ({} of {} engaged cycles with motion)",
                 self.engaged_permitted_cycles, self.engaged_cycles
             ),
             None => write!(f, "; availability - (never engaged)"),

@@ -460,7 +460,8 @@ pub struct SafetySample {
     pub hold_longest_us: u64,
     /// Pipeline cycles (watchdog time / cycle period) in which teleoperation was engaged.
     pub engaged_cycles: u64,
-    /// Of those, the cycles in which motion was permitted (availability = this / engaged).
+    /// Of those, the cycles in which motion was permitted and reached the drives (not halted by
+    /// the CAN egress on a stale permit or command): availability = this / engaged.
     pub engaged_permitted_cycles: u64,
     /// E-stop latches since start.
     pub latches: u32,

@@ -19,7 +19,8 @@
 //!   configuration).
 //!
 //! The sample carries the hold statistics (count, total, longest) and the availability
-//! counters: engaged cycles, and engaged cycles with motion permitted.
+//! counters: engaged cycles, and engaged cycles with motion permitted and not halted by the
+//! CAN egress (which halts on its own when the permit or command reaching it is stale).
 //!
 //! Priorities, most conservative first:
 //! * an e-stop (command or fault) wins over everything and stays latched until `reset`;
@@ -75,6 +76,10 @@ pub struct Observation {
     pub drive_late: bool,
     /// An arm is engaged (the teleop stage's latest targets): orientation-mode changes wait.
     pub engaged: bool,
+    /// The CAN egress reports the drives halted (CiA 402 Halt) in its newest feedback: no motion
+    /// reaches them even if this watchdog permits it (the egress found the permit or the command
+    /// stale). Not a cause of anything here; counted against availability.
+    pub drives_halted: bool,
 }
 
 /// A state change to log (no allocation in the cycle).
@@ -326,6 +331,7 @@ pub struct Watchdog {
     latches: u32,
     latch_causes: u32,
     last_permitted: bool,
+    last_drives_halted: bool,
     max_stable_scale: f64,
     grip_range: [f64; 2],
     tremor_range: [f64; 2],
@@ -374,6 +380,7 @@ impl Watchdog {
             latches: 0,
             latch_causes: 0,
             last_permitted: false,
+            last_drives_halted: false,
             max_stable_scale: microhand_teleop::stability::max_stable_scale(&cfg.stability),
             grip_range: cfg.teleop.grip_amplitude_range,
             tremor_range: cfg.teleop.tremor_filter_cutoff_range_hz,
@@ -681,11 +688,13 @@ impl Watchdog {
             self.permitted = permitted;
         }
         // Availability: the time since the last tick is attributed to the previous tick's state.
+        // Available = permitted here and not halted by the egress (which halts on its own when
+        // the permit or the command reaching it is stale): the motion the drives really got.
         if let Some(last) = self.last_step_ns {
             let dt = now_ns.saturating_sub(last);
             if self.was_engaged {
                 self.engaged_ns = self.engaged_ns.saturating_add(dt);
-                if self.last_permitted {
+                if self.last_permitted && !self.last_drives_halted {
                     self.engaged_permitted_ns = self.engaged_permitted_ns.saturating_add(dt);
                 }
             }
@@ -693,6 +702,7 @@ impl Watchdog {
         self.last_step_ns = Some(now_ns);
         self.was_engaged = obs.engaged;
         self.last_permitted = permitted;
+        self.last_drives_halted = obs.drives_halted;
         let h = &self.holds;
         self.seq += 1;
         let s = SafetySample {
@@ -1037,6 +1047,28 @@ mod tests {
         // 10 late ticks, then fresh: permitted again at the resume_after_cycles-th fresh tick.
         assert_eq!(lost, 10 + u64::from(c.watchdog.resume_after_cycles) - 1);
         assert_eq!(last.hold_total_us, lost * cycle / 1000);
+    }
+
+    #[test]
+    fn cycles_the_egress_halted_the_drives_are_not_available_though_permitted() {
+        let c = cfg();
+        let cycle = c.cycle_ns();
+        let mut w = Watchdog::new(&c);
+        let mut t = 0;
+        let mut last = SafetySample::default();
+        // 1000 engaged cycles, the egress reporting its drives halted in 4 of them (a stale
+        // permit at the egress): permitted throughout, no hold, 4 cycles not available.
+        for k in 0..1001u64 {
+            t += cycle;
+            let mut obs = fresh(t);
+            obs.engaged = true;
+            obs.drives_halted = (300..304).contains(&k);
+            last = w.step(&obs, t).0;
+        }
+        assert_eq!(last.motion_permitted, 1);
+        assert_eq!(last.holds, 0);
+        assert_eq!(last.engaged_cycles, 1000);
+        assert_eq!(last.engaged_cycles - last.engaged_permitted_cycles, 4);
     }
 
     #[test]

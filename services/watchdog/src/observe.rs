@@ -157,6 +157,7 @@ impl Observer {
             self.enabled_once |= fb.all_enabled == 1;
             self.obs.drive_fault = cause.is_some();
             self.obs.drive_late = late;
+            self.obs.drives_halted = fb.halted == 1;
             self.cause = cause;
         }
         if let Some(n) = seen.nodes {

@@ -399,8 +399,12 @@ fn halt_on_a_withdrawn_or_stale_permit_then_resume_without_jump() {
     t.iter_mut().for_each(|x| *x += 20);
     let c = rig.cmd(t);
     rig.cycle(c, Rig::permit());
-    // Permit too old (permit_max_age_cycles = 2), then withdrawn: Halt at the frozen target,
-    // even though the command moves on.
+    // Permit one cycle older than can.permit_max_age_cycles, then withdrawn: Halt at the frozen
+    // target, even though the command moves on.
+    let max_age = Config::default_description()
+        .unwrap()
+        .can
+        .permit_max_age_cycles;
     let mut ahead = t;
     ahead.iter_mut().for_each(|x| *x += 10);
     let c = rig.cmd(ahead);
@@ -409,7 +413,7 @@ fn halt_on_a_withdrawn_or_stale_permit_then_resume_without_jump() {
         Some(Permit {
             motion_permitted: true,
             latched: false,
-            age_cycles: 3,
+            age_cycles: max_age + 1,
         }),
     );
     assert!(!out.report.permit_ok);

@@ -17,7 +17,10 @@
 //! engages with the console clutch, and checks that the first motion stays within the joint
 //! velocity limits. It prints a table per role: trials, detection and quick-stop times
 //! (min / median / max) and failures. `--soak SECONDS` instead attacks random processes with
-//! random signals until the time is up, reporting every trial.
+//! random signals until the time is up, reporting every trial. A soak keeps within the
+//! launcher's restart budget (`supervision.max_restarts` per `supervision.restart_window_s`):
+//! a kill or a hang of a process that used its budget is replaced by a pause of the same
+//! process (a restart beyond the budget stops the run, by design: [`soak_pick`]).
 
 use anyhow::{Context, bail};
 use microhand_types::config::{Config, RestartPolicy};
@@ -552,9 +555,33 @@ pub fn run_trials(
             bail!("--soak must be a positive number of seconds");
         }
         let end = monotonic_ns() + (secs * 1e9) as u64;
+        let window_ns = (cfg.supervision.restart_window_s * 1e9) as u64;
+        let mut restarts: Vec<(usize, u64)> = Vec::new();
+        let pause = sigs.iter().position(|(s, _)| s == "pause");
         while monotonic_ns() < end {
-            let role = &roles[(next_rand() % roles.len() as u64) as usize];
-            let (signal, sig) = &sigs[(next_rand() % sigs.len() as u64) as usize];
+            let now = monotonic_ns();
+            let r = (next_rand() % roles.len() as u64) as usize;
+            let k = (next_rand() % sigs.len() as u64) as usize;
+            let restarting = sigs[k].0 != "pause";
+            let Some(k) = soak_pick(
+                &restarts,
+                r,
+                k,
+                restarting,
+                pause,
+                now,
+                window_ns,
+                cfg.supervision.max_restarts,
+            ) else {
+                // Budget used and no pause to replace the signal with: wait for the window.
+                std::thread::sleep(Duration::from_millis(200));
+                continue;
+            };
+            if sigs[k].0 != "pause" {
+                restarts.push((r, now));
+            }
+            let role = &roles[r];
+            let (signal, sig) = &sigs[k];
             let t = one_trial(
                 &mut obs,
                 cfg,
@@ -589,6 +616,35 @@ pub fn run_trials(
         }
     }
     Ok(trials)
+}
+
+/// The signal a soak sends to role `role` at `now_ns`: `signal` (an index of the signals),
+/// unless it restarts the process (`restarting`: kill, or a hang ended by a kill) and the role
+/// already had `max_restarts` restarts within `window_ns` (`restarts`: (role, time) of this
+/// soak's kills and hangs); then the pause (`pause`), or None when pauses are not attacked.
+#[allow(clippy::too_many_arguments)]
+pub fn soak_pick(
+    restarts: &[(usize, u64)],
+    role: usize,
+    signal: usize,
+    restarting: bool,
+    pause: Option<usize>,
+    now_ns: u64,
+    window_ns: u64,
+    max_restarts: u32,
+) -> Option<usize> {
+    if !restarting {
+        return Some(signal);
+    }
+    let used = restarts
+        .iter()
+        .filter(|(r, t)| *r == role && now_ns.saturating_sub(*t) < window_ns)
+        .count();
+    if used < max_restarts as usize {
+        Some(signal)
+    } else {
+        pause
+    }
 }
 
 /// Whether a trial met the requirements: detection (the hold) within 5 ms, recovery, a first
@@ -663,4 +719,45 @@ pub fn run(args: &ChaosArgs, cfg: &Config, out: &mut dyn std::io::Write) -> anyh
         std::fs::write(p, serde_json::to_string_pretty(&trials)?)?;
     }
     Ok(all_ok)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::soak_pick;
+
+    const S: u64 = 1_000_000_000;
+
+    #[test]
+    fn a_soak_keeps_within_the_restart_budget() {
+        // Signals: 0 kill, 1 stop, 2 pause. Budget: 3 restarts per 60 s.
+        let restarts = [(4, 10 * S), (4, 20 * S), (4, 30 * S), (1, 30 * S)];
+        // Role 4 used its budget: its kill becomes a pause, its pause stays one.
+        assert_eq!(
+            soak_pick(&restarts, 4, 0, true, Some(2), 40 * S, 60 * S, 3),
+            Some(2)
+        );
+        assert_eq!(
+            soak_pick(&restarts, 4, 1, true, Some(2), 40 * S, 60 * S, 3),
+            Some(2)
+        );
+        assert_eq!(
+            soak_pick(&restarts, 4, 2, false, Some(2), 40 * S, 60 * S, 3),
+            Some(2)
+        );
+        // Another role still has budget.
+        assert_eq!(
+            soak_pick(&restarts, 1, 0, true, Some(2), 40 * S, 60 * S, 3),
+            Some(0)
+        );
+        // Once the first restart left the window, role 4 may be killed again.
+        assert_eq!(
+            soak_pick(&restarts, 4, 0, true, Some(2), 71 * S, 60 * S, 3),
+            Some(0)
+        );
+        // Without pauses to attack: nothing now.
+        assert_eq!(
+            soak_pick(&restarts, 4, 0, true, None, 40 * S, 60 * S, 3),
+            None
+        );
+    }
 }

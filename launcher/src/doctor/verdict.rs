@@ -946,6 +946,14 @@ pub fn assess(cfg: &Config, m: &Figures, host: &HostFacts) -> (Vec<Verdict>, boo
         .iter()
         .filter_map(|c| c.steal_percent.map(|s| (c.cpu, s)))
         .max_by(|a, b| a.1.total_cmp(&b.1));
+    // Silences the hypervisor explains: on a CPU whose steal time covers most of the time its
+    // silences lasted beyond the cycle, the vCPU was taken away (no setting inside the machine
+    // avoids that: a dedicated or pinned vCPU, or bare metal, does).
+    for c in &m.cpus {
+        if let Some(text) = steal_explains(c, &m.silences, m.seconds, cycle_ns as u64) {
+            add("host.steal", Level::Warn, text);
+        }
+    }
     match steal {
         Some((cpu, s)) if s >= STEAL_WARN_PERCENT => add(
             "host.steal",
@@ -993,6 +1001,38 @@ pub fn assess(cfg: &Config, m: &Figures, host: &HostFacts) -> (Vec<Verdict>, boo
 pub const RT_BUSY_PERCENT: f64 = 5.0;
 /// Steal time from which the report warns, % of a CPU.
 pub const STEAL_WARN_PERCENT: f64 = 1.0;
+/// Share of a CPU's silence time (beyond the cycle) its steal time must cover for the verdict to
+/// blame the hypervisor.
+pub const STEAL_EXPLAINS_SHARE: f64 = 0.5;
+
+/// The verdict text when CPU `c`'s steal time covers at least [`STEAL_EXPLAINS_SHARE`] of the time
+/// its silences lasted beyond one cycle; None otherwise (or with no silence, or no steal figure).
+pub fn steal_explains(
+    c: &CpuFigures,
+    silences: &[Silence],
+    seconds: f64,
+    cycle_ns: u64,
+) -> Option<String> {
+    let mine: Vec<&Silence> = silences.iter().filter(|s| s.cpu == c.cpu).collect();
+    let beyond_ns: u64 = mine
+        .iter()
+        .map(|s| s.to_ns.saturating_sub(s.from_ns).saturating_sub(cycle_ns))
+        .sum();
+    let steal_ns = c.steal_percent? / 100.0 * seconds * 1e9;
+    if mine.is_empty() || beyond_ns == 0 || steal_ns < STEAL_EXPLAINS_SHARE * beyond_ns as f64 {
+        return None;
+    }
+    Some(format!(
+        "CPU {}: its {} silences of the stage timeout or more lasted {:.1} ms beyond the cycle, \
+         and the hypervisor took {:.1} ms of this CPU (steal time): they are the host taking the \
+         virtual CPU away, which no setting inside this machine avoids (a dedicated or pinned \
+         vCPU, or bare metal, does)",
+        c.cpu,
+        mine.len(),
+        beyond_ns as f64 / 1e6,
+        steal_ns / 1e6,
+    ))
+}
 /// Free `/dev/shm` below which the report warns, bytes (the default pipeline maps about 2.4 MiB).
 pub const SHM_WARN_BYTES: u64 = 64 << 20;
 
@@ -1368,6 +1408,47 @@ mod tests {
         ] {
             assert_eq!(find(&v, key).level, Level::Warn, "{key}");
         }
+    }
+
+    #[test]
+    fn silences_matched_by_steal_time_are_blamed_on_the_hypervisor() {
+        let mut m = clean();
+        // CPU 1: 10 silences of 4 ms (3 ms beyond the 1 ms cycle each: 30 ms) in 10 s.
+        m.silences = silences(1, 10, 1_000_000_000, 4_000_000);
+        m.cpus[1].silences_at_or_above_stage_timeout = 10;
+        let c = cfg();
+        // 0.31 % of 10 s = 31 ms of steal: the hypervisor.
+        m.cpus[1].steal_percent = Some(0.31);
+        let (v, _) = assess(&c, &m, &host());
+        let blamed: Vec<&Verdict> = v
+            .iter()
+            .filter(|x| x.key == "host.steal" && x.text.contains("CPU 1: its 10 silences"))
+            .collect();
+        assert_eq!(blamed.len(), 1, "{v:#?}");
+        assert_eq!(blamed[0].level, Level::Warn);
+        assert!(
+            blamed[0].text.contains("30.0 ms beyond the cycle"),
+            "{}",
+            blamed[0].text
+        );
+        assert!(
+            blamed[0].text.contains("31.0 ms of this CPU"),
+            "{}",
+            blamed[0].text
+        );
+        // 0.05 % (5 ms) does not explain 30 ms of silence: something inside the machine.
+        m.cpus[1].steal_percent = Some(0.05);
+        let (v, _) = assess(&c, &m, &host());
+        assert!(
+            !v.iter().any(|x| x.text.contains("CPU 1: its 10 silences")),
+            "{v:#?}"
+        );
+        // No silence on CPU 0: nothing to explain, whatever its steal.
+        m.cpus[0].steal_percent = Some(5.0);
+        assert_eq!(
+            steal_explains(&m.cpus[0], &m.silences, 10.0, 1_000_000),
+            None
+        );
     }
 
     #[test]

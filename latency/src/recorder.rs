@@ -242,6 +242,47 @@ impl Recorder {
         }
     }
 
+    /// Exchanges the recorded values of every histogram with those of `spare` (a recorder made
+    /// with the same names, e.g. a clone of this one, reset), keeping this recorder's state
+    /// (the last time of [`Recorder::record_cycle`]): afterwards this recorder holds `spare`'s
+    /// values (empty, for a checkpoint) and `spare` the values recorded until now. Constant
+    /// time and no allocation, so a checkpoint can take the values out of the cycle. False (and
+    /// nothing exchanged) when the two recorders do not have the same histograms.
+    pub fn swap_values(&mut self, spare: &mut Recorder) -> bool {
+        if self.series.len() != spare.series.len()
+            || self
+                .series
+                .iter()
+                .zip(&spare.series)
+                .any(|(a, b)| a.name != b.name)
+        {
+            return false;
+        }
+        for (a, b) in self.series.iter_mut().zip(spare.series.iter_mut()) {
+            core::mem::swap(&mut a.hist, &mut b.hist);
+            core::mem::swap(&mut a.out_of_range, &mut b.out_of_range);
+            core::mem::swap(&mut a.rejected, &mut b.rejected);
+        }
+        true
+    }
+
+    /// Adds the values of `other` (a recorder with the same histograms) to this one: the
+    /// running total of a process's checkpoints. Off the cycle (it walks every bucket).
+    pub fn add_values(&mut self, other: &Recorder) -> Result<(), LatencyError> {
+        for (a, b) in self.series.iter_mut().zip(&other.series) {
+            if a.name != b.name {
+                return Err(LatencyError::Duplicate(b.name.clone()));
+            }
+            a.hist.add(&b.hist).map_err(|source| LatencyError::Merge {
+                name: a.name.clone(),
+                source,
+            })?;
+            a.out_of_range = a.out_of_range.saturating_add(b.out_of_range);
+            a.rejected = a.rejected.saturating_add(b.rejected);
+        }
+        Ok(())
+    }
+
     /// A copy of the histograms with `counters` (e.g. `cycles`, `deadline_misses`, `lost`), for
     /// reports and dumps (allocates: at the end of a run).
     pub fn snapshot(&self, counters: &BTreeMap<String, u64>) -> HistogramSet {
@@ -358,6 +399,34 @@ mod tests {
         assert!(h.equivalent(h.min(), 1_000_000));
         r.reset();
         assert_eq!(r.histogram(id).unwrap().len(), 0);
+    }
+
+    #[test]
+    fn swapping_values_takes_them_out_without_allocating() {
+        let mut r = Recorder::pipeline(&["extra"]).unwrap();
+        let extra = r.id("extra").unwrap();
+        let mut spare = r.clone();
+        r.record(extra, 5_000);
+        r.record(extra, u64::MAX);
+        r.record_cycle(1_000_000);
+        r.record_cycle(2_000_000);
+        let before = allocations();
+        assert!(r.swap_values(&mut spare));
+        assert_eq!(allocations() - before, 0);
+        assert_eq!(r.histogram(extra).unwrap().len(), 0);
+        assert_eq!(r.out_of_range(extra), 0);
+        assert_eq!(spare.histogram(extra).unwrap().len(), 2);
+        assert_eq!(spare.out_of_range(extra), 1);
+        // The cycle period goes on from the last call, not from scratch.
+        r.record_cycle(3_000_000);
+        let period = r.pipeline_ids().unwrap().cycle_period;
+        assert_eq!(r.histogram(period).unwrap().len(), 1);
+        assert!(!r.swap_values(&mut Recorder::new(&["other"]).unwrap()));
+        // The running total of the checkpoints.
+        let mut total = spare.clone();
+        total.add_values(&spare).unwrap();
+        assert_eq!(total.histogram(extra).unwrap().len(), 4);
+        assert_eq!(total.out_of_range(extra), 2);
     }
 
     #[test]

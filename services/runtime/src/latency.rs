@@ -2,9 +2,19 @@
 //! ends at this stage (the producer's publish stamp to this stage's), the end to end at the
 //! last chain stage (acquisition to the cycle's last CAN frame written), the master's cycle
 //! period and wake-up lateness, each stage's step and publish times, sequence gaps,
-//! out-of-order samples, coalesced samples and deadline misses. At exit the histograms are
-//! written to the latency directory: `<role>.hist.json` (merged by `microhand bench`) and one
-//! `<role>.<name>.hgrm` each. Recording never allocates.
+//! out-of-order samples, coalesced samples and deadline misses. The histograms are written to
+//! the latency directory: `<stem>.hist.json` (merged by `microhand bench` and `microhand
+//! report`) and one `<stem>.<name>.hgrm` each, where the stem is the role for a process's first
+//! incarnation and `<role>.<n>` for its n-th (after n - 1 restarts): each incarnation its own
+//! files, never overwritten by its successor. Recording never allocates.
+//!
+//! Checkpoints: every [`CHECKPOINT_NS`] the loop exchanges its histograms' values for an empty
+//! spare set ([`microhand_latency::Recorder::swap_values`]: constant time, no allocation) and
+//! hands the filled set to a writer thread at normal priority, which adds it to the running total
+//! and writes the files through a temporary file and a rename. A SIGKILL therefore leaves the
+//! files of the last checkpoint, whole: it loses at most the last interval. At a clean exit the
+//! total with the last interval and every counter is written. (The stage's own counters, which
+//! allocate, are written at exit only; a checkpoint carries the loop's counters.)
 
 use crate::process::{Usage, leave_realtime};
 use crate::role::Role;
@@ -12,6 +22,10 @@ use microhand_latency::{HistId, PipelineIds, Recorder};
 use microhand_types::sample::{Header, stage};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
+use std::sync::mpsc;
+
+/// Period of the histogram checkpoints, ns (module docs).
+pub const CHECKPOINT_NS: u64 = 10_000_000_000;
 
 /// Histogram of the CAN egress's step (compute).
 pub const EGRESS_STEP: &str = "step.can-egress";
@@ -77,11 +91,148 @@ pub struct Latency {
     pub skips: u64,
     /// Publishes that failed for some subscriber.
     pub publish_failures: u64,
+    stem: String,
+    checkpoints: Option<Checkpoints>,
+    next_checkpoint_ns: Option<u64>,
+}
+
+/// The loop's counters at one moment (copied into a checkpoint without allocating).
+#[derive(Debug, Clone, Copy)]
+struct Counts {
+    steps_with_input: u64,
+    steps_without_input: u64,
+    idle_steps: u64,
+    coalesced: u64,
+    deadline_misses: u64,
+    skips: u64,
+    publish_failures: u64,
+    seq: SeqCheck,
+    start: Option<Usage>,
+    now: Usage,
+}
+
+/// The checkpoint writer: the spare set circulates between the loop and the thread.
+struct Checkpoints {
+    tx: Option<mpsc::SyncSender<(Recorder, Counts)>>,
+    spare: mpsc::Receiver<Recorder>,
+    handle: Option<std::thread::JoinHandle<Option<Recorder>>>,
+}
+
+/// The file stem of `role`'s `incarnation` (module docs).
+pub fn file_stem(role: Role, incarnation: u32) -> String {
+    if incarnation <= 1 {
+        role.name().to_string()
+    } else {
+        format!("{}.{incarnation}", role.name())
+    }
+}
+
+fn counter_map(role: Role, c: &Counts, extra: &[(String, u64)]) -> BTreeMap<String, u64> {
+    let r = role.name();
+    let mut map: BTreeMap<String, u64> = BTreeMap::new();
+    match role {
+        Role::CanEgress => {
+            map.insert("cycles".into(), c.steps_with_input);
+            map.insert("deadline_misses".into(), c.deadline_misses);
+            // Sequence gaps at the egress that are not commands it received and superseded.
+            map.insert("lost".into(), c.seq.gaps.saturating_sub(c.coalesced));
+            map.insert("egress.idle_steps".into(), c.idle_steps);
+            map.insert("egress.coalesced".into(), c.coalesced);
+            map.insert(
+                "egress.steps".into(),
+                c.steps_with_input + c.steps_without_input,
+            );
+        }
+        Role::Master => {
+            map.insert("master.cycles".into(), c.steps_without_input);
+            map.insert("master.skips".into(), c.skips);
+        }
+        _ => {}
+    }
+    map.insert(format!("gaps.{r}"), c.seq.gaps);
+    map.insert(format!("out_of_order.{r}"), c.seq.out_of_order);
+    map.insert(format!("publish_failures.{r}"), c.publish_failures);
+    for (k, v) in extra {
+        map.insert(k.clone(), *v);
+    }
+    if let Some(s) = c.start {
+        let e = c.now;
+        map.insert(format!("cpu_us.{r}"), e.cpu_us.saturating_sub(s.cpu_us));
+        map.insert(
+            format!("wall_us.{r}"),
+            e.wall_ns.saturating_sub(s.wall_ns) / 1000,
+        );
+        map.insert(
+            format!("ctx_voluntary.{r}"),
+            e.voluntary.saturating_sub(s.voluntary),
+        );
+        map.insert(
+            format!("ctx_involuntary.{r}"),
+            e.involuntary.saturating_sub(s.involuntary),
+        );
+    }
+    map
+}
+
+impl Checkpoints {
+    /// Starts the writer thread (at the caller's scheduling: before the process turns
+    /// real-time) with one spare set made from `rec`.
+    fn start(rec: &Recorder, dir: PathBuf, stem: String, role: Role) -> std::io::Result<Self> {
+        let (tx, rx) = mpsc::sync_channel::<(Recorder, Counts)>(1);
+        let (back_tx, back) = mpsc::sync_channel::<Recorder>(1);
+        let mut spare = rec.clone();
+        spare.reset();
+        let _ = back_tx.try_send(spare);
+        let handle = std::thread::Builder::new()
+            .name("mh-lat-ckpt".into())
+            .spawn(move || {
+                let mut total: Option<Recorder> = None;
+                while let Ok((mut filled, counts)) = rx.recv() {
+                    let t = total.get_or_insert_with(|| {
+                        let mut t = filled.clone();
+                        t.reset();
+                        t
+                    });
+                    if let Err(e) = t.add_values(&filled) {
+                        tracing::error!(error = %e, "latency checkpoint: cannot add the interval");
+                    }
+                    filled.reset();
+                    let _ = back_tx.try_send(filled);
+                    let map = counter_map(role, &counts, &[]);
+                    if let Err(e) = t.write_exit_dir(&dir, &stem, &map) {
+                        tracing::error!(error = %e, "cannot write the latency checkpoint");
+                    }
+                }
+                total
+            })?;
+        Ok(Self {
+            tx: Some(tx),
+            spare: back,
+            handle: Some(handle),
+        })
+    }
+
+    /// Stops the thread after the checkpoints in flight; the total of every checkpoint.
+    fn stop(&mut self) -> Option<Recorder> {
+        self.tx = None;
+        self.handle.take().and_then(|h| h.join().ok()).flatten()
+    }
 }
 
 impl Latency {
-    /// The histograms of `role`, written to `dir` at exit (None = written nowhere).
+    /// The histograms of `role`'s first incarnation, written to `dir` (None = written nowhere).
     pub fn new(role: Role, dir: Option<PathBuf>) -> Result<Self, microhand_latency::LatencyError> {
+        Self::of_incarnation(role, dir, 1)
+    }
+
+    /// The histograms of `role`'s `incarnation` (1 = first start), checkpointed into `dir`
+    /// every [`CHECKPOINT_NS`] and written there at exit (None = written nowhere). Starts the
+    /// checkpoint thread: call before the process turns real-time.
+    pub fn of_incarnation(
+        role: Role,
+        dir: Option<PathBuf>,
+        incarnation: u32,
+    ) -> Result<Self, microhand_latency::LatencyError> {
         let name = role.name();
         let step_name = format!("step.{name}");
         let publish_name = format!("publish.{name}");
@@ -96,6 +247,17 @@ impl Latency {
         let step = rec.id(&step_name).ok_or_else(missing)?;
         let publish = rec.id(&publish_name).ok_or_else(missing)?;
         let wake = rec.id(&wake_name).ok_or_else(missing)?;
+        let stem = file_stem(role, incarnation);
+        let checkpoints = match &dir {
+            Some(d) => match Checkpoints::start(&rec, d.clone(), stem.clone(), role) {
+                Ok(c) => Some(c),
+                Err(e) => {
+                    tracing::warn!(error = %e, "no latency checkpoints (thread): written at exit only");
+                    None
+                }
+            },
+            None => None,
+        };
         Ok(Self {
             rec,
             ids,
@@ -113,12 +275,60 @@ impl Latency {
             deadline_misses: 0,
             skips: 0,
             publish_failures: 0,
+            stem,
+            checkpoints,
+            next_checkpoint_ns: None,
         })
     }
 
     /// Marks the start of the measured run (CPU time is counted from here).
     pub fn start(&mut self) {
         self.start = Some(Usage::now());
+    }
+
+    fn counts(&self, seq: &SeqCheck) -> Counts {
+        Counts {
+            steps_with_input: self.steps_with_input,
+            steps_without_input: self.steps_without_input,
+            idle_steps: self.idle_steps,
+            coalesced: self.coalesced,
+            deadline_misses: self.deadline_misses,
+            skips: self.skips,
+            publish_failures: self.publish_failures,
+            seq: *seq,
+            start: self.start,
+            now: Usage::now(),
+        }
+    }
+
+    /// Called by the loop off the critical path (with the status, every 100 ms): every
+    /// [`CHECKPOINT_NS`] from the first call, hands the values recorded since the last
+    /// checkpoint to the writer thread (module docs). Never blocks, never allocates: when the
+    /// thread still holds the spare set, the checkpoint is retried at the next call. True when
+    /// a checkpoint was handed over.
+    pub fn checkpoint(&mut self, now_ns: u64, seq: &SeqCheck) -> bool {
+        let Some(next) = self.next_checkpoint_ns else {
+            self.next_checkpoint_ns = Some(now_ns.saturating_add(CHECKPOINT_NS));
+            return false;
+        };
+        if now_ns < next {
+            return false;
+        }
+        let counts = self.counts(seq);
+        let Some(c) = self.checkpoints.as_mut() else {
+            return false;
+        };
+        let (Some(tx), Ok(mut spare)) = (c.tx.as_ref(), c.spare.try_recv()) else {
+            return false;
+        };
+        if !self.rec.swap_values(&mut spare) {
+            return false;
+        }
+        if tx.try_send((spare, counts)).is_err() {
+            return false;
+        }
+        self.next_checkpoint_ns = Some(next.saturating_add(CHECKPOINT_NS).max(now_ns));
+        true
     }
 
     /// A wake-up of a clock-paced stage, scheduled for `scheduled_ns`, at `now_ns`.
@@ -189,57 +399,28 @@ impl Latency {
     /// and its CPU time (`cpu_us.<role>`, `wall_us.<role>`, `ctx_voluntary.<role>`,
     /// `ctx_involuntary.<role>`, since [`Latency::start`]). Errors are logged, not returned: a
     /// failed report must not turn a clean stop into a failure.
-    pub fn finish(&self, seq: &SeqCheck, extra: &[(String, u64)]) {
-        let Some(dir) = &self.dir else {
+    pub fn finish(&mut self, seq: &SeqCheck, extra: &[(String, u64)]) {
+        let Some(dir) = self.dir.clone() else {
             return;
         };
         // Serialising and writing takes milliseconds: at normal priority, so that the processes
         // still cycling on this CPU are not delayed.
         leave_realtime();
-        let r = self.role.name();
-        let mut map: BTreeMap<String, u64> = BTreeMap::new();
-        match self.role {
-            Role::CanEgress => {
-                map.insert("cycles".into(), self.steps_with_input);
-                map.insert("deadline_misses".into(), self.deadline_misses);
-                // Sequence gaps at the egress that are not commands it received and superseded.
-                map.insert("lost".into(), seq.gaps.saturating_sub(self.coalesced));
-                map.insert("egress.idle_steps".into(), self.idle_steps);
-                map.insert("egress.coalesced".into(), self.coalesced);
-                map.insert(
-                    "egress.steps".into(),
-                    self.steps_with_input + self.steps_without_input,
-                );
+        let map = counter_map(self.role, &self.counts(seq), extra);
+        // The checkpoints' total plus the values since the last one.
+        let total = self.checkpoints.as_mut().and_then(Checkpoints::stop);
+        let mut total = total;
+        let rec = match total.as_mut() {
+            Some(t) => {
+                if let Err(e) = t.add_values(&self.rec) {
+                    tracing::error!(error = %e, "latency: cannot add the last interval");
+                    return;
+                }
+                &*t
             }
-            Role::Master => {
-                map.insert("master.cycles".into(), self.steps_without_input);
-                map.insert("master.skips".into(), self.skips);
-            }
-            _ => {}
-        }
-        map.insert(format!("gaps.{r}"), seq.gaps);
-        map.insert(format!("out_of_order.{r}"), seq.out_of_order);
-        map.insert(format!("publish_failures.{r}"), self.publish_failures);
-        for (k, v) in extra {
-            map.insert(k.clone(), *v);
-        }
-        if let Some(s) = self.start {
-            let e = Usage::now();
-            map.insert(format!("cpu_us.{r}"), e.cpu_us.saturating_sub(s.cpu_us));
-            map.insert(
-                format!("wall_us.{r}"),
-                e.wall_ns.saturating_sub(s.wall_ns) / 1000,
-            );
-            map.insert(
-                format!("ctx_voluntary.{r}"),
-                e.voluntary.saturating_sub(s.voluntary),
-            );
-            map.insert(
-                format!("ctx_involuntary.{r}"),
-                e.involuntary.saturating_sub(s.involuntary),
-            );
-        }
-        match self.rec.write_exit_dir(dir, r.as_str(), &map) {
+            None => &self.rec,
+        };
+        match rec.write_exit_dir(&dir, &self.stem, &map) {
             Ok(p) => tracing::debug!(path = %p.display(), "latency histograms written"),
             Err(e) => tracing::error!(error = %e, "cannot write the latency histograms"),
         }
@@ -259,6 +440,56 @@ mod tests {
         assert!(!s.accept(14));
         assert!(!s.accept(3));
         assert_eq!((s.gaps, s.out_of_order, s.last()), (2, 2, 14));
+    }
+
+    #[test]
+    fn checkpoints_write_whole_files_and_the_exit_adds_the_last_interval() {
+        let dir = std::env::temp_dir().join(format!("microhand-ckpt-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let mut l = Latency::of_incarnation(Role::Tendon, Some(dir.clone()), 2).unwrap();
+        let seq = SeqCheck::default();
+        let step = |l: &mut Latency, n: u64| {
+            for i in 0..n {
+                l.step(
+                    false,
+                    i * 1000,
+                    i * 1000 + 300,
+                    i * 1000 + 400,
+                    None,
+                    1_000_000,
+                );
+            }
+        };
+        let read = |dir: &std::path::Path| {
+            let p = dir.join("tendon.2.hist.json");
+            let d = microhand_latency::Dump::read(&p).unwrap();
+            let set = d.decode(&p).unwrap();
+            set.get("step.tendon").unwrap().hist.len()
+        };
+        assert!(!l.checkpoint(0, &seq), "the first call arms the schedule");
+        step(&mut l, 30);
+        assert!(!l.checkpoint(CHECKPOINT_NS - 1, &seq));
+        assert!(l.checkpoint(CHECKPOINT_NS, &seq));
+        assert_eq!(
+            l.rec.histogram(l.step).unwrap().len(),
+            0,
+            "values handed over"
+        );
+        // The thread writes the file (through a rename: never half of it).
+        let end = std::time::Instant::now() + std::time::Duration::from_secs(20);
+        while !dir.join("tendon.2.hist.json").exists() {
+            assert!(std::time::Instant::now() < end, "no checkpoint file");
+            std::thread::yield_now();
+        }
+        assert_eq!(read(&dir), 30);
+        step(&mut l, 12);
+        l.finish(&seq, &[]);
+        assert_eq!(read(&dir), 42, "the exit writes the total");
+        assert!(
+            !dir.join("tendon.hist.json").exists(),
+            "the incarnation's own file"
+        );
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]

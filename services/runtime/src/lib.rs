@@ -22,6 +22,7 @@
 //! ```
 
 pub mod clock;
+pub mod events;
 pub mod latency;
 pub mod log;
 pub mod process;
@@ -33,7 +34,10 @@ pub mod waiter;
 
 pub use clock::{Clock, FakeClock, Monotonic};
 pub use role::{CpuClass, Role};
-pub use run::{Executor, Options, RunError, Runner, Task, run_process};
+pub use run::{
+    Executor, Options, RunError, Runner, Task, close_events, open_events, run_process,
+    started_event,
+};
 pub use stage::{Emit, Io, IoError, Latest, Pacing, Published, SideInputs, Stage, StdIo};
 pub use transport::{Inlet, Outlet, Topic, Transport, TransportError};
 pub use waiter::Waiter;

@@ -42,8 +42,42 @@ pub enum RunError {
 /// How a process was started.
 #[derive(Debug, Clone, Default)]
 pub struct Options {
-    /// Where the latency histograms are written at exit (None = nowhere).
+    /// Where the latency histograms are checkpointed and written at exit (None = nowhere).
     pub latency_dir: Option<PathBuf>,
+    /// The run's event log ([`crate::events`]; None = no events).
+    pub events: Option<PathBuf>,
+    /// Which start of this process this is: 1 (or 0, unknown) the first, +1 per restart.
+    pub incarnation: u32,
+    /// Started by the launcher after a failure.
+    pub restarted: bool,
+}
+
+/// Opens the event log of `opts` for `role`; a failure is a warning (the run goes on without
+/// events). Call before the process turns real-time (the writer thread inherits its
+/// scheduling).
+pub fn open_events(opts: &Options, role: &str) {
+    if let Some(p) = &opts.events {
+        if let Err(e) = crate::events::init(p, role, opts.incarnation.max(1)) {
+            tracing::warn!(error = %e, "no event log: running without it");
+        }
+    }
+}
+
+/// Records that the process is running (ports open, about to announce readiness).
+pub fn started_event(opts: &Options) {
+    crate::events::emit(crate::events::Event::Started {
+        pid: std::process::id(),
+        restarted: opts.restarted,
+    });
+}
+
+/// Records a clean stop in the event log and waits (1 s at most) until it is written.
+pub fn close_events() {
+    crate::events::emit(crate::events::Event::Stopped {
+        log_suppressed: crate::log::suppressed(),
+        events_dropped: crate::events::dropped(),
+    });
+    crate::events::flush(std::time::Duration::from_secs(1));
 }
 
 /// A stage with its ports and bookkeeping (module docs).
@@ -122,7 +156,7 @@ impl<S: Stage, T: Transport, C: Clock> Runner<S, T, C> {
             sched: Os,
             waiter,
             seq: SeqCheck::default(),
-            lat: Latency::new(role, opts.latency_dir.clone())?,
+            lat: Latency::of_incarnation(role, opts.latency_dir.clone(), opts.incarnation)?,
             period_ns,
             next_tick_ns,
             last_step_ns: now,
@@ -378,6 +412,7 @@ impl<S: Stage, T: Transport, C: Clock> Runner<S, T, C> {
         let now = self.clock.now_ns();
         if now >= self.next_status_ns {
             self.next_status_ns = now + STATUS_PERIOD_NS;
+            self.lat.checkpoint(now, &self.seq);
             self.status.t_ns = now;
             self.status.errors = self.stage.errors();
             self.status_out.publish(&self.status);
@@ -464,8 +499,10 @@ pub fn run_process<S: Stage, T: Transport>(
     let role = stage.role();
     process::set_thread_name(role);
     let term = process::termination_flag()?;
+    open_events(opts, role.name().as_str());
     let mut r = Runner::new(stage, &mut t, cfg, Monotonic, opts)?;
     process::apply_realtime(cfg, role);
+    started_event(opts);
     process::announce_ready();
     tracing::info!(transport = t.name(), "{role} running");
     r.start();
@@ -481,6 +518,7 @@ pub fn run_process<S: Stage, T: Transport>(
     }
     r.finish();
     process::log_report();
+    close_events();
     tracing::info!("{role} stopped");
     Ok(())
 }

@@ -59,6 +59,7 @@ pub struct EgressService {
     last_phase: Phase,
     last_permit_ok: bool,
     last_fault_mask: u16,
+    last_drives: Option<(Phase, [u16; 4])>,
 }
 
 impl EgressService {
@@ -79,6 +80,7 @@ impl EgressService {
             last_phase: Phase::Enabling,
             last_permit_ok: false,
             last_fault_mask: 0,
+            last_drives: None,
         })
     }
 }
@@ -169,6 +171,9 @@ impl Stage for EgressService {
 
     fn after(&mut self, out: &EgressOutput, _now_ns: u64) {
         let report = &out.report;
+        if microhand_runtime::events::enabled() {
+            self.emit_events(report);
+        }
         if self.reset_sent {
             tracing::warn!("operator reset: fault reset to the drives");
             self.reset_sent = false;
@@ -227,6 +232,42 @@ impl Stage for EgressService {
             ("egress.decode_errors".into(), c.decode_errors),
             ("egress.emcy".into(), c.emcy),
         ]
+    }
+}
+
+impl EgressService {
+    /// The event log's lines of a step: the drives' state when the step changed it (phase or a
+    /// drive's enabled, fault, lost or dead bit), each EMCY, the operator's fault reset.
+    fn emit_events(&mut self, report: &crate::master::CycleReport) {
+        use microhand_runtime::events::{Event, emit};
+        let masks = [
+            report.enabled_mask,
+            report.fault_mask,
+            report.lost_mask,
+            report.dead_mask,
+        ];
+        if self.last_drives != Some((report.phase, masks)) {
+            self.last_drives = Some((report.phase, masks));
+            emit(Event::Drives {
+                phase: format!("{:?}", report.phase),
+                enabled_mask: masks[0],
+                fault_mask: masks[1],
+                lost_mask: masks[2],
+                dead_mask: masks[3],
+            });
+        }
+        for (drive, e) in report.emcy.iter().enumerate() {
+            if let Some(e) = e {
+                emit(Event::Emcy {
+                    drive,
+                    error_code: e.error_code,
+                    error_register: e.error_register,
+                });
+            }
+        }
+        if self.reset_sent {
+            emit(Event::FaultReset {});
+        }
     }
 }
 

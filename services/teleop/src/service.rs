@@ -128,6 +128,9 @@ impl microhand_runtime::Stage for TeleopService {
     }
 
     fn after(&mut self, out: &TeleopOut, _now_ns: u64) {
+        if microhand_runtime::events::enabled() {
+            emit_events(out);
+        }
         let ev = &out.events;
         for arm in 0..ARMS {
             if ev.engaged[arm] {
@@ -191,5 +194,52 @@ impl microhand_runtime::Stage for TeleopService {
 
     fn errors(&self) -> u64 {
         self.refusals
+    }
+}
+
+/// The event log's lines of a step: what the step decided about each arm's engagement (the
+/// clutch, a hold, a resume) and the outcomes of run-time parameter requests.
+fn emit_events(out: &TeleopOut) {
+    use microhand_runtime::events::{Event, emit};
+    let ev = &out.events;
+    let state = |s: Option<crate::Engage>| s.map_or_else(|| "-".to_string(), |s| format!("{s:?}"));
+    for arm in 0..ARMS {
+        let change = if ev.engaged[arm] {
+            "engaged"
+        } else if ev.disengaged[arm] {
+            "disengaged"
+        } else if ev.suspended[arm] {
+            "suspended"
+        } else if ev.resumed[arm] {
+            "resumed"
+        } else if out.before[arm] != out.after[arm] {
+            "state"
+        } else {
+            continue;
+        };
+        emit(Event::Engagement {
+            arm,
+            change: change.into(),
+            from: state(out.before[arm]),
+            to: state(out.after[arm]),
+        });
+    }
+    let param = |name: &str, value: String, r: &Result<(), TeleopErrorKind>| Event::Parameter {
+        name: name.into(),
+        value,
+        accepted: r.is_ok(),
+        reason: r.err().map(|e| format!("{e:?}")),
+    };
+    if let Some((k, r)) = &ev.scale_change {
+        emit(param("scale", k.to_string(), r));
+    }
+    if let Some((v, r)) = &ev.grip_change {
+        emit(param("grip", v.to_string(), r));
+    }
+    if let Some((v, r)) = &ev.tremor_change {
+        emit(param("tremor_hz", v.to_string(), r));
+    }
+    if let Some((m, r)) = &ev.orientation_change {
+        emit(param("orientation", format!("{m:?}"), r));
     }
 }

@@ -17,6 +17,7 @@ use crate::observe::{NodeScan, Observer, Seen};
 use crate::{
     AckCode, Outcome, STAGE_NAMES, STAGES, Transition, Watchdog, aligned_tick, reason_names,
 };
+use microhand_runtime::events::{self, Event};
 use microhand_runtime::{
     Inlet, Io, IoError, Latest, Outlet, Pacing, Published, Role, Stage, Topic, Transport,
 };
@@ -114,6 +115,23 @@ pub struct WatchdogService {
     stall_ns: u64,
     feedback_seen: u64,
     drive_fault_logged: bool,
+    next_counters_ns: u64,
+}
+
+/// Period of the [`Event::SafetyCounters`] line in the event log, ns.
+const COUNTERS_EVENT_NS: u64 = 1_000_000_000;
+
+fn names(bits: u32) -> Vec<String> {
+    reason_names(bits).map(str::to_string).collect()
+}
+
+fn ages(ages_us: &[u64; STAGES]) -> std::collections::BTreeMap<String, u64> {
+    STAGE_NAMES
+        .iter()
+        .zip(ages_us)
+        .filter(|(_, a)| **a != u64::MAX)
+        .map(|(n, a)| ((*n).to_string(), *a))
+        .collect()
 }
 
 impl WatchdogService {
@@ -136,6 +154,7 @@ impl WatchdogService {
             stall_ns: 0,
             feedback_seen: 0,
             drive_fault_logged: false,
+            next_counters_ns: 0,
         }
     }
 }
@@ -300,6 +319,68 @@ impl Stage for WatchdogService {
         }
         if let Some(p) = tr.permitted {
             tracing::warn!(permitted = p, reasons = ?reason_names(out.safety.reason).collect::<Vec<_>>(), "motion permission changed");
+        }
+        if events::enabled() {
+            self.emit_events(out, wall);
+        }
+    }
+}
+
+impl WatchdogService {
+    /// The event log's lines of this tick: what the step decided (its [`Transition`] and the
+    /// commands' outcomes), and the counters once a second.
+    fn emit_events(&mut self, out: &WatchdogOut, wall: u64) {
+        for (c, o) in &out.outcomes[..out.n_outcomes] {
+            let (accepted, outcome) = match o {
+                Outcome::Accepted(what) => (true, what.text()),
+                Outcome::Refused(why) => (false, why.text()),
+            };
+            events::emit(Event::Command {
+                source: c.source,
+                command: microhand_types::sample::command::name(c.kind).to_string(),
+                value: c.value,
+                accepted,
+                outcome: outcome.to_string(),
+            });
+        }
+        let tr = &out.transition;
+        if let Some(bits) = tr.hold_began {
+            events::emit(Event::Hold {
+                reasons: names(bits),
+                ages_us: ages(&out.ages_us),
+            });
+        }
+        if let Some(d) = tr.hold_ended_ns {
+            events::emit(Event::HoldEnded {
+                hold_us: d / 1000,
+                latched: out.safety.estop_latched == 1,
+            });
+        }
+        if tr.latched != 0 {
+            events::emit(Event::Latch {
+                stage: tr.stage.map(|i| STAGE_NAMES[i].to_string()),
+                reasons: names(tr.latched),
+                ages_us: ages(&out.ages_us),
+                stalled_us: self.clock.stalled_ns() / 1000,
+            });
+        }
+        if let Some(p) = tr.permitted {
+            events::emit(Event::Permit {
+                permitted: p,
+                reasons: names(out.safety.reason),
+            });
+        }
+        let changed = tr.latched != 0 || tr.hold_began.is_some() || tr.hold_ended_ns.is_some();
+        if changed || wall >= self.next_counters_ns {
+            self.next_counters_ns = wall.saturating_add(COUNTERS_EVENT_NS);
+            let s = &out.safety;
+            events::emit(Event::SafetyCounters {
+                engaged_cycles: s.engaged_cycles,
+                engaged_permitted_cycles: s.engaged_permitted_cycles,
+                holds: s.holds,
+                hold_total_us: s.hold_total_us,
+                latches: s.latches,
+            });
         }
     }
 }

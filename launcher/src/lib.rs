@@ -3,6 +3,8 @@
 //! * [`service`]: `microhand service <role>`, the processes of the pipeline (their loop is the
 //!   runtime's, `microhand-runtime`; their computation the service libraries');
 //! * [`supervisor`]: `microhand up`, starting, watching and stopping the pipeline;
+//! * [`rundir`]: the run directory (config, `run.json`, events, logs, CAN log, histograms);
+//! * [`report`]: `microhand report`, what a run directory says (text, JSON, HTML);
 //! * [`console`]: `microhand status` and `microhand cmd`;
 //! * [`availability`]: the safety summary (holds, latches, availability) of status and up;
 //! * [`record`]: `microhand record` (the flight recorder) and `microhand export`;
@@ -21,6 +23,8 @@ pub mod hmi;
 pub mod kinematics_cli;
 pub mod preflight;
 pub mod record;
+pub mod report;
+pub mod rundir;
 pub mod service;
 pub mod stability_cli;
 pub mod supervisor;

@@ -65,6 +65,9 @@ enum Cmd {
     },
     /// Flight recorder: every topic of a running pipeline into an MCAP file (Foxglove, mcap tools).
     Record(microhand::record::RecordArgs),
+    /// What a run directory says: duration, availability, holds, latches, restarts, commands,
+    /// latency, drives, CAN log (`--json`, `--html`). Default: the latest run.
+    Report(microhand::report::ReportArgs),
     /// Export a recording as CSV, one file per channel.
     Export(microhand::record::ExportArgs),
     /// Fault injection on a running pipeline: kill and freeze each process, measure detection.
@@ -188,6 +191,7 @@ fn run(cli: Cli) -> anyhow::Result<u8> {
             let ok = microhand::record::record(&args, &cfg, &mut stdout.lock())?;
             Ok(if ok { 0 } else { 1 })
         }
+        Cmd::Report(args) => microhand::report::run(&args, &mut stdout.lock()),
         Cmd::Export(args) => {
             let ok = microhand::record::export_csv(&args, &mut stdout.lock())?;
             Ok(if ok { 0 } else { 1 })

@@ -63,6 +63,13 @@ pub struct ServiceArgs {
     /// Set by the launcher when it restarts this process after a failure.
     #[arg(long)]
     pub restarted: bool,
+    /// The run's event log (`events.jsonl`): this process appends its safety-relevant events.
+    #[arg(long)]
+    pub events: Option<PathBuf>,
+    /// Which start of this process this is (1 = first; the launcher counts restarts): names
+    /// its latency files and its event lines.
+    #[arg(long, default_value_t = 1)]
+    pub incarnation: u32,
     /// How samples travel.
     #[arg(long, value_enum, default_value_t = TransportKind::Iceoryx2)]
     pub transport: TransportKind,
@@ -90,6 +97,9 @@ pub fn run(args: &ServiceArgs) -> anyhow::Result<()> {
     let cfg = Config::load(args.config.as_deref())?;
     let opts = Options {
         latency_dir: args.latency_dir.clone(),
+        events: args.events.clone(),
+        incarnation: args.incarnation,
+        restarted: args.restarted,
     };
     if args.transport == TransportKind::Local {
         if args.role != "all" {
@@ -222,12 +232,14 @@ pub fn local_pipeline<C: Clock + Clone + 'static>(
 
 /// Every role of the pipeline, in one thread, polled in chain order.
 fn run_local(cfg: &Config, opts: &Options, args: &ServiceArgs) -> anyhow::Result<()> {
+    microhand_runtime::open_events(opts, "all");
     let mut t = Local::new();
     let tasks = local_pipeline(cfg, opts, args.can_log.clone(), &mut t, &Monotonic)?;
     let n = tasks.len();
     let term = process::termination_flag()?;
     process::set_thread_name(Role::Master);
     process::apply_realtime(cfg, Role::Master);
+    microhand_runtime::started_event(opts);
     process::announce_ready();
     tracing::info!(
         tasks = n,
@@ -237,6 +249,7 @@ fn run_local(cfg: &Config, opts: &Options, args: &ServiceArgs) -> anyhow::Result
     exec.start();
     exec.run(&term);
     process::log_report();
+    microhand_runtime::close_events();
     tracing::info!("pipeline stopped");
     Ok(())
 }

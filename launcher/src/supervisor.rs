@@ -7,17 +7,26 @@
 //! (master first, so the slave holds; CAN egress before the drives, so it can quick-stop them;
 //! watchdog last). If the launcher itself is killed, the kernel sends SIGTERM to every child
 //! (PDEATHSIG), so no pipeline keeps running unsupervised.
+//!
+//! Every run gets its own directory ([`crate::rundir`]): the launcher reads each child's
+//! stdout and stderr on threads of its own and writes every line both to its terminal and to
+//! `logs/<process>.<incarnation>.log` (a failed write, e.g. a full disk, is counted and
+//! reported at the end, never fatal, and never blocks a child, whose own logging is lossy and
+//! non-blocking), and records each death and restart in `events.jsonl`.
 
 use crate::service::TransportKind;
 use anyhow::{Context, bail};
 use microhand_runtime::Role;
+use microhand_runtime::events::{self, Event};
 use microhand_runtime::process::{self, READY_LINE};
 use microhand_types::config::{Config, MasterSource, RawConfig, RestartPolicy};
 use microhand_types::ipc;
 use std::io::{BufRead, BufReader, Write};
+use std::os::unix::process::ExitStatusExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::sync::mpsc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, mpsc};
 use std::time::{Duration, Instant};
 
 /// `microhand up` arguments.
@@ -36,13 +45,18 @@ pub struct UpArgs {
     /// Master source: `synthetic [SCRIPT]`, `replay FILE` or `udp ADDR`.
     #[arg(long, num_args = 1..=2, value_names = ["KIND", "ARG"])]
     pub source: Vec<String>,
-    /// Write every CAN frame sent and received to this candump-format log.
+    /// Write every CAN frame sent and received to this candump-format log (default: `can.log`
+    /// in the run directory).
     #[arg(long)]
     pub can_log: Option<PathBuf>,
-    /// Directory for the run's effective config, logs and latency histograms
-    /// (default: a directory under the system temp dir named after the service prefix).
-    #[arg(long)]
+    /// Force the run directory (refused if it exists and is not empty); default: a new
+    /// `<prefix>-<UTC start>` under --run-base.
+    #[arg(long, conflicts_with = "run_base")]
     pub run_dir: Option<PathBuf>,
+    /// Where each run gets its own directory, with a `latest` link (default:
+    /// `$XDG_STATE_HOME/microhand/runs`, else `/tmp/microhand/runs`).
+    #[arg(long)]
+    pub run_base: Option<PathBuf>,
     /// Override `pipeline.service_prefix` (isolates concurrent runs, e.g. in tests).
     #[arg(long)]
     pub prefix: Option<String>,
@@ -199,24 +213,70 @@ struct Running {
     spec: ProcSpec,
     child: Child,
     restarts: Vec<Instant>,
+    /// 1 at the first start, +1 per restart.
+    incarnation: u32,
     /// An observer that exited (the recorder): no longer watched.
     gone: bool,
 }
 
-/// Writes one line of a child's output to our stderr. A failed write (a closed pipe, a full
-/// disk) drops the line: logging must never stop the launcher, and with it the robot.
-fn forward(name: &str, line: &str) {
-    let mut err = std::io::stderr().lock();
-    let _ = writeln!(err, "[{name}] {line}");
+/// What every process of a run is started with.
+#[derive(Debug, Clone)]
+pub struct SpawnCtx {
+    /// The effective configuration file.
+    pub config: PathBuf,
+    /// The latency directory.
+    pub latency_dir: PathBuf,
+    /// The run's event log (None: no events, e.g. `microhand bench`).
+    pub events: Option<PathBuf>,
+    /// The run directory whose `logs/` receives every process's output (None: terminal only).
+    pub run_dir: Option<PathBuf>,
+}
+
+/// Log lines (or parts) the launcher could not write to the run directory (full disk), since
+/// start.
+static LOG_WRITE_FAILURES: AtomicU64 = AtomicU64::new(0);
+
+/// Log lines not written to the run directory's logs (full disk, ...), since start.
+pub fn log_write_failures() -> u64 {
+    LOG_WRITE_FAILURES.load(Ordering::Relaxed)
+}
+
+/// One process incarnation's log file, shared by its stdout and stderr readers.
+type LogFile = Arc<Mutex<Option<std::fs::File>>>;
+
+/// Writes one line of a child's output to our stderr and to its log file. A failed write (a
+/// closed pipe, a full disk) drops the line and is counted: logging must never stop the
+/// launcher, and with it the robot.
+fn forward(name: &str, line: &str, file: &LogFile) {
+    {
+        let mut err = std::io::stderr().lock();
+        let _ = writeln!(err, "[{name}] {line}");
+    }
+    if let Ok(mut f) = file.lock()
+        && let Some(f) = f.as_mut()
+    {
+        let mut l = crate::rundir::strip_ansi(line).into_owned();
+        l.push('\n');
+        // One write per line: the file never holds half of a line of another stream.
+        if f.write_all(l.as_bytes()).is_err()
+            && LOG_WRITE_FAILURES.fetch_add(1, Ordering::Relaxed) == 0
+        {
+            tracing::error!(
+                process = name,
+                "cannot write to the run's log file (full disk?): lines are counted and dropped"
+            );
+        }
+    }
 }
 
 fn spawn(
     spec: &ProcSpec,
-    config: &Path,
-    latency_dir: &Path,
+    ctx: &SpawnCtx,
     ready_tx: &mpsc::Sender<String>,
-    restarted: bool,
+    incarnation: u32,
 ) -> anyhow::Result<Child> {
+    let restarted = incarnation > 1;
+    let config = ctx.config.as_path();
     let me = std::env::current_exe().context("the launcher's own executable")?;
     let mut cmd = Command::new(&me);
     if spec.is_recorder() {
@@ -230,12 +290,17 @@ fn spawn(
             .arg("--config")
             .arg(config)
             .arg("--latency-dir")
-            .arg(latency_dir)
+            .arg(&ctx.latency_dir)
+            .arg("--incarnation")
+            .arg(incarnation.to_string())
             .args(if restarted {
                 &["--restarted"][..]
             } else {
                 &[][..]
             });
+        if let Some(e) = &ctx.events {
+            cmd.arg("--events").arg(e);
+        }
     }
     cmd.stdin(Stdio::null())
         .stdout(Stdio::piped())
@@ -255,15 +320,35 @@ fn spawn(
         .spawn()
         .with_context(|| format!("cannot start {} service {}", me.display(), spec.name))?;
     let name = spec.name.clone();
+    let file: LogFile = Arc::new(Mutex::new(None));
+    if let Some(dir) = &ctx.run_dir {
+        let path = crate::rundir::log_path(dir, &name, incarnation);
+        match std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+        {
+            Ok(f) => {
+                if let Ok(mut g) = file.lock() {
+                    *g = Some(f);
+                }
+            }
+            Err(e) => {
+                LOG_WRITE_FAILURES.fetch_add(1, Ordering::Relaxed);
+                tracing::error!(path = %path.display(), error = %e, "no log file for this process: terminal only");
+            }
+        }
+    }
     if let Some(out) = child.stdout.take() {
         let tx = ready_tx.clone();
         let name = name.clone();
+        let file = Arc::clone(&file);
         std::thread::spawn(move || {
             for line in BufReader::new(out).lines().map_while(Result::ok) {
                 if line.trim() == READY_LINE {
                     let _ = tx.send(name.clone());
                 } else {
-                    forward(&name, &line);
+                    forward(&name, &line, &file);
                 }
             }
         });
@@ -271,7 +356,7 @@ fn spawn(
     if let Some(err) = child.stderr.take() {
         std::thread::spawn(move || {
             for line in BufReader::new(err).lines().map_while(Result::ok) {
-                forward(&name, &line);
+                forward(&name, &line, &file);
             }
         });
     }
@@ -327,18 +412,18 @@ fn stop_all(running: &mut [Running]) -> Vec<(String, Option<i32>)> {
 /// Starts `spec` and waits for its readiness line (15 s at most).
 fn start_one(
     spec: &ProcSpec,
-    config: &Path,
-    latency_dir: &Path,
+    ctx: &SpawnCtx,
     ready_tx: &mpsc::Sender<String>,
     ready_rx: &mpsc::Receiver<String>,
     term: &std::sync::atomic::AtomicBool,
     running: &mut Vec<Running>,
 ) -> Result<(), String> {
-    let child = spawn(spec, config, latency_dir, ready_tx, false).map_err(|e| format!("{e:#}"))?;
+    let child = spawn(spec, ctx, ready_tx, 1).map_err(|e| format!("{e:#}"))?;
     running.push(Running {
         spec: spec.clone(),
         child,
         restarts: Vec::new(),
+        incarnation: 1,
         gone: false,
     });
     let deadline = Instant::now() + Duration::from_secs(15);
@@ -377,28 +462,74 @@ pub fn up(args: &UpArgs) -> anyhow::Result<i32> {
     if !(args.host_check_s.is_finite() && (0.0..=60.0).contains(&args.host_check_s)) {
         bail!("--host-check-s must be 0..=60 s");
     }
+    let mut host_check = None;
     if args.host_check_s > 0.0 {
         match crate::doctor::quick_check(&cfg, Duration::from_secs_f64(args.host_check_s)) {
-            Ok(r) if r.can_run => {
-                tracing::info!("{}", crate::doctor::summary_paragraph(&r));
+            Ok(r) => {
+                let summary = crate::doctor::summary_paragraph(&r);
+                if r.can_run {
+                    tracing::info!("{summary}");
+                } else {
+                    tracing::warn!("{summary} (`microhand doctor --seconds 60` measures longer)");
+                }
+                host_check = Some(crate::rundir::HostCheck {
+                    can_run: r.can_run,
+                    summary,
+                });
             }
-            Ok(r) => tracing::warn!(
-                "{} (`microhand doctor --seconds 60` measures longer)",
-                crate::doctor::summary_paragraph(&r)
-            ),
             Err(e) => tracing::warn!(error = %e, "host check failed; starting without it"),
         }
     }
     let prefix = cfg.pipeline.service_prefix.clone();
-    let run_dir = args
-        .run_dir
+    let start_unix_ns = microhand_types::time::realtime_ns();
+    let start_s = i64::try_from(start_unix_ns / 1_000_000_000).unwrap_or(0);
+    let run_dir = match &args.run_dir {
+        Some(d) => crate::rundir::force(d)?,
+        None => {
+            let base = args
+                .run_base
+                .clone()
+                .unwrap_or_else(crate::rundir::default_base);
+            crate::rundir::create(&base, &prefix, start_s)?
+        }
+    };
+    let run_dir = std::fs::canonicalize(&run_dir).unwrap_or(run_dir);
+    let latency_dir = run_dir.join(crate::rundir::LATENCY_DIR);
+    let config_path = run_dir.join(crate::rundir::CONFIG_FILE);
+    let can_log = args
+        .can_log
         .clone()
-        .unwrap_or_else(|| std::env::temp_dir().join(format!("microhand-{prefix}")));
-    std::fs::create_dir_all(&run_dir).with_context(|| format!("run dir {}", run_dir.display()))?;
-    let latency_dir = run_dir.join("latency");
-    std::fs::create_dir_all(&latency_dir)?;
-    let config_path = run_dir.join("config.toml");
-    std::fs::write(&config_path, toml::to_string(&cfg)?)?;
+        .unwrap_or_else(|| run_dir.join(crate::rundir::CAN_LOG));
+    let info = crate::rundir::RunInfo {
+        format: crate::rundir::RUN_FORMAT.into(),
+        version: env!("CARGO_PKG_VERSION").into(),
+        git: crate::rundir::GIT_DESCRIBE.map(str::to_string),
+        command_line: std::env::args().collect(),
+        start_utc: crate::rundir::utc_stamp(start_s),
+        start_unix_ns,
+        prefix: prefix.clone(),
+        transport: args.transport.name().into(),
+        can_log: can_log.display().to_string(),
+        host_check,
+        hostname: crate::rundir::hostname(),
+        launcher_pid: std::process::id(),
+    };
+    crate::rundir::populate(&run_dir, &toml::to_string(&cfg)?, &info)?;
+    let events_path = run_dir.join(events::EVENTS_FILE);
+    if let Err(e) = events::init(&events_path, "launcher", 1) {
+        tracing::warn!(error = %e, "no event log for the launcher");
+    }
+    events::emit(Event::RunStarted {
+        prefix: prefix.clone(),
+        transport: args.transport.name().into(),
+    });
+    tracing::info!(run_dir = %run_dir.display(), "run directory");
+    let ctx = SpawnCtx {
+        config: config_path.clone(),
+        latency_dir: latency_dir.clone(),
+        events: Some(events_path),
+        run_dir: Some(run_dir.clone()),
+    };
     let iceoryx2 = args.transport == TransportKind::Iceoryx2;
     if iceoryx2 {
         let cleaned = ipc::remove_stale(&prefix);
@@ -412,12 +543,10 @@ pub fn up(args: &UpArgs) -> anyhow::Result<i32> {
     let layout = Layout {
         transport: args.transport,
         socket_dir: (args.transport == TransportKind::Sockets).then(|| run_dir.join("sockets")),
-        can_log: args.can_log.clone(),
+        can_log: Some(can_log.clone()),
     };
-    if let Some(log) = &args.can_log {
-        // Empty at the start of the run; the egress appends (a restart continues the log).
-        std::fs::File::create(log).with_context(|| format!("--can-log {}", log.display()))?;
-    }
+    // Empty at the start of the run; the egress appends (a restart continues the log).
+    std::fs::File::create(&can_log).with_context(|| format!("CAN log {}", can_log.display()))?;
     let mut specs = process_specs(&cfg, &layout);
     if let Some(out) = &args.record {
         if !iceoryx2 {
@@ -431,16 +560,9 @@ pub fn up(args: &UpArgs) -> anyhow::Result<i32> {
     let (ready_tx, ready_rx) = mpsc::channel::<String>();
     let mut running: Vec<Running> = Vec::new();
     let mut failed: Option<String> = None;
+    let mut stop_reason = "start-up failed";
     for spec in &specs {
-        if let Err(f) = start_one(
-            spec,
-            &config_path,
-            &latency_dir,
-            &ready_tx,
-            &ready_rx,
-            &term,
-            &mut running,
-        ) {
+        if let Err(f) = start_one(spec, &ctx, &ready_tx, &ready_rx, &term, &mut running) {
             failed = Some(f);
             break;
         }
@@ -457,6 +579,7 @@ pub fn up(args: &UpArgs) -> anyhow::Result<i32> {
             std::thread::sleep(Duration::from_millis(10));
             if process::terminating(&term) {
                 tracing::info!("termination requested, stopping");
+                stop_reason = "termination requested";
                 break;
             }
             if args
@@ -464,6 +587,7 @@ pub fn up(args: &UpArgs) -> anyhow::Result<i32> {
                 .is_some_and(|d| start.elapsed().as_secs_f64() >= d)
             {
                 tracing::info!("duration reached, stopping");
+                stop_reason = "duration reached";
                 break;
             }
             for r in running.iter_mut() {
@@ -472,7 +596,17 @@ pub fn up(args: &UpArgs) -> anyhow::Result<i32> {
                 }
                 if let Ok(Some(st)) = r.child.try_wait() {
                     let name = r.spec.name.clone();
+                    let (pid, of_incarnation) = (r.child.id(), r.incarnation);
+                    let died = |restarting: bool| Event::ProcessDied {
+                        process: name.clone(),
+                        pid,
+                        of_incarnation,
+                        exit_code: st.code(),
+                        signal: st.signal(),
+                        restarting,
+                    };
                     if r.spec.is_recorder() {
+                        events::emit(died(false));
                         // An observer: the robot does not depend on it. Reported, not restarted
                         // (a new file would hide the gap).
                         tracing::error!(status = %st, "the recorder exited: the run goes on unrecorded");
@@ -488,6 +622,7 @@ pub fn up(args: &UpArgs) -> anyhow::Result<i32> {
                     if policy == RestartPolicy::Never
                         || r.restarts.len() >= cfg.supervision.max_restarts as usize
                     {
+                        events::emit(died(false));
                         failed = Some(format!(
                             "{name} exited unexpectedly ({st}); policy {policy:?}, {} restart(s) in the window",
                             r.restarts.len()
@@ -501,13 +636,20 @@ pub fn up(args: &UpArgs) -> anyhow::Result<i32> {
                         max = cfg.supervision.max_restarts,
                         "process died: restarting it (motion stays stopped until the operator resets and engages)"
                     );
+                    events::emit(died(true));
                     if iceoryx2 {
                         ipc::remove_stale(&prefix);
                     }
-                    match spawn(&r.spec, &config_path, &latency_dir, &ready_tx, true) {
+                    match spawn(&r.spec, &ctx, &ready_tx, r.incarnation + 1) {
                         Ok(c) => {
                             r.child = c;
+                            r.incarnation += 1;
                             r.restarts.push(Instant::now());
+                            events::emit(Event::ProcessRestarted {
+                                process: name.clone(),
+                                new_incarnation: r.incarnation,
+                                pid: r.child.id(),
+                            });
                         }
                         Err(e) => {
                             failed = Some(format!("restart of {name} failed: {e:#}"));
@@ -525,6 +667,9 @@ pub fn up(args: &UpArgs) -> anyhow::Result<i32> {
     if let Some(f) = &failed {
         tracing::error!("{f}");
     }
+    events::emit(Event::StopBegan {
+        reason: failed.clone().unwrap_or_else(|| stop_reason.to_string()),
+    });
     // The run's safety summary, read while the watchdog still publishes.
     let summary = if iceoryx2 {
         ipc::node(&prefix, &format!("up-summary-{}", std::process::id()))
@@ -557,6 +702,21 @@ pub fn up(args: &UpArgs) -> anyhow::Result<i32> {
             bad = true;
         }
     }
+    let log_failures = log_write_failures();
+    if log_failures > 0 {
+        tracing::error!(
+            lines = log_failures,
+            "log lines not written to the run directory (full disk?)"
+        );
+    }
+    events::emit(Event::RunEnded {
+        failure: failed.clone(),
+        exit_codes: results.iter().cloned().collect(),
+        log_write_failures: log_failures,
+        safety: summary.as_ref().and_then(|s| serde_json::to_value(s).ok()),
+    });
+    events::flush(Duration::from_secs(2));
+    tracing::info!(run_dir = %run_dir.display(), "run directory: `microhand report {}`", run_dir.display());
     process::log_report();
     Ok(if bad { 1 } else { 0 })
 }
@@ -580,20 +740,18 @@ impl Pipeline {
     ) -> anyhow::Result<Self> {
         std::fs::create_dir_all(latency_dir)
             .with_context(|| format!("latency dir {}", latency_dir.display()))?;
+        let ctx = SpawnCtx {
+            config: config_path.to_path_buf(),
+            latency_dir: latency_dir.to_path_buf(),
+            events: None,
+            run_dir: None,
+        };
         let (ready_tx, ready_rx) = mpsc::channel::<String>();
         let mut p = Self {
             running: Vec::new(),
         };
         for spec in specs {
-            if let Err(f) = start_one(
-                spec,
-                config_path,
-                latency_dir,
-                &ready_tx,
-                &ready_rx,
-                term,
-                &mut p.running,
-            ) {
+            if let Err(f) = start_one(spec, &ctx, &ready_tx, &ready_rx, term, &mut p.running) {
                 p.stop();
                 bail!("{f}");
             }

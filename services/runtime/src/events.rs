@@ -198,6 +198,11 @@ pub enum Event {
         /// The new pid.
         pid: u32,
     },
+    /// Launcher: it begins to stop every process (what follows is the stop, not a fault).
+    StopBegan {
+        /// Why: termination requested, duration reached, or the failure.
+        reason: String,
+    },
     /// Launcher: the run ended.
     RunEnded {
         /// Why it failed, if it did.

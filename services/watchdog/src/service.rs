@@ -367,7 +367,7 @@ impl WatchdogService {
         if let Some(p) = tr.permitted {
             events::emit(Event::Permit {
                 permitted: p,
-                reasons: names(out.safety.reason),
+                reasons: names(out.safety.reason | out.safety.hold_reason),
             });
         }
         let changed = tr.latched != 0 || tr.hold_began.is_some() || tr.hold_ended_ns.is_some();

@@ -714,8 +714,9 @@ fn start_up(
     if let Some(p) = cfg_path {
         cmd.arg("--config").arg(p);
     }
+    // A run directory per attempt under `run_dir` (`latest` the newest).
     cmd.args(["--source", "synthetic", "washer", "--prefix", prefix])
-        .arg("--run-dir")
+        .arg("--run-base")
         .arg(run_dir)
         .arg("--duration")
         .arg(format!("{backstop_s:.0}"))

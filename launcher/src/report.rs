@@ -584,6 +584,41 @@ pub fn read_latency(dir: &Path, warnings: &mut Vec<String>) -> HistogramSet {
     }
 }
 
+/// The table's name of histogram `name`: every drive simulator's `step`, `publish` and `wake`
+/// under one `<kind>.drive-sim-*` (one page; each bus's own are in the `.hgrm` files).
+pub fn table_name(name: &str) -> String {
+    for kind in ["step", "publish", "wake"] {
+        if let Some(n) = name
+            .strip_prefix(kind)
+            .and_then(|r| r.strip_prefix(".drive-sim-"))
+        {
+            if !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()) {
+                return format!("{kind}.drive-sim-*");
+            }
+        }
+    }
+    name.to_string()
+}
+
+/// `all`'s histograms with those of the same [`table_name`] added.
+fn condense(all: &HistogramSet, warnings: &mut Vec<String>) -> Vec<NamedHistogram> {
+    let mut out: Vec<NamedHistogram> = Vec::new();
+    for h in &all.histograms {
+        let name = table_name(&h.name);
+        match out.iter_mut().find(|o| o.name == name) {
+            Some(o) => {
+                if let Err(e) = o.hist.add(&h.hist) {
+                    warnings.push(format!("latency {name}: {e}"));
+                }
+                o.out_of_range += h.out_of_range;
+                o.rejected += h.rejected;
+            }
+            None => out.push(NamedHistogram { name, ..h.clone() }),
+        }
+    }
+    out
+}
+
 /// Reads a run directory into its report and its added histograms.
 pub fn read(dir: &Path) -> anyhow::Result<(RunReport, Sets)> {
     if !dir.is_dir() {
@@ -619,13 +654,10 @@ pub fn read(dir: &Path) -> anyhow::Result<(RunReport, Sets)> {
     r.run_dir = dir.display().to_string();
     r.bad_event_lines = bad.len();
     let all = read_latency(&dir.join(rundir::LATENCY_DIR), &mut warnings);
-    let mut latency: Vec<&NamedHistogram> = all
-        .histograms
-        .iter()
-        .filter(|h| !h.hist.is_empty())
-        .collect();
+    let mut latency = condense(&all, &mut warnings);
+    latency.retain(|h| !h.hist.is_empty());
     latency.sort_by_key(|h| latency_rank(&h.name));
-    r.latency = latency.into_iter().map(HistSummary::of).collect();
+    r.latency = latency.iter().map(HistSummary::of).collect();
     let can_path = run
         .as_ref()
         .map(|x| {
@@ -768,9 +800,16 @@ pub fn text(r: &RunReport) -> String {
     for h in r.holds.iter().take(20) {
         let _ = writeln!(
             o,
-            "  {:>8.3} s  {} for {}{}{}",
+            "  {:>8.3} s  {}{} for {}{}{}",
             h.t_s,
             h.reasons.join("+"),
+            h.ages_us
+                .iter()
+                .max_by_key(|(_, a)| **a)
+                .map_or(String::new(), |(s, a)| format!(
+                    " (oldest: {s} {:.1} ms)",
+                    *a as f64 / 1000.0
+                )),
             h.duration_ms
                 .map_or("(not ended)".to_string(), |d| format!("{d:.1} ms")),
             if h.latched { ", then latched" } else { "" },
@@ -1208,6 +1247,36 @@ mod tests {
         assert!(t.contains("stage_deadline (tendon)"), "{t}");
         assert!(t.contains("console 1 reset 0: accepted"), "{t}");
         assert!(t.contains("ended cleanly"), "{t}");
+    }
+
+    #[test]
+    fn drive_simulators_share_one_table_row() {
+        assert_eq!(table_name("step.drive-sim-12"), "step.drive-sim-*");
+        assert_eq!(table_name("wake.drive-sim-0"), "wake.drive-sim-*");
+        assert_eq!(table_name("step.drive-sim-"), "step.drive-sim-");
+        assert_eq!(table_name("step.tendon"), "step.tendon");
+        let h = |name: &str, v: u64| {
+            let mut h = microhand_latency::new_histogram().unwrap();
+            h.record(v).unwrap();
+            NamedHistogram {
+                name: name.into(),
+                hist: h,
+                out_of_range: 0,
+                rejected: 0,
+            }
+        };
+        let set = HistogramSet {
+            histograms: vec![
+                h("step.drive-sim-0", 1000),
+                h("step.drive-sim-1", 9000),
+                h("step.tendon", 5),
+            ],
+            counters: BTreeMap::new(),
+        };
+        let c = condense(&set, &mut Vec::new());
+        assert_eq!(c.len(), 2);
+        assert_eq!(c[0].name, "step.drive-sim-*");
+        assert_eq!(c[0].hist.len(), 2);
     }
 
     #[test]

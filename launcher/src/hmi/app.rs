@@ -46,7 +46,8 @@ pub struct ConsoleArgs {
     /// Trainee's name in the history (default: $USER).
     #[arg(long)]
     pub trainee: Option<String>,
-    /// Training: directory of the pipeline's run (config, logs; default under the temp dir).
+    /// Training: directory of the pipeline's log (`pipeline.log`) and of its runs (one run
+    /// directory each, `latest` the newest; default under the temp dir).
     #[arg(long)]
     pub run_dir: Option<PathBuf>,
 }
@@ -284,7 +285,7 @@ impl TrainingPipeline {
         c.arg("up")
             .arg("--prefix")
             .arg(prefix)
-            .arg("--run-dir")
+            .arg("--run-base")
             .arg(&run_dir);
         if let Some(p) = &args.config {
             c.arg("--config").arg(p);

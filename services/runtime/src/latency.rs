@@ -307,6 +307,9 @@ impl Latency {
     /// thread still holds the spare set, the checkpoint is retried at the next call. True when
     /// a checkpoint was handed over.
     pub fn checkpoint(&mut self, now_ns: u64, seq: &SeqCheck) -> bool {
+        if self.checkpoints.is_none() {
+            return false;
+        }
         let Some(next) = self.next_checkpoint_ns else {
             self.next_checkpoint_ns = Some(now_ns.saturating_add(CHECKPOINT_NS));
             return false;

@@ -4,8 +4,8 @@
 //! allocation. Everything else a process does is written once, here: the ports ([`Transport`]:
 //! iceoryx2, Unix datagram sockets, or every stage in one thread), the wait strategies
 //! ([`Waiter`]), sequence and gap checks, publish stamps, latency histograms ([`latency`]),
-//! the status report, signals and the real-time setup ([`process`]). Every process is
-//! `microhand service <role>` of the one binary ([`Role`]).
+//! the status report, signals and the real-time setup ([`process`]), the run's event log
+//! ([`events`]). Every process is `microhand service <role>` of the one binary ([`Role`]).
 //!
 //! ```
 //! use microhand_runtime::{Role, transport::{Topic, Transport, Inlet, Outlet, local::Local}};

@@ -98,7 +98,8 @@ pub trait Stage: Sized {
         now_ns: u64,
         out: &mut Self::Output,
     );
-    /// After the output is published (off the cycle's critical path): log state changes.
+    /// After the output is published (off the cycle's critical path): log state changes and
+    /// emit them to the run's event log ([`crate::events::emit`]).
     fn after(&mut self, _out: &Self::Output, _now_ns: u64) {}
     /// A wake-up of a clock- or timeout-paced stage: scheduled for `scheduled_ns`, at `now_ns`
     /// (a monitor discounts its own stalls with it).

@@ -180,19 +180,19 @@ impl Checkpoints {
     fn start(rec: &Recorder, dir: PathBuf, stem: String, role: Role) -> std::io::Result<Self> {
         let (tx, rx) = mpsc::sync_channel::<(Recorder, Counts)>(1);
         let (back_tx, back) = mpsc::sync_channel::<Recorder>(1);
+        // Both sets made now, before the process locks its memory and turns real-time.
         let mut spare = rec.clone();
         spare.reset();
         let _ = back_tx.try_send(spare);
+        let mut total = rec.clone();
+        total.reset();
         let handle = std::thread::Builder::new()
             .name("mh-lat-ckpt".into())
             .spawn(move || {
-                let mut total: Option<Recorder> = None;
+                let mut any = false;
                 while let Ok((mut filled, counts)) = rx.recv() {
-                    let t = total.get_or_insert_with(|| {
-                        let mut t = filled.clone();
-                        t.reset();
-                        t
-                    });
+                    any = true;
+                    let t = &mut total;
                     if let Err(e) = t.add_values(&filled) {
                         tracing::error!(error = %e, "latency checkpoint: cannot add the interval");
                     }
@@ -203,7 +203,7 @@ impl Checkpoints {
                         tracing::error!(error = %e, "cannot write the latency checkpoint");
                     }
                 }
-                total
+                any.then_some(total)
             })?;
         Ok(Self {
             tx: Some(tx),

@@ -4,8 +4,8 @@
 //! allocation. Everything else a process does is written once, here: the ports ([`Transport`]:
 //! iceoryx2, Unix datagram sockets, or every stage in one thread), the wait strategies
 //! ([`Waiter`]), sequence and gap checks, publish stamps, latency histograms ([`latency`]),
-//! the status report, signals and the real-time setup ([`process`]). Every process is
-//! `microhand service <role>` of the one binary ([`Role`]).
+//! the status report, signals and the real-time setup ([`process`]), the run's event log
+//! ([`events`]). Every process is `microhand service <role>` of the one binary ([`Role`]).
 //!
 //! ```
 //! use microhand_runtime::{Role, transport::{Topic, Transport, Inlet, Outlet, local::Local}};
@@ -22,6 +22,7 @@
 //! ```
 
 pub mod clock;
+pub mod events;
 pub mod latency;
 pub mod log;
 pub mod process;
@@ -33,7 +34,10 @@ pub mod waiter;
 
 pub use clock::{Clock, FakeClock, Monotonic};
 pub use role::{CpuClass, Role};
-pub use run::{Executor, Options, RunError, Runner, Task, run_process};
+pub use run::{
+    Executor, Options, RunError, Runner, Task, close_events, open_events, run_process,
+    started_event,
+};
 pub use stage::{Emit, Io, IoError, Latest, Pacing, Published, SideInputs, Stage, StdIo};
 pub use transport::{Inlet, Outlet, Topic, Transport, TransportError};
 pub use waiter::Waiter;

@@ -58,7 +58,7 @@ const S: u64 = 1_000_000_000;
 /// Runs the washer script for `seconds` of fake time; returns the allocations counted between
 /// 3 s and the end, the targets the egress sent (per feedback sample), and how many targets were
 /// engaged.
-fn run(seconds: u64) -> (u64, Vec<[i32; 14]>, usize) {
+fn run(seconds: u64) -> (u64, Vec<[i32; microhand_types::sample::DRIVES]>, usize) {
     let cfg = Config::default_description().unwrap();
     let clock = FakeClock::new(1_000 * S);
     let mut t = Local::new();
@@ -78,7 +78,7 @@ fn run(seconds: u64) -> (u64, Vec<[i32; 14]>, usize) {
     let mut counted = 0u64;
     let drain = |fb: &mut dyn Inlet<FeedbackSample>,
                  tg: &mut dyn Inlet<TargetSample>,
-                 sent: &mut Vec<[i32; 14]>,
+                 sent: &mut Vec<[i32; microhand_types::sample::DRIVES]>,
                  engaged: &mut usize| {
         while let Some(f) = fb.receive() {
             if f.moving == 1 {

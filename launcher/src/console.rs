@@ -41,6 +41,7 @@ pub fn parse_command(words: &[String]) -> anyhow::Result<(u32, f64)> {
         }
         ["mode", "teleop"] => (command::MODE, f64::from(mode::TELEOP)),
         ["mode", "hold"] => (command::MODE, f64::from(mode::HOLD)),
+        ["mode", "camera"] => (command::MODE, f64::from(mode::CAMERA)),
         ["grip", k] => {
             let v: f64 = k
                 .parse()
@@ -63,7 +64,7 @@ pub fn parse_command(words: &[String]) -> anyhow::Result<(u32, f64)> {
         ["orientation", "absolute"] => (command::ORIENTATION, f64::from(orientation::ABSOLUTE)),
         ["orientation", "relative"] => (command::ORIENTATION, f64::from(orientation::RELATIVE)),
         _ => bail!(
-            "commands: estop | reset | clutch on|off | scale K | mode teleop|hold | grip K | \
+            "commands: estop | reset | clutch on|off | scale K | mode teleop|hold|camera | grip K | \
              tremor HZ|off | orientation absolute|relative"
         ),
     })
@@ -139,11 +140,7 @@ pub fn cmd(
             s.motion_permitted,
             s.estop_latched,
             reasons,
-            if s.mode == mode::HOLD {
-                "hold"
-            } else {
-                "teleop"
-            },
+            mode::name(s.mode),
             s.console_clutch,
             s.motion_scale,
             s.generation

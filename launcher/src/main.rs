@@ -46,7 +46,7 @@ enum Cmd {
     /// (processes, watchdog, arms, drives, latency, events; e-stop, reset, clutch, scale, mode,
     /// parameters; training with scores).
     Console(microhand::hmi::ConsoleArgs),
-    /// Send an operator command: estop | reset | clutch on|off | scale K | mode teleop|hold |
+    /// Send an operator command: estop | reset | clutch on|off | scale K | mode teleop|hold|camera |
     /// grip K | tremor HZ|off | orientation absolute|relative. Prints the watchdog's
     /// acknowledgement; exits 1 on a refusal.
     Cmd {

@@ -853,6 +853,11 @@ impl core::ops::Deref for Config {
 pub const DRIVE_AXES: [&str; 7] = ["theta1", "d", "l", "m1", "m2", "m3", "m4"];
 /// Arm names, index order.
 pub const ARM_NAMES: [&str; 2] = ["left", "right"];
+/// Name of the endoscope holder in drive names (`endoscope.yaw`).
+pub const ENDOSCOPE_NAME: &str = "endoscope";
+/// The axes of the endoscope holder's drives, in joint order (q1..q4,
+/// [`crate::sample::ENDOSCOPE_DRIVES`]).
+pub const ENDOSCOPE_AXES: [&str; 4] = ["yaw", "pitch", "insertion", "roll"];
 
 /// Where one drive sits: bus index and node id.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -863,12 +868,32 @@ pub struct DriveSlot {
     pub node_id: u8,
 }
 
-/// Parses a drive name `left.theta1` into its global drive index (arm-major).
+/// Parses a drive name `left.theta1` or `endoscope.roll` into its global drive index
+/// (arm-major, then the endoscope's from [`crate::sample::ENDOSCOPE_DRIVE0`]).
 pub fn drive_index(name: &str) -> Option<usize> {
     let (arm, axis) = name.split_once('.')?;
+    if arm == ENDOSCOPE_NAME {
+        let x = ENDOSCOPE_AXES.iter().position(|n| *n == axis)?;
+        return Some(crate::sample::ENDOSCOPE_DRIVE0 + x);
+    }
     let a = ARM_NAMES.iter().position(|n| *n == arm)?;
     let x = DRIVE_AXES.iter().position(|n| *n == axis)?;
     Some(a * DRIVE_AXES.len() + x)
+}
+
+/// The (arm or holder, axis) names of a global drive index, the inverse of [`drive_index`]:
+/// `("left", "theta1")`, `("endoscope", "roll")`; `("?", "?")` past the last drive.
+pub fn drive_name(drive: usize) -> (&'static str, &'static str) {
+    if let Some(x) = drive.checked_sub(crate::sample::ENDOSCOPE_DRIVE0) {
+        return match ENDOSCOPE_AXES.get(x) {
+            Some(a) => (ENDOSCOPE_NAME, a),
+            None => ("?", "?"),
+        };
+    }
+    (
+        ARM_NAMES[drive / DRIVE_AXES.len()],
+        DRIVE_AXES[drive % DRIVE_AXES.len()],
+    )
 }
 
 const BUILT_IN: &str = "<built-in microhand-a.toml>";
@@ -983,7 +1008,8 @@ impl RawConfig {
                     invalid(
                         &key,
                         format!(
-                            "unknown drive {name:?}: expected <left|right>.<theta1|d|l|m1|m2|m3|m4>"
+                            "unknown drive {name:?}: expected <left|right>.<theta1|d|l|m1|m2|m3|m4> \
+                             or endoscope.<yaw|pitch|insertion|roll>"
                         ),
                     )
                 })?;
@@ -1000,14 +1026,8 @@ impl RawConfig {
         let mut out = [DriveSlot { bus: 0, node_id: 0 }; crate::sample::DRIVES];
         for (i, s) in slots.iter().enumerate() {
             out[i] = s.ok_or_else(|| {
-                invalid(
-                    "can.bus",
-                    format!(
-                        "drive {}.{} is on no bus",
-                        ARM_NAMES[i / DRIVE_AXES.len()],
-                        DRIVE_AXES[i % DRIVE_AXES.len()]
-                    ),
-                )
+                let (arm, axis) = drive_name(i);
+                invalid("can.bus", format!("drive {arm}.{axis} is on no bus"))
             })?;
         }
         Ok(out)
@@ -1935,6 +1955,14 @@ mod tests {
     fn drive_index_parses_names() {
         assert_eq!(drive_index("left.theta1"), Some(0));
         assert_eq!(drive_index("right.m4"), Some(13));
+        assert_eq!(drive_index("endoscope.yaw"), Some(14));
+        assert_eq!(drive_index("endoscope.roll"), Some(17));
+        assert_eq!(drive_index("endoscope.theta1"), None);
+        for d in 0..crate::sample::DRIVES {
+            let (a, x) = drive_name(d);
+            assert_eq!(drive_index(&format!("{a}.{x}")), Some(d));
+        }
+        assert_eq!(drive_name(crate::sample::DRIVES), ("?", "?"));
         assert_eq!(drive_index("middle.d"), None);
         assert_eq!(drive_index("left"), None);
     }

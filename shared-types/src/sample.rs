@@ -4,7 +4,9 @@
 //! built from different commits refuse to connect instead of misreading each other's memory.
 //! Sizes are asserted at compile time. Every pipeline sample starts with a [`Header`]; every sample
 //! carries both instrument arms ([`ARMS`]: left, right), as MicroHand A has two masters and two
-//! instrument manipulators.
+//! instrument manipulators, and the chain samples carry the endoscope holder (its joints
+//! [`EndoscopeJoints`], its drive targets [`EndoscopeMotors`], its drives after the instrument
+//! arms' in [`FeedbackSample`]).
 //!
 //! Units: metres, radians, seconds; times are `CLOCK_MONOTONIC` nanoseconds.
 
@@ -17,8 +19,14 @@ pub const ARMS: usize = 2;
 /// Drives per instrument arm: theta1, d, l (RCM mechanism) then the four tendon motors
 /// m1 (pitch pair), m2 and m3 (the two jaw halves), m4 (roll) of eq. 27.
 pub const DRIVES_PER_ARM: usize = 7;
-/// Total number of drives of the two instrument arms.
-pub const DRIVES: usize = ARMS * DRIVES_PER_ARM;
+/// Drives of the endoscope holder, joint order: q1 pivot yaw, q2 pivot pitch, q3 insertion,
+/// q4 roll (`microhand_slave_ik::endoscope`).
+pub const ENDOSCOPE_DRIVES: usize = 4;
+/// Global index of the first endoscope drive: the instrument arms' drives come first
+/// (arm-major), then the endoscope's, in [`FeedbackSample::drives`].
+pub const ENDOSCOPE_DRIVE0: usize = ARMS * DRIVES_PER_ARM;
+/// Total number of drives: the two instrument arms, then the endoscope holder.
+pub const DRIVES: usize = ENDOSCOPE_DRIVE0 + ENDOSCOPE_DRIVES;
 /// Number of per-stage publish timestamps in the [`Header`].
 pub const STAGES: usize = 6;
 
@@ -162,6 +170,8 @@ pub mod flags {
     pub const NOT_PERMITTED: u32 = 1 << 8;
     /// Tremor filter active on this arm.
     pub const FILTERED: u32 = 1 << 9;
+    /// Camera-control mode in force: the instrument arms hold, the hands move the endoscope.
+    pub const CAMERA: u32 = 1 << 10;
 }
 
 /// One master manipulator's reading.
@@ -217,7 +227,7 @@ pub struct TargetArm {
 #[derive(
     Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Serialize, Deserialize, JsonSchema,
 )]
-#[type_name("microhand::TargetSample::v1")]
+#[type_name("microhand::TargetSample::v2")]
 #[repr(C)]
 pub struct TargetSample {
     /// Common header.
@@ -226,6 +236,23 @@ pub struct TargetSample {
     pub arms: [TargetArm; ARMS],
     /// Motion scale Kp in force this cycle.
     pub motion_scale: f64,
+    /// Endoscope joint targets (held outside the camera-control mode).
+    pub endoscope: EndoscopeJoints,
+}
+
+/// The endoscope holder's joints: a target (teleop, slave IK) or a measurement.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Serialize, Deserialize, JsonSchema,
+)]
+#[type_name("microhand::EndoscopeJoints::v1")]
+#[repr(C)]
+pub struct EndoscopeJoints {
+    /// [q1 pivot yaw rad, q2 pivot pitch rad, q3 insertion m, q4 roll rad].
+    pub q: [f64; ENDOSCOPE_DRIVES],
+    /// [`flags`] bits.
+    pub flags: u32,
+    /// Error code (0 = none).
+    pub error: u32,
 }
 
 /// One arm's joint command.
@@ -251,13 +278,15 @@ pub struct JointArm {
 #[derive(
     Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Serialize, Deserialize, JsonSchema,
 )]
-#[type_name("microhand::JointSample::v1")]
+#[type_name("microhand::JointSample::v2")]
 #[repr(C)]
 pub struct JointSample {
     /// Common header.
     pub header: Header,
     /// Left and right arm.
     pub arms: [JointArm; ARMS],
+    /// Endoscope joint command, checked against the holder's limits.
+    pub endoscope: EndoscopeJoints,
 }
 
 /// One arm's drive targets.
@@ -286,13 +315,66 @@ pub struct MotorArm {
 #[derive(
     Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Serialize, Deserialize, JsonSchema,
 )]
-#[type_name("microhand::MotorSample::v1")]
+#[type_name("microhand::MotorSample::v2")]
 #[repr(C)]
 pub struct MotorSample {
     /// Common header.
     pub header: Header,
     /// Left and right arm.
     pub arms: [MotorArm; ARMS],
+    /// Endoscope holder's drive targets.
+    pub endoscope: EndoscopeMotors,
+}
+
+/// The endoscope holder's drive targets.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Serialize, Deserialize, JsonSchema,
+)]
+#[type_name("microhand::EndoscopeMotors::v1")]
+#[repr(C)]
+pub struct EndoscopeMotors {
+    /// Target positions in encoder counts, joint order (q1, q2, q3, q4).
+    pub target_counts: [i32; ENDOSCOPE_DRIVES],
+    /// Motor shaft angles, rad, same order.
+    pub motor_rad: [f64; ENDOSCOPE_DRIVES],
+    /// [`flags`] bits.
+    pub flags: u32,
+    /// Error code (0 = none).
+    pub error: u32,
+}
+
+impl MotorSample {
+    /// The target of drive `drive` (global index: arm-major, then the endoscope), counts;
+    /// `None` for an index past [`DRIVES`].
+    pub fn target_counts(&self, drive: usize) -> Option<i32> {
+        if drive < ENDOSCOPE_DRIVE0 {
+            self.arms
+                .get(drive / DRIVES_PER_ARM)
+                .and_then(|a| a.target_counts.get(drive % DRIVES_PER_ARM))
+                .copied()
+        } else {
+            self.endoscope
+                .target_counts
+                .get(drive - ENDOSCOPE_DRIVE0)
+                .copied()
+        }
+    }
+
+    /// Sets the target of drive `drive` (as [`Self::target_counts`]); ignored past [`DRIVES`].
+    pub fn set_target_counts(&mut self, drive: usize, counts: i32) {
+        let slot = if drive < ENDOSCOPE_DRIVE0 {
+            self.arms
+                .get_mut(drive / DRIVES_PER_ARM)
+                .and_then(|a| a.target_counts.get_mut(drive % DRIVES_PER_ARM))
+        } else {
+            self.endoscope
+                .target_counts
+                .get_mut(drive - ENDOSCOPE_DRIVE0)
+        };
+        if let Some(s) = slot {
+            *s = counts;
+        }
+    }
 }
 
 /// One drive's feedback, from its TPDO.
@@ -320,12 +402,13 @@ pub struct DriveFeedback {
 #[derive(
     Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Serialize, Deserialize, JsonSchema,
 )]
-#[type_name("microhand::FeedbackSample::v3")]
+#[type_name("microhand::FeedbackSample::v4")]
 #[repr(C)]
 pub struct FeedbackSample {
     /// Header of the motor command this cycle answered.
     pub header: Header,
-    /// Per drive, arm-major ([`DRIVES_PER_ARM`] per arm).
+    /// Per drive, arm-major ([`DRIVES_PER_ARM`] per arm), then the endoscope's
+    /// [`ENDOSCOPE_DRIVES`] from [`ENDOSCOPE_DRIVE0`].
     pub drives: [DriveFeedback; DRIVES],
     /// The drive targets sent this cycle, counts, same order.
     pub sent_counts: [i32; DRIVES],
@@ -348,6 +431,15 @@ pub mod mode {
     pub const TELEOP: u8 = 0;
     /// Hold: no motion from the masters; drives hold position.
     pub const HOLD: u8 = 1;
+    /// Camera control: both instrument arms hold, the masters' motion moves the endoscope.
+    pub const CAMERA: u8 = 2;
+    /// Names, by value.
+    pub const NAMES: [&str; 3] = ["teleop", "hold", "camera"];
+
+    /// The name of a mode value (`"?"` for an unknown one).
+    pub fn name(mode: u8) -> &'static str {
+        NAMES.get(usize::from(mode)).copied().unwrap_or("?")
+    }
 }
 
 /// Why motion is not permitted (bits, [`SafetySample::reason`]).
@@ -769,13 +861,16 @@ const _: () = assert!(core::mem::size_of::<Pose>() == 96);
 const _: () = assert!(core::mem::size_of::<MasterArm>() == 160);
 const _: () = assert!(core::mem::size_of::<MasterSample>() == 64 + 2 * 160);
 const _: () = assert!(core::mem::size_of::<TargetArm>() == 112);
-const _: () = assert!(core::mem::size_of::<TargetSample>() == 64 + 2 * 112 + 8);
+const _: () = assert!(core::mem::size_of::<EndoscopeJoints>() == 32 + 8);
+const _: () = assert!(core::mem::size_of::<TargetSample>() == 64 + 2 * 112 + 8 + 40);
 const _: () = assert!(core::mem::size_of::<JointArm>() == 112);
-const _: () = assert!(core::mem::size_of::<JointSample>() == 64 + 2 * 112);
+const _: () = assert!(core::mem::size_of::<JointSample>() == 64 + 2 * 112 + 40);
 const _: () = assert!(core::mem::size_of::<MotorArm>() == 32 + 56 + 32 + 8);
-const _: () = assert!(core::mem::size_of::<MotorSample>() == 64 + 2 * 128);
+const _: () = assert!(core::mem::size_of::<EndoscopeMotors>() == 16 + 32 + 8);
+const _: () = assert!(core::mem::size_of::<MotorSample>() == 64 + 2 * 128 + 56);
 const _: () = assert!(core::mem::size_of::<DriveFeedback>() == 12);
-const _: () = assert!(core::mem::size_of::<FeedbackSample>() == 64 + 14 * 12 + 14 * 4 + 8);
+const _: () = assert!(DRIVES == 18);
+const _: () = assert!(core::mem::size_of::<FeedbackSample>() == 64 + 18 * 12 + 18 * 4 + 8);
 const _: () = assert!(core::mem::size_of::<SafetySample>() == 104);
 const _: () = assert!(core::mem::size_of::<CommandAck>() == 40);
 const _: () = assert!(core::mem::size_of::<UserCommand>() == 32);
@@ -804,6 +899,22 @@ mod tests {
         assert_eq!(command::name(0), "?");
         assert_eq!(command::name(99), "?");
         assert_eq!(command::name(u32::MAX), "?");
+    }
+
+    #[test]
+    fn motor_targets_by_global_drive_index() {
+        let mut m = MotorSample::default();
+        for d in 0..DRIVES {
+            m.set_target_counts(d, 100 + d as i32);
+        }
+        m.set_target_counts(DRIVES, -1);
+        assert_eq!(m.arms[0].target_counts[0], 100);
+        assert_eq!(m.arms[1].target_counts[DRIVES_PER_ARM - 1], 113);
+        assert_eq!(m.endoscope.target_counts, [114, 115, 116, 117]);
+        for d in 0..DRIVES {
+            assert_eq!(m.target_counts(d), Some(100 + d as i32));
+        }
+        assert_eq!(m.target_counts(DRIVES), None);
     }
 
     #[test]

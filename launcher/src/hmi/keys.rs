@@ -93,6 +93,8 @@ pub enum Action {
     Hold,
     /// Mode teleop.
     Teleop,
+    /// Mode camera: the instruments hold, the hands move the endoscope (`t` ends it).
+    Camera,
     /// Toggle the orientation mode (absolute / relative).
     Orientation,
     /// Grip amplitude one step up.
@@ -141,6 +143,7 @@ pub fn action(code: KeyCode, mods: KeyModifiers) -> Option<Action> {
         KeyCode::Char('-') | KeyCode::Char('_') => Action::ScaleDown,
         KeyCode::Char('h') => Action::Hold,
         KeyCode::Char('t') => Action::Teleop,
+        KeyCode::Char('v') => Action::Camera,
         KeyCode::Char('o') => Action::Orientation,
         KeyCode::Char('G') => Action::GripUp,
         KeyCode::Char('g') => Action::GripDown,
@@ -199,6 +202,7 @@ pub fn command_for(a: Action, m: &Model) -> Option<(u32, f64)> {
         }
         Action::Hold => (command::MODE, f64::from(mode::HOLD)),
         Action::Teleop => (command::MODE, f64::from(mode::TELEOP)),
+        Action::Camera => (command::MODE, f64::from(mode::CAMERA)),
         Action::Orientation => (
             command::ORIENTATION,
             f64::from(match m.orientation_mode() {
@@ -272,6 +276,10 @@ mod tests {
             Some(Action::Quit)
         );
         assert_eq!(action(KeyCode::Char('z'), KeyModifiers::NONE), None);
+        assert_eq!(
+            action(KeyCode::Char('v'), KeyModifiers::NONE),
+            Some(Action::Camera)
+        );
         assert_eq!(Page::Log.next(), Page::Overview);
         assert_eq!(Page::Overview.prev(), Page::Log);
     }

@@ -113,6 +113,8 @@ pub fn describe_command(kind: u32, value: f64) -> String {
             "{name} {}",
             if value == f64::from(mode::HOLD) {
                 "hold"
+            } else if value == f64::from(mode::CAMERA) {
+                "camera"
             } else {
                 "teleop"
             }
@@ -510,6 +512,11 @@ impl Model {
                 if s.mode != p.mode {
                     let (l, t) = if s.mode == mode::HOLD {
                         (Level::Warn, "mode hold (a console holds the system)")
+                    } else if s.mode == mode::CAMERA {
+                        (
+                            Level::Info,
+                            "mode camera (instruments held, the hands move the endoscope)",
+                        )
                     } else {
                         (Level::Info, "mode teleop")
                     };

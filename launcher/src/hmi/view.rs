@@ -118,9 +118,9 @@ pub fn draw(f: &mut Frame, m: &Model, ui: &Ui) {
         Page::Log => draw_log(f, body, m, ui, true),
     }
     let keys = if narrow {
-        "SPACE/e E-STOP r reset c clutch +/- Kp h/t hold/teleop o,g/G,[/] params Tab q"
+        "SPACE/e E-STOP r reset c clutch +/- Kp h/t/v hold/teleop/camera o,g/G,[/] params Tab q"
     } else {
-        "SPACE/e E-STOP  r reset  c clutch  +/- scale  h hold  t teleop  o orient  g/G grip  [/]/\\ tremor  s/x train  Tab/1-5 page  q quit"
+        "SPACE/e E-STOP  r reset  c clutch  +/- scale  h hold  t teleop  v camera  o orient  g/G grip  [/]/\\ tremor  s/x train  Tab/1-5 page  q quit"
     };
     f.render_widget(
         Paragraph::new(keys).style(Style::default().add_modifier(Modifier::REVERSED)),
@@ -160,10 +160,19 @@ fn draw_banner(f: &mut Frame, area: Rect, m: &Model) {
                     let pct = 100.0 * s.engaged_permitted_cycles as f64 / s.engaged_cycles as f64;
                     extra.push_str(&format!(", availability {pct:.2} %"));
                 }
-                (
-                    format!("MOTION PERMITTED ({gen_}{extra})"),
-                    Style::default().fg(Color::Black).bg(Color::Green),
-                )
+                if s.mode == mode::CAMERA {
+                    (
+                        format!(
+                            "CAMERA CONTROL: instruments held, the hands move the endoscope -- t to leave ({gen_}{extra})"
+                        ),
+                        Style::default().fg(Color::Black).bg(Color::Cyan),
+                    )
+                } else {
+                    (
+                        format!("MOTION PERMITTED ({gen_}{extra})"),
+                        Style::default().fg(Color::Black).bg(Color::Green),
+                    )
+                }
             } else if s.hold == 1 {
                 (
                     format!(
@@ -372,11 +381,7 @@ fn draw_watchdog(f: &mut Frame, area: Rect, m: &Model) {
             )));
             lines.push(Line::raw(format!(
                 "mode {}  clutch {}  Kp asked {}",
-                if s.mode == mode::HOLD {
-                    "hold"
-                } else {
-                    "teleop"
-                },
+                mode::name(s.mode),
                 if s.console_clutch == 1 { "on" } else { "off" },
                 if s.motion_scale > 0.0 {
                     format!("{:.2}", s.motion_scale)
@@ -975,7 +980,7 @@ mod tests {
             "MOTION PERMITTED",
             "teleop",
             "watchdog",
-            "drive-sim x7",
+            "drive-sim x9",
             "Right: ENGAGED",
             "Left: no target",
             "E-STOP",
@@ -984,6 +989,24 @@ mod tests {
         ] {
             assert!(s.contains(needle), "{needle:?} missing:\n{s}");
         }
+    }
+
+    #[test]
+    fn camera_mode_is_shown_in_the_banner_and_the_parameters() {
+        let mut m = model();
+        m.on_safety(
+            &SafetySample {
+                motion_permitted: 1,
+                mode: mode::CAMERA,
+                ..SafetySample::default()
+            },
+            0,
+            0,
+        );
+        let s = screen(&m, Page::Overview, 120, 40);
+        assert!(s.contains("CAMERA CONTROL"), "{s}");
+        let s = screen(&m, Page::Overview, 200, 60);
+        assert!(s.contains("mode camera"), "{s}");
     }
 
     #[test]

@@ -158,7 +158,8 @@ mod tests {
     fn default_layout_passes_and_three_drives_fail() {
         let cfg = Config::default_description().unwrap();
         let loads = check(&cfg).unwrap();
-        assert_eq!(loads.len(), 7);
+        // Seven buses for the instrument arms, two for the endoscope holder.
+        assert_eq!(loads.len(), 9);
         assert!(
             loads
                 .iter()

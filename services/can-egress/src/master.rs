@@ -61,9 +61,10 @@ use crate::busload;
 use crate::canopen::{self, DecodeError, Emcy, Message, NmtCommand, NmtState, Rpdo1};
 use crate::cia402::{self, CW_FAULT_RESET, CW_HALT, CW_HALT_BIT, CW_QUICK_STOP, State402};
 use crate::frame::{CanFrame, FrameList};
-use microhand_types::config::{ARM_NAMES, Config, ConfigError, DRIVE_AXES, DriveSlot};
+use microhand_types::config::{Config, ConfigError, DriveSlot, drive_name};
 use microhand_types::sample::{
-    DRIVES, DRIVES_PER_ARM, DriveFeedback, FeedbackSample, Header, MotorSample,
+    DRIVES, DRIVES_PER_ARM, DriveFeedback, ENDOSCOPE_DRIVE0, ENDOSCOPE_DRIVES, FeedbackSample,
+    Header, MotorSample,
 };
 
 /// A motor command older than this many cycles (by receive time) halts the drives (hold).
@@ -152,14 +153,14 @@ pub struct CycleReport {
     /// A command was refused because of a jump (first offending drive and its step, counts).
     pub jump_refused: Option<(usize, i64)>,
     /// Bit d: drive d faulted (latched) or in Fault / Fault reaction active.
-    pub fault_mask: u16,
+    pub fault_mask: u32,
     /// Bit d: drive d silent for [`TPDO_TIMEOUT_CYCLES`] (or never heard): halt.
-    pub lost_mask: u16,
+    pub lost_mask: u32,
     /// Bit d: drive d heard once, then silent for longer than `watchdog.latch_after_ms`:
     /// quick stop.
-    pub dead_mask: u16,
+    pub dead_mask: u32,
     /// Bit d: drive d in Operation enabled.
-    pub enabled_mask: u16,
+    pub enabled_mask: u32,
     /// EMCY received this cycle, per drive.
     pub emcy: [Option<Emcy>; DRIVES],
     /// Frames that failed to decode this cycle (ignored).
@@ -328,6 +329,30 @@ pub fn max_step_counts(cfg: &Config) -> [i32; DRIVES_PER_ARM] {
     out
 }
 
+/// Largest accepted per-cycle target change of each endoscope drive (q1 yaw, q2 pitch,
+/// q3 insertion, q4 roll), encoder counts: as [`max_step_counts`], the motor motion per cycle at
+/// the holder's joint velocity limits (`endoscope.*_velocity_limit_*`) through its drivetrain
+/// (gear ratios; q3 `2π x insertion_gear_ratio / insertion_screw_lead_m` motor rad per m), times
+/// [`JUMP_MARGIN`], plus one count. Default description: 54, 54, 411, 34 counts per cycle.
+pub fn endoscope_max_step_counts(cfg: &Config) -> [i32; ENDOSCOPE_DRIVES] {
+    let e = &cfg.endoscope;
+    let tau = core::f64::consts::TAU;
+    let ratio = [
+        e.yaw_gear_ratio,
+        e.pitch_gear_ratio,
+        tau * e.insertion_gear_ratio / e.insertion_screw_lead_m,
+        e.roll_gear_ratio,
+    ];
+    let counts_per_rad = f64::from(e.encoder_counts_per_rev) / tau;
+    let cycle_s = f64::from(cfg.pipeline.cycle_period_us) * 1e-6;
+    let mut out = [0i32; ENDOSCOPE_DRIVES];
+    for ((o, v), r) in out.iter_mut().zip(e.velocity_limits()).zip(ratio) {
+        let counts = (v * r * counts_per_rad * cycle_s * JUMP_MARGIN).ceil() + 1.0;
+        *o = if counts.is_finite() { counts as i32 } else { 0 };
+    }
+    out
+}
+
 #[derive(Debug, Clone, Copy)]
 struct Drive {
     slot: DriveSlot,
@@ -390,6 +415,7 @@ impl Egress {
             });
         }
         let steps = max_step_counts(cfg);
+        let endoscope_steps = endoscope_max_step_counts(cfg);
         let mut node_map = [[0u8; 128]; MAX_BUSES];
         let blank = Drive {
             slot: DriveSlot { bus: 0, node_id: 0 },
@@ -409,12 +435,15 @@ impl Egress {
         let mut drives = [blank; DRIVES];
         for (i, (d, s)) in drives.iter_mut().zip(slots).enumerate() {
             d.slot = s;
-            d.max_step = steps[i % DRIVES_PER_ARM];
+            d.max_step = match i.checked_sub(ENDOSCOPE_DRIVE0) {
+                Some(k) => endoscope_steps[k % ENDOSCOPE_DRIVES],
+                None => steps[i % DRIVES_PER_ARM],
+            };
             if let Some(m) = node_map
                 .get_mut(s.bus)
                 .and_then(|b| b.get_mut(usize::from(s.node_id)))
             {
-                // i < DRIVES = 14.
+                // i < DRIVES = 18.
                 *m = i as u8 + 1;
             }
         }
@@ -581,7 +610,7 @@ impl Egress {
 
         let timeout = TPDO_TIMEOUT_CYCLES * self.cycle_ns;
         for (i, d) in self.drives.iter().enumerate() {
-            let bit = 1u16 << i;
+            let bit = 1u32 << i;
             if d.fault_latched || d.state.is_some_and(State402::is_fault) {
                 report.fault_mask |= bit;
             }
@@ -595,11 +624,8 @@ impl Egress {
                 report.enabled_mask |= bit;
             }
         }
-        let all_mask = if DRIVES >= 16 {
-            u16::MAX
-        } else {
-            (1u16 << DRIVES) - 1
-        };
+        const _: () = assert!(DRIVES < 32, "the drive masks are u32");
+        let all_mask = (1u32 << DRIVES) - 1;
         let all_enabled = report.enabled_mask == all_mask;
         let stop = permit_stop || command_stop || report.fault_mask != 0 || report.dead_mask != 0;
         let go = !stop && permit_ok && command_ok && report.lost_mask == 0;
@@ -915,9 +941,10 @@ impl Egress {
             .enumerate()
             .find(|(_, d)| !(d.known && d.state == Some(State402::OperationEnabled)));
         if let Some((i, d)) = bad {
+            let (arm, axis) = drive_name(i);
             self.error = Some(EgressError::EnableTimeout {
-                arm: ARM_NAMES[i / DRIVES_PER_ARM],
-                axis: DRIVE_AXES[i % DRIVES_PER_ARM],
+                arm,
+                axis,
                 bus: d.slot.bus,
                 node: d.slot.node_id,
                 state: match (d.known, d.state) {
@@ -940,11 +967,7 @@ impl Egress {
 }
 
 fn target_of(cmd: &MotorSample, drive: usize) -> i32 {
-    cmd.arms
-        .get(drive / DRIVES_PER_ARM)
-        .and_then(|a| a.target_counts.get(drive % DRIVES_PER_ARM))
-        .copied()
-        .unwrap_or(0)
+    cmd.target_counts(drive).unwrap_or(0)
 }
 
 const fn blank_report(phase: Phase) -> CycleReport {

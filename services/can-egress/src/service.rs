@@ -58,7 +58,7 @@ pub struct EgressService {
     reset_sent: bool,
     last_phase: Phase,
     last_permit_ok: bool,
-    last_fault_mask: u16,
+    last_fault_mask: u32,
 }
 
 impl EgressService {

@@ -435,16 +435,26 @@ impl Bus {
     }
 
     /// The drives of `can.bus[bus]` (node id = position + 1), encoders at `initial_counts[i]`
-    /// for the i-th drive of the bus (0 when the slice is shorter).
+    /// for the i-th drive of the bus (0 when the slice is shorter). An endoscope drive's encoder
+    /// resolution is `endoscope.encoder_counts_per_rev`, an instrument drive's
+    /// `drivetrain.encoder_counts_per_rev`.
     pub fn from_config(cfg: &Config, bus: usize, initial_counts: &[i32]) -> Result<Self, SimError> {
         let b = cfg.can.bus.get(bus).ok_or(SimError::NoSuchBus(bus))?;
         let mut drives = Vec::with_capacity(b.drives.len());
-        for i in 0..b.drives.len() {
+        for (i, name) in b.drives.iter().enumerate() {
             let node = u8::try_from(i + 1).map_err(|_| SimError::InvalidNodeId(u8::MAX))?;
+            // The same motor model behind every drive; the encoder of the arm's drivetrain.
+            let endoscope = microhand_types::config::drive_index(name)
+                .is_some_and(|d| d >= microhand_types::sample::ENDOSCOPE_DRIVE0);
+            let counts_per_rev = if endoscope {
+                cfg.endoscope.encoder_counts_per_rev
+            } else {
+                cfg.drivetrain.encoder_counts_per_rev
+            };
             drives.push(DriveSim::new(
                 node,
                 &cfg.drive_sim,
-                cfg.drivetrain.encoder_counts_per_rev,
+                counts_per_rev,
                 initial_counts.get(i).copied().unwrap_or(0),
                 cfg.cycle_ns(),
             )?);

@@ -408,10 +408,25 @@ fn invalid_parameters_are_refused() {
         })
     ));
     assert!(DriveSim::new(1, &c.drive_sim, 0, 0, CYCLE).is_err());
+    let buses = c.can.bus.len();
     assert!(matches!(
-        Bus::from_config(&c, 7, &[]),
-        Err(SimError::NoSuchBus(7))
+        Bus::from_config(&c, buses, &[]),
+        Err(SimError::NoSuchBus(b)) if b == buses
     ));
+}
+
+#[test]
+fn endoscope_drives_use_the_endoscope_encoder() {
+    // A finer endoscope encoder: the same shaft angle reads 4x the counts.
+    let c = cfg()
+        .with(|r| r.endoscope.encoder_counts_per_rev = 8192)
+        .unwrap();
+    let slots = c.drive_slots().unwrap();
+    let e = slots[microhand_types::sample::ENDOSCOPE_DRIVE0];
+    let bus = Bus::from_config(&c, e.bus, &[]).unwrap();
+    let arm = Bus::from_config(&c, 0, &[]).unwrap();
+    let per_count = |b: &Bus| b.drives()[0].rad_per_count;
+    assert!((per_count(&arm) / per_count(&bus) - 4.0).abs() < 1e-12);
 }
 
 #[test]
@@ -433,12 +448,12 @@ fn bus_answers_in_node_order() {
     assert_eq!(bus.drive(2).unwrap().actual_counts(), 22);
 }
 
-/// The egress core of `microhand-can` against simulated drives on all seven buses, frames
+/// The egress core of `microhand-can` against simulated drives on all nine buses, frames
 /// exchanged each cycle with one cycle of latency: start-up, enable, following, quick stop.
 #[test]
 fn closed_loop_with_the_egress() {
     use microhand_can::master::{Egress, EgressInput, Permit, Phase};
-    use microhand_types::sample::{DRIVES, DRIVES_PER_ARM, MotorSample};
+    use microhand_types::sample::{DRIVES, MotorSample};
 
     let c = cfg();
     let slots = c.drive_slots().unwrap();
@@ -487,8 +502,7 @@ fn closed_loop_with_the_egress() {
             };
             let s = s.min(1.0);
             let s = s * s * (3.0 - 2.0 * s);
-            cmd.arms[d / DRIVES_PER_ARM].target_counts[d % DRIVES_PER_ARM] =
-                init(d) + (200.0 * s).round() as i32;
+            cmd.set_target_counts(d, init(d) + (200.0 * s).round() as i32);
         }
         let input = EgressInput {
             command: Some(cmd),
@@ -532,7 +546,7 @@ fn closed_loop_with_the_egress() {
         cmd.header.seq = seq;
         for d in 0..DRIVES {
             // Upstream keeps the target: it is held during the hold.
-            cmd.arms[d / DRIVES_PER_ARM].target_counts[d % DRIVES_PER_ARM] = init(d) + 200;
+            cmd.set_target_counts(d, init(d) + 200);
         }
         let hold = k < 10;
         let input = EgressInput {

@@ -5,13 +5,17 @@
 //! |---|---|---|
 //! | `MasterSample` | `/master/left`, `/master/right` | [`ArmMessage<MasterArm>`] |
 //! | `TargetSample` | `/target/left`, `/target/right` | [`TargetArmMessage`] |
-//! | `JointSample` | `/joints/left`, `/joints/right` | [`ArmMessage<JointArm>`] |
-//! | `MotorSample` | `/motors/left`, `/motors/right` | [`ArmMessage<MotorArm>`] |
+//! | `JointSample` | `/joints/left`, `/joints/right` | [`EndoscopeArmMessage<JointArm, EndoscopeJoints>`] |
+//! | `MotorSample` | `/motors/left`, `/motors/right` | [`EndoscopeArmMessage<MotorArm, EndoscopeMotors>`] |
 //! | `FeedbackSample` | `/feedback/left`, `/feedback/right` | [`FeedbackArmMessage`] |
 //! | `SafetySample` | `/safety` | the sample |
 //! | `UserCommand` | `/command` | the sample |
 //! | `ProcessStatus` | `/status/<role>` | the sample |
 //! | `CanBatch` | `/can/<interface>/tx`, `/can/<interface>/rx` | the sample, its `count` frames |
+//!
+//! The endoscope holder's fields of a chain sample (its targets, joints, drive targets and
+//! drives) are sample-wide: both arms' messages carry them, as the motion scale, so either
+//! channel alone shows the endoscope, and joining checks that both agree.
 //!
 //! The schemas are inline (no `$ref`) objects of `number`, `integer`, `array` and `object`
 //! fields, the subset Foxglove's JSON-Schema parser reads. JSON has no NaN or infinity: a
@@ -35,9 +39,10 @@
 
 use crate::RecorderError;
 use microhand_types::sample::{
-    ARMS, CanBatch, DRIVES_PER_ARM, DriveFeedback, FeedbackSample, Header, JointArm, JointSample,
-    MasterArm, MasterSample, MotorArm, MotorSample, ProcessStatus, SafetySample, TargetArm,
-    TargetSample, UserCommand, stage,
+    ARMS, CanBatch, DRIVES_PER_ARM, DriveFeedback, ENDOSCOPE_DRIVE0, ENDOSCOPE_DRIVES,
+    EndoscopeJoints, EndoscopeMotors, FeedbackSample, Header, JointArm, JointSample, MasterArm,
+    MasterSample, MotorArm, MotorSample, ProcessStatus, SafetySample, TargetArm, TargetSample,
+    UserCommand, stage,
 };
 use schemars::JsonSchema;
 use serde::de::{
@@ -64,8 +69,21 @@ pub struct ArmMessage<A> {
     pub arm: A,
 }
 
+/// One arm's part of a chain sample that carries the endoscope too: the sample's header,
+/// `arms[arm]` and the sample-wide endoscope part.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct EndoscopeArmMessage<A, E> {
+    /// The sample's header.
+    pub header: Header,
+    /// This arm's fields.
+    pub arm: A,
+    /// The endoscope holder's fields (the same in both arms' messages).
+    pub endoscope: E,
+}
+
 /// One arm's part of a [`TargetSample`]: header, the arm's target and the sample-wide motion
-/// scale.
+/// scale and endoscope target.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct TargetArmMessage {
@@ -75,6 +93,8 @@ pub struct TargetArmMessage {
     pub arm: TargetArm,
     /// Motion scale Kp in force this cycle (both arms).
     pub motion_scale: f64,
+    /// The endoscope's joint target (both arms).
+    pub endoscope: EndoscopeJoints,
 }
 
 /// One arm's part of a [`FeedbackSample`]: header, the arm's seven drives (arm-major slice of
@@ -94,6 +114,10 @@ pub struct FeedbackArmMessage {
     pub all_enabled: u8,
     /// 1 when a quick stop was commanded this cycle (both arms).
     pub quick_stop: u8,
+    /// The endoscope holder's drives, q1 yaw, q2 pitch, q3 insertion, q4 roll (both arms).
+    pub endoscope_drives: [DriveFeedback; ENDOSCOPE_DRIVES],
+    /// The targets sent to the endoscope's drives this cycle, counts (both arms).
+    pub endoscope_sent_counts: [i32; ENDOSCOPE_DRIVES],
 }
 
 /// A sample taken off a topic, as queued for the writer.
@@ -176,10 +200,10 @@ impl Kind {
     pub const fn schema_name(self) -> &'static str {
         match self {
             Kind::Master => "microhand::MasterArmMessage::v1",
-            Kind::Target => "microhand::TargetArmMessage::v1",
-            Kind::Joints => "microhand::JointArmMessage::v1",
-            Kind::Motors => "microhand::MotorArmMessage::v1",
-            Kind::Feedback => "microhand::FeedbackArmMessage::v3",
+            Kind::Target => "microhand::TargetArmMessage::v2",
+            Kind::Joints => "microhand::JointArmMessage::v2",
+            Kind::Motors => "microhand::MotorArmMessage::v2",
+            Kind::Feedback => "microhand::FeedbackArmMessage::v4",
             Kind::Safety => "microhand::SafetySample::v3",
             Kind::Command => "microhand::UserCommand::v1",
             Kind::Status => "microhand::ProcessStatus::v1",
@@ -192,8 +216,8 @@ impl Kind {
         match self {
             Kind::Master => schema_for::<ArmMessage<MasterArm>>(self),
             Kind::Target => schema_for::<TargetArmMessage>(self),
-            Kind::Joints => schema_for::<ArmMessage<JointArm>>(self),
-            Kind::Motors => schema_for::<ArmMessage<MotorArm>>(self),
+            Kind::Joints => schema_for::<EndoscopeArmMessage<JointArm, EndoscopeJoints>>(self),
+            Kind::Motors => schema_for::<EndoscopeArmMessage<MotorArm, EndoscopeMotors>>(self),
             Kind::Feedback => schema_for::<FeedbackArmMessage>(self),
             Kind::Safety => schema_for::<SafetySample>(self),
             Kind::Command => schema_for::<UserCommand>(self),
@@ -324,6 +348,19 @@ pub trait SplitSample: Sized {
     fn join(parts: [Self::Part; ARMS]) -> Result<Self, RecorderError>;
 }
 
+/// Refuses two arms' copies of a sample-wide part that differ (compared as their JSON, so NaN
+/// equals NaN).
+fn same_part<T: Serialize>(a: &T, b: &T, h: &Header) -> Result<(), RecorderError> {
+    let (x, y) = (serde_json::to_value(a), serde_json::to_value(b));
+    match (x, y) {
+        (Ok(x), Ok(y)) if x == y => Ok(()),
+        _ => Err(RecorderError::ArmMismatch {
+            left_seq: h.seq,
+            right_seq: h.seq,
+        }),
+    }
+}
+
 fn same_header(a: &Header, b: &Header) -> Result<(), RecorderError> {
     if a == b {
         Ok(())
@@ -356,8 +393,32 @@ macro_rules! split_arm_sample {
     };
 }
 split_arm_sample!(MasterSample, MasterArm);
-split_arm_sample!(JointSample, JointArm);
-split_arm_sample!(MotorSample, MotorArm);
+
+macro_rules! split_endoscope_sample {
+    ($sample:ty, $arm:ty, $endo:ty) => {
+        impl SplitSample for $sample {
+            type Part = EndoscopeArmMessage<$arm, $endo>;
+            fn part(&self, arm: usize) -> Self::Part {
+                EndoscopeArmMessage {
+                    header: self.header,
+                    arm: self.arms[arm.min(ARMS - 1)],
+                    endoscope: self.endoscope,
+                }
+            }
+            fn join([l, r]: [Self::Part; ARMS]) -> Result<Self, RecorderError> {
+                same_header(&l.header, &r.header)?;
+                same_part(&l.endoscope, &r.endoscope, &l.header)?;
+                Ok(Self {
+                    header: l.header,
+                    arms: [l.arm, r.arm],
+                    endoscope: l.endoscope,
+                })
+            }
+        }
+    };
+}
+split_endoscope_sample!(JointSample, JointArm, EndoscopeJoints);
+split_endoscope_sample!(MotorSample, MotorArm, EndoscopeMotors);
 
 impl SplitSample for TargetSample {
     type Part = TargetArmMessage;
@@ -366,6 +427,7 @@ impl SplitSample for TargetSample {
             header: self.header,
             arm: self.arms[arm.min(ARMS - 1)],
             motion_scale: self.motion_scale,
+            endoscope: self.endoscope,
         }
     }
     fn join([l, r]: [Self::Part; ARMS]) -> Result<Self, RecorderError> {
@@ -378,10 +440,12 @@ impl SplitSample for TargetSample {
                 right_seq: r.header.seq,
             });
         }
+        same_part(&l.endoscope, &r.endoscope, &l.header)?;
         Ok(Self {
             header: l.header,
             arms: [l.arm, r.arm],
             motion_scale: l.motion_scale,
+            endoscope: l.endoscope,
         })
     }
 }
@@ -394,6 +458,11 @@ impl SplitSample for FeedbackSample {
         drives.copy_from_slice(&self.drives[a..a + DRIVES_PER_ARM]);
         let mut sent_counts = [0; DRIVES_PER_ARM];
         sent_counts.copy_from_slice(&self.sent_counts[a..a + DRIVES_PER_ARM]);
+        let e = ENDOSCOPE_DRIVE0..ENDOSCOPE_DRIVE0 + ENDOSCOPE_DRIVES;
+        let mut endoscope_drives = [DriveFeedback::default(); ENDOSCOPE_DRIVES];
+        endoscope_drives.copy_from_slice(&self.drives[e.clone()]);
+        let mut endoscope_sent_counts = [0; ENDOSCOPE_DRIVES];
+        endoscope_sent_counts.copy_from_slice(&self.sent_counts[e]);
         FeedbackArmMessage {
             header: self.header,
             drives,
@@ -401,11 +470,16 @@ impl SplitSample for FeedbackSample {
             moving: self.moving,
             all_enabled: self.all_enabled,
             quick_stop: self.quick_stop,
+            endoscope_drives,
+            endoscope_sent_counts,
         }
     }
     fn join([l, r]: [Self::Part; ARMS]) -> Result<Self, RecorderError> {
         same_header(&l.header, &r.header)?;
-        if (l.moving, l.all_enabled, l.quick_stop) != (r.moving, r.all_enabled, r.quick_stop) {
+        if (l.moving, l.all_enabled, l.quick_stop) != (r.moving, r.all_enabled, r.quick_stop)
+            || (l.endoscope_drives, l.endoscope_sent_counts)
+                != (r.endoscope_drives, r.endoscope_sent_counts)
+        {
             return Err(RecorderError::ArmMismatch {
                 left_seq: l.header.seq,
                 right_seq: r.header.seq,
@@ -423,6 +497,9 @@ impl SplitSample for FeedbackSample {
             s.drives[a..a + DRIVES_PER_ARM].copy_from_slice(&part.drives);
             s.sent_counts[a..a + DRIVES_PER_ARM].copy_from_slice(&part.sent_counts);
         }
+        let e = ENDOSCOPE_DRIVE0..ENDOSCOPE_DRIVE0 + ENDOSCOPE_DRIVES;
+        s.drives[e.clone()].copy_from_slice(&l.endoscope_drives);
+        s.sent_counts[e].copy_from_slice(&l.endoscope_sent_counts);
         Ok(s)
     }
 }

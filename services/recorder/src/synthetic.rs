@@ -16,9 +16,9 @@
 use crate::capture::{Source, pipeline_sources};
 use crate::messages::Sample;
 use microhand_types::sample::{
-    ARMS, CanBatch, DRIVES_PER_ARM, DriveFeedback, FeedbackSample, Header, JointSample,
-    MasterSample, MotorSample, Pose, ProcessStatus, RawCanFrame, SafetySample, TargetSample, flags,
-    stage,
+    ARMS, CanBatch, DRIVES, DRIVES_PER_ARM, DriveFeedback, ENDOSCOPE_DRIVE0, ENDOSCOPE_DRIVES,
+    FeedbackSample, Header, JointSample, MasterSample, MotorSample, Pose, ProcessStatus,
+    RawCanFrame, SafetySample, TargetSample, flags, stage,
 };
 
 /// A synthetic pipeline: its CAN buses (two drives each, arm-major as the default layout) and
@@ -40,14 +40,14 @@ impl Synthetic {
         Self { interfaces, roles }
     }
 
-    /// The default layout: 7 buses `mh0..mh6`, 13 processes.
+    /// The default layout: 9 buses `mh0..mh8`, 15 processes.
     pub fn default_pipeline() -> Self {
-        let interfaces = (0..7).map(|b| format!("mh{b}")).collect();
+        let interfaces = (0..9).map(|b| format!("mh{b}")).collect();
         let mut roles: Vec<String> = ["watchdog", "tendon", "slave-ik", "teleop"]
             .iter()
             .map(|s| s.to_string())
             .collect();
-        roles.extend((0..7).map(|b| format!("drive-sim-{b}")));
+        roles.extend((0..9).map(|b| format!("drive-sim-{b}")));
         roles.push("can-egress".into());
         roles.push("master".into());
         Self::new(interfaces, roles)
@@ -92,6 +92,10 @@ impl Synthetic {
             tg.arms[a].grip_rad = m.arms[a].grip_rad * 0.9;
             tg.arms[a].flags = m.arms[a].flags;
         }
+        for (i, q) in tg.endoscope.q.iter_mut().enumerate() {
+            *q = 0.02 * (0.3 * t + i as f64).sin();
+        }
+        tg.endoscope.flags = flags::VALID;
         out.push((1, Sample::Target(tg)));
 
         let h = stamp(h, stage::SLAVE_IK, 38);
@@ -107,6 +111,7 @@ impl Synthetic {
             j.arms[a].grip_rad = tg.arms[a].grip_rad;
             j.arms[a].flags = m.arms[a].flags;
         }
+        j.endoscope = tg.endoscope;
         out.push((2, Sample::Joints(j)));
 
         let h = stamp(h, stage::TENDON, 52);
@@ -125,6 +130,12 @@ impl Synthetic {
             }
             mo.arms[a].flags = m.arms[a].flags;
         }
+        for d in 0..ENDOSCOPE_DRIVES {
+            let rad = 160.0 * j.endoscope.q[d];
+            mo.endoscope.motor_rad[d] = rad;
+            mo.endoscope.target_counts[d] = (rad * 2048.0 / core::f64::consts::TAU) as i32;
+        }
+        mo.endoscope.flags = flags::VALID;
         out.push((3, Sample::Motors(mo)));
 
         let h = stamp(h, stage::EGRESS, 81);
@@ -147,6 +158,18 @@ impl Synthetic {
                     ..DriveFeedback::default()
                 };
             }
+        }
+        for d in 0..ENDOSCOPE_DRIVES {
+            let i = ENDOSCOPE_DRIVE0 + d;
+            let target = mo.endoscope.target_counts[d];
+            fb.sent_counts[i] = target;
+            fb.drives[i] = DriveFeedback {
+                actual_counts: target - ((k + i as u64) % 3) as i32,
+                statusword: 0x1237,
+                state: 5,
+                fresh: 1,
+                ..DriveFeedback::default()
+            };
         }
         out.push((4, Sample::Feedback(fb)));
 
@@ -177,7 +200,7 @@ impl Synthetic {
             };
             push_frame(&mut tx, 0x80, &[]);
             for node in 0..2usize {
-                let i = (2 * b + node) % (ARMS * DRIVES_PER_ARM);
+                let i = (2 * b + node) % DRIVES;
                 let target = fb.sent_counts[i].to_le_bytes();
                 let actual = fb.drives[i].actual_counts.to_le_bytes();
                 let id = node as u32 + 1;

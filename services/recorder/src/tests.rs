@@ -505,12 +505,17 @@ fn chunks_hold_at_most_one_period_of_data_and_times_are_converted() {
     }
     let total: u64 = rec.chunks.iter().map(|c| c.messages).sum();
     assert_eq!(total, report.messages);
-    // Per cycle: 5 per-arm samples (10 messages), 4 safety, 14 CAN; status every 100 cycles.
-    assert_eq!(report.messages, 1000 * (10 + 4 + 14) + 10 * 13);
+    // Per cycle: 5 per-arm samples (10 messages), 4 safety, 18 CAN (9 buses, tx and rx);
+    // status every 100 cycles (15 processes).
+    assert_eq!(report.messages, 1000 * (10 + 4 + 18) + 10 * 15);
     // Log time = the stage's publish stamp, publish time = receive time, both + the offset.
     let m = rec.on("/joints/right");
     assert_eq!(m.len(), 1000);
-    let j: ArmMessage<microhand_types::sample::JointArm> = messages::decode(&m[3].data).unwrap();
+    let j: messages::EndoscopeArmMessage<
+        microhand_types::sample::JointArm,
+        microhand_types::sample::EndoscopeJoints,
+    > = messages::decode(&m[3].data).unwrap();
+    assert_ne!(j.endoscope.flags, 0, "the endoscope is recorded");
     let stamp = j.header.t_stage_ns[stage::SLAVE_IK];
     assert_eq!(
         m[3].log_time,

@@ -58,7 +58,8 @@ fn a_sigkilled_writer_leaves_every_complete_chunk_readable() {
     );
     // Every channel is defined; every message decodes and validates against its schema; each
     // sequence-tracked channel is gap-free (nothing inside the complete chunks is missing).
-    assert_eq!(rec.channels.len(), 10 + 2 + 14 + 13);
+    // 5 per-arm kinds x 2, safety and command, 9 buses x 2 directions, 15 processes.
+    assert_eq!(rec.channels.len(), 10 + 2 + 18 + 15);
     for c in rec.channels.values() {
         let schema = c.schema.as_ref().unwrap();
         let schema: serde_json::Value = serde_json::from_slice(&schema.data).unwrap();
@@ -82,6 +83,6 @@ fn a_sigkilled_writer_leaves_every_complete_chunk_readable() {
             .values()
             .filter(|c| c.schema.as_ref().unwrap().name == Kind::CanTx.schema_name())
             .count(),
-        14
+        18
     );
 }

@@ -3,19 +3,26 @@
 //! RCM, degenerate, beyond a joint limit, not finite) holds the last good command and is flagged;
 //! a step that would exceed a velocity limit is limited (the whole joint step scaled down, so the
 //! joint-space direction is kept) and flagged, never passed on as a jump.
+//!
+//! The endoscope's joint target goes through the same checks: its joint limits and trocar
+//! distance ([`EndoscopeKinematics::check_joints`], typed [`crate::endoscope::EndoscopeError`]:
+//! hold the last good command) and its joint velocity limits (`endoscope.*_velocity_limit_*`).
 
 use crate::actuators;
+use crate::endoscope::EndoscopeKinematics;
+use crate::endoscope::transmission::EndoscopeTransmission;
 use crate::kinematics::SlaveKinematics;
 use microhand_runtime::{Latest, Pacing, Role, StdIo, Topic, Transport};
 use microhand_types::config::{Config, SlaveGeometry};
 use microhand_types::sample::{
-    ARMS, DRIVES_PER_ARM, FeedbackSample, JointArm, JointSample, SafetySample, TargetSample, flags,
-    stage,
+    ARMS, DRIVES_PER_ARM, ENDOSCOPE_DRIVE0, ENDOSCOPE_DRIVES, EndoscopeJoints, FeedbackSample,
+    JointArm, JointSample, SafetySample, TargetSample, flags, stage,
 };
 use microhand_types::screw::Rigid;
 
 /// Flags passed through from the teleop stage.
-const PASS: u32 = flags::ENGAGED | flags::CLUTCH | flags::ALIGNING | flags::FILTERED;
+const PASS: u32 =
+    flags::ENGAGED | flags::CLUTCH | flags::ALIGNING | flags::FILTERED | flags::CAMERA;
 
 /// The pure slave IK stage.
 #[derive(Debug, Clone)]
@@ -25,6 +32,9 @@ pub struct IkStage {
     max_step: [f64; 6],
     max_grip_step: f64,
     last: [Option<([f64; 6], f64)>; ARMS],
+    endoscope: EndoscopeKinematics,
+    endoscope_max_step: [f64; ENDOSCOPE_DRIVES],
+    endoscope_last: Option<[f64; ENDOSCOPE_DRIVES]>,
     /// IK failures since start.
     pub failures: u64,
     /// Steps limited since start.
@@ -49,8 +59,66 @@ impl IkStage {
             ],
             max_grip_step: cfg.slave_ik.grip_velocity_limit_rad_s * dt,
             last: [None; ARMS],
+            endoscope: EndoscopeKinematics::new(&cfg.endoscope),
+            endoscope_max_step: cfg.endoscope.velocity_limits().map(|v| v * dt),
+            endoscope_last: None,
             failures: 0,
             limited: 0,
+        }
+    }
+
+    /// Sets the endoscope joints the next step starts from (as [`Self::seed`]).
+    pub fn seed_endoscope(&mut self, q: [f64; ENDOSCOPE_DRIVES]) {
+        if q.iter().all(|v| v.is_finite()) {
+            self.endoscope_last = Some(q);
+        }
+    }
+
+    /// Whether the endoscope has a starting point.
+    pub fn is_endoscope_seeded(&self) -> bool {
+        self.endoscope_last.is_some()
+    }
+
+    /// The endoscope's command: the target checked against the holder's limits and velocity
+    /// limits; otherwise the last good command held (flagged, with the error code).
+    fn endoscope_step(&mut self, t: &EndoscopeJoints) -> EndoscopeJoints {
+        let Some(last) = self.endoscope_last else {
+            return EndoscopeJoints::default();
+        };
+        let pass = t.flags & PASS;
+        let hold = |f: u32, error: u32| EndoscopeJoints {
+            q: last,
+            flags: flags::VALID | flags::HOLD | pass | f,
+            error,
+        };
+        if t.flags & flags::VALID == 0 {
+            return hold(0, t.error);
+        }
+        if let Err(e) = self.endoscope.check_joints(&t.q) {
+            self.failures += 1;
+            return hold(flags::INPUT_REJECTED, e.code());
+        }
+        let mut scale: f64 = 1.0;
+        for k in 0..ENDOSCOPE_DRIVES {
+            let d = (t.q[k] - last[k]).abs();
+            if d > self.endoscope_max_step[k] {
+                scale = scale.min(self.endoscope_max_step[k] / d);
+            }
+        }
+        let mut f = flags::VALID | pass | (t.flags & (flags::HOLD | flags::VELOCITY_LIMITED));
+        let mut q = t.q;
+        if scale < 1.0 {
+            for k in 0..ENDOSCOPE_DRIVES {
+                q[k] = last[k] + scale * (t.q[k] - last[k]);
+            }
+            f |= flags::VELOCITY_LIMITED;
+            self.limited += 1;
+        }
+        self.endoscope_last = Some(q);
+        EndoscopeJoints {
+            q,
+            flags: f,
+            error: t.error,
         }
     }
 
@@ -72,6 +140,7 @@ impl IkStage {
         let mut out = JointSample {
             header: t.header,
             arms: [JointArm::default(); ARMS],
+            endoscope: self.endoscope_step(&t.endoscope),
         };
         for i in 0..ARMS {
             let ta = &t.arms[i];
@@ -173,8 +242,10 @@ pub struct IkService<D> {
     /// The pure IK stage.
     pub ik: IkStage,
     decoder: D,
+    endoscope_tx: EndoscopeTransmission,
     permitted: bool,
     logged_err: [u32; ARMS],
+    logged_endoscope_err: u32,
 }
 
 impl<D: JointDecoder> IkService<D> {
@@ -183,8 +254,10 @@ impl<D: JointDecoder> IkService<D> {
         Self {
             ik: IkStage::new(cfg),
             decoder,
+            endoscope_tx: EndoscopeTransmission::new(&cfg.endoscope),
             permitted: false,
             logged_err: [0; ARMS],
+            logged_endoscope_err: 0,
         }
     }
 }
@@ -254,11 +327,41 @@ impl<D: JointDecoder> microhand_runtime::Stage for IkService<D> {
                     self.ik.seed(arm, q, grip);
                 }
             }
+            // The endoscope likewise, from its four drives.
+            let f = t.endoscope.flags;
+            let holds = f & flags::VALID == 0 || f & flags::HOLD != 0;
+            if !self.ik.is_endoscope_seeded() || (holds && !self.permitted && fb.moving == 0) {
+                let mut c = [0i32; ENDOSCOPE_DRIVES];
+                for (k, d) in fb.drives[ENDOSCOPE_DRIVE0..ENDOSCOPE_DRIVE0 + ENDOSCOPE_DRIVES]
+                    .iter()
+                    .enumerate()
+                {
+                    c[k] = d.actual_counts;
+                }
+                self.ik.seed_endoscope(self.endoscope_tx.from_counts(&c));
+            }
         }
         *out = self.ik.step(t, now_ns);
     }
 
     fn after(&mut self, out: &JointSample, _now_ns: u64) {
+        let e = &out.endoscope;
+        let code = if e.flags & flags::INPUT_REJECTED != 0 {
+            e.error.max(1)
+        } else {
+            0
+        };
+        if code != self.logged_endoscope_err {
+            if code != 0 {
+                tracing::warn!(
+                    code,
+                    "endoscope target refused (limits): holding the last good command"
+                );
+            } else {
+                tracing::info!("endoscope target accepted again");
+            }
+            self.logged_endoscope_err = code;
+        }
         for arm in 0..ARMS {
             let a = &out.arms[arm];
             let e = if a.flags & flags::INPUT_REJECTED != 0 {
@@ -315,6 +418,10 @@ mod tests {
 
     fn feedback(q: &[f64; 6]) -> Latest<FeedbackSample> {
         let mut fb = FeedbackSample::default();
+        // Every drive answered (the endoscope's at counts 0: q = 0).
+        for d in &mut fb.drives {
+            d.fresh = 1;
+        }
         for arm in 0..ARMS {
             for k in 0..DRIVES_PER_ARM {
                 let d = &mut fb.drives[arm * DRIVES_PER_ARM + k];
@@ -339,6 +446,44 @@ mod tests {
             rx_ns: 0,
             received: 1,
         }
+    }
+
+    #[test]
+    fn the_endoscope_target_is_checked_and_velocity_limited() {
+        let cfg = Config::default_description().unwrap();
+        let mut s = IkService::new(&cfg, Micro);
+        let side = (not_permitted(), feedback(&[0.0; 6]));
+        let mut t = TargetSample::default();
+        let mut out = JointSample::default();
+        s.prepare(&side, 0);
+        s.step(Some(&t), &side, 0, &mut out);
+        // Seeded at the measured joints (counts 0), held: the target is not valid.
+        assert_eq!(out.endoscope.q, [0.0; 4]);
+        assert_ne!(out.endoscope.flags & flags::HOLD, 0);
+        // A target far away: limited to one cycle of the velocity limits, direction kept.
+        let dt = f64::from(cfg.pipeline.cycle_period_us) * 1e-6;
+        let v = cfg.endoscope.velocity_limits();
+        t.endoscope = EndoscopeJoints {
+            q: [0.5, 0.0, 0.0, 0.0],
+            flags: flags::VALID | flags::CAMERA,
+            error: 0,
+        };
+        s.step(Some(&t), &side, 1, &mut out);
+        assert!((out.endoscope.q[0] - v[0] * dt).abs() < 1e-12);
+        assert_ne!(out.endoscope.flags & flags::VELOCITY_LIMITED, 0);
+        assert_ne!(out.endoscope.flags & flags::CAMERA, 0);
+        // Beyond a joint limit: refused with the typed error, the last command held.
+        let before = out.endoscope.q;
+        t.endoscope.q = [0.0, 0.0, cfg.endoscope.insertion_range_m[1] + 0.01, 0.0];
+        s.step(Some(&t), &side, 2, &mut out);
+        assert_eq!(out.endoscope.q, before);
+        assert_ne!(out.endoscope.flags & flags::INPUT_REJECTED, 0);
+        assert_eq!(out.endoscope.error, 426);
+        // NaN: refused as well.
+        t.endoscope.q = [f64::NAN, 0.0, 0.0, 0.0];
+        s.step(Some(&t), &side, 3, &mut out);
+        assert_eq!(out.endoscope.q, before);
+        assert_eq!(out.endoscope.error, 421);
     }
 
     #[test]

@@ -6,7 +6,18 @@
 //! mode mapping.
 //!
 //! Eq. 26, per arm i (E endoscope, S slave base, D monitor, M master base, H handle, T tool):
-//! `R_ST = R_ES^-1 R_DM R_MH` and `P_ST,i = P_ST,i-1 + Kp l R_ES^-1 R_DM dP_MH,i`.
+//! `R_ST = R_ES^-1 R_DM R_MH` and `P_ST,i = P_ST,i-1 + Kp l R_ES^-1 R_DM dP_MH,i`, with R_ES,i
+//! computed every cycle from the endoscope's measured joints and the registration
+//! ([`camera::CameraFrames::maps`]); without a valid, fresh measurement the engaged arms are
+//! suspended (target held, no eq. 26 step with an unknown R_ES) and re-anchor when it returns.
+//!
+//! The endoscope's joint target is published every cycle ([`TargetSample::endoscope`]): the
+//! measured joints before the first engagement and while motion is not permitted, held
+//! otherwise, and moved by both hands in the camera-control mode ([`mode::CAMERA`], see
+//! [`camera::CameraControl`]). In that mode both instrument arms are suspended (targets
+//! frozen); leaving it re-anchors them as at a clutch release (no jump) with the new R_ES, so
+//! instrument motion is intuitive in the new view. A clutch press or an invalid master in the
+//! mode holds the camera; it follows again from the hands' new references.
 //!
 //! Engagement rules (what a surgeon expects):
 //! * the slave follows only when the arm is *engaged*: valid master data, clutch released, no
@@ -46,8 +57,8 @@ pub mod stability;
 
 use microhand_types::config::{Config, OrientationMode};
 use microhand_types::sample::{
-    ARMS, MasterSample, Pose, SafetySample, TargetArm, TargetSample, flags, orientation, param,
-    stage,
+    ARMS, ENDOSCOPE_DRIVES, EndoscopeJoints, MasterSample, Pose, SafetySample, TargetArm,
+    TargetSample, flags, mode, orientation, param, stage,
 };
 use microhand_types::screw::{rotation_angle, rpy};
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
@@ -115,6 +126,15 @@ pub enum TeleopError {
     /// request is applied at the next disengagement, see the module docs).
     #[error("orientation mode changes only while no arm is engaged")]
     OrientationWhileEngaged,
+    /// No valid, fresh measurement of the endoscope's joints this cycle (feedback stale, a
+    /// drive not answering, or not decodable): R_ES is unknown. Reaction: the engaged arms are
+    /// suspended (targets held) and the camera holds; both re-anchor when it returns.
+    #[error("endoscope joints not measured this cycle: R_ES unknown")]
+    EndoscopeUnmeasured,
+    /// The endoscope frames or the camera-control step refused (see [`camera::CameraError`]).
+    /// Reaction: as the variant says (hold, no jump).
+    #[error(transparent)]
+    Camera(#[from] camera::CameraError),
 }
 
 impl TeleopError {
@@ -127,6 +147,8 @@ impl TeleopError {
             Self::GripOutOfRange { .. } => 304,
             Self::TremorOutOfRange { .. } => 305,
             Self::OrientationWhileEngaged => 306,
+            Self::EndoscopeUnmeasured => 307,
+            Self::Camera(e) => e.code(),
         }
     }
 }
@@ -231,6 +253,14 @@ pub struct Teleop {
     generation: Option<u32>,
     last_console_scale: f64,
     resync: bool,
+    /// R_ES per cycle from the endoscope's joints and the registration.
+    frames: camera::CameraFrames,
+    /// The camera-control mapping (active in [`mode::CAMERA`]).
+    camera: camera::CameraControl,
+    /// The endoscope's joint target; `None` until first measured.
+    endoscope: Option<[f64; ENDOSCOPE_DRIVES]>,
+    /// The camera-control mode was in force at the last step.
+    camera_mode: bool,
 }
 
 /// The operator's parameter requests last seen in a [`SafetySample`] (a request is acted on
@@ -262,6 +292,10 @@ pub struct Events {
     /// An orientation-mode request and its outcome (`Err(Engaged)`: applied at the next
     /// disengagement, reported again with `Ok` then).
     pub orientation_change: Option<(OrientationMode, Result<(), TeleopErrorKind>)>,
+    /// The camera-control mode started (`Some(true)`) or ended (`Some(false)`) this step.
+    pub camera: Option<bool>,
+    /// Error code of the endoscope this step (0 = none): R_ES unknown or a camera step refused.
+    pub endoscope_error: u32,
 }
 
 /// Copyable kind of a refused run-time parameter, for [`Events`].
@@ -329,7 +363,21 @@ impl Teleop {
             generation: None,
             last_console_scale: 0.0,
             resync: true,
+            frames: camera::CameraFrames::new(cfg),
+            camera: camera::CameraControl::new(cfg),
+            endoscope: None,
+            camera_mode: false,
         })
+    }
+
+    /// The endoscope's joint target ([q1 rad, q2 rad, q3 m, q4 rad]); `None` until measured.
+    pub fn endoscope_target(&self) -> Option<[f64; ENDOSCOPE_DRIVES]> {
+        self.endoscope
+    }
+
+    /// Whether the camera-control mapping is following the hands.
+    pub fn camera_active(&self) -> bool {
+        self.camera.is_active()
     }
 
     /// The motion scale Kp in force.
@@ -504,15 +552,32 @@ impl Teleop {
         }
     }
 
-    /// One cycle: master sample and the latest safety state in, slave targets out.
+    /// One cycle: master sample, the latest safety state and the endoscope's joints measured
+    /// this cycle (`None`: stale or invalid feedback) in, slave and endoscope targets out.
     pub fn step(
         &mut self,
         master: &MasterSample,
         safety: Option<&SafetySample>,
+        endoscope: Option<&[f64; ENDOSCOPE_DRIVES]>,
         now_ns: u64,
     ) -> (TargetSample, Events) {
         let mut ev = Events::default();
         let permitted = safety.is_some_and(|s| s.motion_permitted == 1);
+        // Camera-control mode: only with motion permitted (a hold or latch wins).
+        let camera_mode = permitted && safety.is_some_and(|s| s.mode == mode::CAMERA);
+        // eq. 26's R_ES^-1 R_DM of both arms from the measured endoscope joints.
+        let maps = endoscope
+            .ok_or(TeleopError::EndoscopeUnmeasured)
+            .and_then(|q| self.frames.maps(q).map_err(TeleopError::from));
+        let map_error = match maps {
+            Ok(m) => {
+                for (a, map) in self.arms.iter_mut().zip(m) {
+                    a.map = map;
+                }
+                0
+            }
+            Err(e) => e.code(),
+        };
         // A hold (transient, not latched): engaged arms are suspended, not disengaged.
         let hold = safety.is_some_and(|s| s.hold == 1 && s.estop_latched == 0);
         let console_clutch = safety.is_some_and(|s| s.console_clutch == 1);
@@ -551,7 +616,10 @@ impl Teleop {
             header: master.header,
             arms: [TargetArm::default(); ARMS],
             motion_scale: self.kp,
+            endoscope: EndoscopeJoints::default(),
         };
+        // The instruments stand still in camera mode and without R_ES: suspended as in a hold.
+        let suspend = hold || (permitted && (camera_mode || map_error != 0));
         for i in 0..ARMS {
             let m = &master.arms[i];
             let kp = self.kp;
@@ -562,8 +630,8 @@ impl Teleop {
             let was_engaged = a.state == Engage::Engaged;
             let valid = m.flags & flags::VALID != 0 && m.pose.is_finite() && m.grip_rad.is_finite();
             let clutch = m.flags & flags::CLUTCH != 0 || console_clutch;
-            let mut extra = 0u32;
-            if hold && valid && !gen_changed {
+            let mut extra = if camera_mode { flags::CAMERA } else { 0 };
+            if suspend && valid && !gen_changed {
                 if clutch {
                     // The operator clutches during the hold: as any clutch press.
                     Self::disengage(a, true, &mut ev.disengaged[i]);
@@ -573,7 +641,13 @@ impl Teleop {
                 }
                 // A holding arm stays as it is (armed or not).
                 if a.state == Engage::Suspended {
-                    extra |= flags::NOT_PERMITTED;
+                    extra |= if hold {
+                        flags::NOT_PERMITTED
+                    } else if camera_mode {
+                        0
+                    } else {
+                        flags::HOLD
+                    };
                 }
             } else if !valid || !permitted || gen_changed {
                 // Not following. Invalid master data or a permit loss arms the next release only
@@ -687,17 +761,98 @@ impl Teleop {
                     | extra
                     | if engaged { flags::ENGAGED } else { 0 }
                     | if clutch && valid { flags::CLUTCH } else { 0 },
-                error: if valid {
-                    0
-                } else if m.error != 0 {
-                    m.error
+                error: if !valid {
+                    if m.error != 0 {
+                        m.error
+                    } else {
+                        TeleopError::NonFinite.code()
+                    }
+                } else if suspend && !hold && !camera_mode {
+                    map_error
                 } else {
-                    TeleopError::NonFinite.code()
+                    0
                 },
             };
         }
+        out.endoscope =
+            self.endoscope_step(master, console_clutch, camera_mode, endoscope, &mut ev);
+        if map_error != 0 && ev.endoscope_error == 0 {
+            ev.endoscope_error = map_error;
+        }
         out.header = out.header.stamped(stage::TELEOP, now_ns);
         (out, ev)
+    }
+
+    /// The endoscope's target this cycle: the measurement while resynchronising (and the first
+    /// one), held otherwise, moved by the hands in camera mode.
+    fn endoscope_step(
+        &mut self,
+        master: &MasterSample,
+        console_clutch: bool,
+        camera_mode: bool,
+        measured: Option<&[f64; ENDOSCOPE_DRIVES]>,
+        ev: &mut Events,
+    ) -> EndoscopeJoints {
+        if let Some(q) = measured
+            && (self.endoscope.is_none() || self.resync)
+        {
+            self.endoscope = Some(*q);
+        }
+        let Some(mut q) = self.endoscope else {
+            self.camera.exit();
+            return EndoscopeJoints::default();
+        };
+        let mut f = flags::VALID;
+        let mut error = 0;
+        if camera_mode {
+            f |= flags::CAMERA;
+            let hands_ok = master.arms.iter().all(|m| {
+                m.flags & flags::VALID != 0 && m.flags & flags::CLUTCH == 0 && m.pose.is_finite()
+            }) && !console_clutch;
+            let hands = [
+                master.arms[0].pose.position(),
+                master.arms[1].pose.position(),
+            ];
+            if measured.is_none() {
+                // Without its feedback the holder is not moved (the watchdog judges the drives).
+                self.camera.exit();
+                f |= flags::HOLD;
+                error = TeleopError::EndoscopeUnmeasured.code();
+            } else if !hands_ok {
+                // Clutch or no master: the camera holds; the hands' references are captured
+                // again when both are back.
+                self.camera.exit();
+                f |= flags::HOLD | flags::CLUTCH;
+            } else if !self.camera.is_active() {
+                // Enter at the held target: the first step outputs it exactly (no jump).
+                if let Err(e) = self.camera.enter(&q, &hands) {
+                    f |= flags::HOLD | flags::INPUT_REJECTED;
+                    error = TeleopError::from(e).code();
+                }
+            } else {
+                match self.camera.step(&hands) {
+                    Ok(s) => {
+                        q = s.q;
+                        if s.velocity_limited {
+                            f |= flags::VELOCITY_LIMITED;
+                        }
+                    }
+                    Err(e) => {
+                        f |= flags::HOLD | flags::INPUT_REJECTED;
+                        error = TeleopError::from(e).code();
+                    }
+                }
+            }
+        } else {
+            self.camera.exit();
+        }
+        self.endoscope = Some(q);
+        if camera_mode != self.camera_mode {
+            self.camera_mode = camera_mode;
+            ev.camera = Some(camera_mode);
+        }
+        ev.endoscope_error = error;
+        EndoscopeJoints { q, flags: f, error }
     }
 }
 

@@ -1,13 +1,18 @@
 //! The teleop mapping process's stage: [`Teleop`] on every master sample, with the slave's
-//! measured pose from the drive feedback for holding and engagement.
+//! measured pose from the drive feedback for holding and engagement, and the endoscope's
+//! measured joints (for R_ES and the camera-control mode): valid only while each of its four
+//! drives answered (a fresh TPDO) in a feedback sample received within
+//! `watchdog.stage_timeout_us` (one late TPDO is not a loss; a silent drive is).
 
 use crate::{Engage, Events, Teleop, TeleopError, TeleopErrorKind};
 use microhand_runtime::{Emit, Latest, Pacing, Role, StdIo, Topic, Transport};
+use microhand_slave_ik::endoscope::transmission::EndoscopeTransmission;
 use microhand_slave_ik::kinematics::SlaveKinematics;
 use microhand_tendon::stage::FeedbackDecoder;
 use microhand_types::config::Config;
 use microhand_types::sample::{
-    ARMS, DRIVES_PER_ARM, FeedbackSample, MasterSample, Pose, SafetySample, TargetSample,
+    ARMS, DRIVES_PER_ARM, ENDOSCOPE_DRIVE0, ENDOSCOPE_DRIVES, FeedbackSample, MasterSample, Pose,
+    SafetySample, TargetSample,
 };
 
 /// A step's output: the targets, what changed, and the engagement states before the step.
@@ -36,6 +41,15 @@ pub struct TeleopService {
     pub teleop: Teleop,
     decoder: FeedbackDecoder,
     kin: SlaveKinematics,
+    endoscope_tx: EndoscopeTransmission,
+    /// Feedback older than this is stale for the endoscope's joints, ns.
+    stale_ns: u64,
+    /// The endoscope's joints measured for this cycle (`None`: stale or missing).
+    endoscope: Option<[f64; ENDOSCOPE_DRIVES]>,
+    /// Each endoscope drive's last fresh position, counts, and its feedback's receive time.
+    endoscope_counts: [(i32, Option<u64>); ENDOSCOPE_DRIVES],
+    /// The last endoscope error logged (0 = none).
+    logged_endoscope_error: u32,
     /// Operator parameter requests refused so far (reported as the process's errors).
     refusals: u64,
 }
@@ -47,6 +61,11 @@ impl TeleopService {
             teleop: Teleop::new(cfg)?,
             decoder: FeedbackDecoder::new(cfg)?,
             kin: SlaveKinematics::new(&cfg.slave, &cfg.limits),
+            endoscope_tx: EndoscopeTransmission::new(&cfg.endoscope),
+            stale_ns: u64::from(cfg.watchdog.stage_timeout_us) * 1000,
+            endoscope: None,
+            endoscope_counts: [(0, None); ENDOSCOPE_DRIVES],
+            logged_endoscope_error: 0,
             refusals: 0,
         })
     }
@@ -87,10 +106,28 @@ impl microhand_runtime::Stage for TeleopService {
 
     /// The slave's measured pose from the newest drive feedback (needs no master sample: in the
     /// poll window it is done before the sample arrives).
-    fn prepare(&mut self, side: &Self::Side, _now_ns: u64) {
+    fn prepare(&mut self, side: &Self::Side, now_ns: u64) {
+        self.endoscope = None;
         let Some(fb) = side.1.get() else {
             return;
         };
+        // (The drives' positions are judged below; the instruments' only when all answered.)
+        let endo = &fb.drives[ENDOSCOPE_DRIVE0..ENDOSCOPE_DRIVE0 + ENDOSCOPE_DRIVES];
+        for (last, d) in self.endoscope_counts.iter_mut().zip(endo) {
+            if d.fresh == 1 {
+                *last = (d.actual_counts, Some(side.1.rx_ns));
+            }
+        }
+        let fresh = self
+            .endoscope_counts
+            .iter()
+            .all(|(_, t)| t.is_some_and(|t| now_ns.saturating_sub(t) <= self.stale_ns));
+        if fresh {
+            self.endoscope = Some(
+                self.endoscope_tx
+                    .from_counts(&self.endoscope_counts.map(|c| c.0)),
+            );
+        }
         if !fb.drives.iter().all(|d| d.fresh == 1) {
             return;
         }
@@ -121,7 +158,9 @@ impl microhand_runtime::Stage for TeleopService {
             return;
         };
         out.before = [Some(self.teleop.state(0)), Some(self.teleop.state(1))];
-        let (t, ev) = self.teleop.step(m, side.0.get(), now_ns);
+        let (t, ev) = self
+            .teleop
+            .step(m, side.0.get(), self.endoscope.as_ref(), now_ns);
         out.target = t;
         out.events = ev;
         out.after = [Some(self.teleop.state(0)), Some(self.teleop.state(1))];
@@ -129,6 +168,26 @@ impl microhand_runtime::Stage for TeleopService {
 
     fn after(&mut self, out: &TeleopOut, _now_ns: u64) {
         let ev = &out.events;
+        match ev.camera {
+            Some(true) => {
+                tracing::info!("camera control: instruments held, the hands move the endoscope")
+            }
+            Some(false) => {
+                tracing::info!("camera control ended: instruments re-anchor at the clutch release")
+            }
+            None => {}
+        }
+        if ev.endoscope_error != self.logged_endoscope_error {
+            if ev.endoscope_error != 0 {
+                tracing::warn!(
+                    code = ev.endoscope_error,
+                    "endoscope: R_ES unknown or camera step refused: holding"
+                );
+            } else {
+                tracing::info!("endoscope: measured again");
+            }
+            self.logged_endoscope_error = ev.endoscope_error;
+        }
         for arm in 0..ARMS {
             if ev.engaged[arm] {
                 tracing::info!(arm, "engaged");

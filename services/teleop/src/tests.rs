@@ -1,5 +1,8 @@
 use super::*;
-use microhand_types::sample::{Header, MasterArm, orientation, param};
+use microhand_types::sample::{Header, MasterArm, mode, orientation, param};
+
+/// The endoscope at its home (q = 0): with the default registration R_ES = I there.
+const HOME: [f64; 4] = [0.0; 4];
 
 fn cfg() -> Config {
     Config::default_description().unwrap()
@@ -42,7 +45,12 @@ fn run(
     let mut last = None;
     for _ in 0..n {
         *seq += 1;
-        let (out, _) = t.step(&master(*seq, p, Matrix3::identity(), clutch), Some(s), *seq);
+        let (out, _) = t.step(
+            &master(*seq, p, Matrix3::identity(), clutch),
+            Some(s),
+            Some(&HOME),
+            *seq,
+        );
         last = Some(out);
     }
     last.unwrap()
@@ -60,6 +68,7 @@ fn nothing_is_published_before_the_slave_pose_is_known() {
     let (out, _) = t.step(
         &master(1, [0.0; 3], Matrix3::identity(), false),
         Some(&safety(true, 0)),
+        Some(&HOME),
         1,
     );
     assert_eq!(out.arms[0].flags & flags::VALID, 0);
@@ -84,27 +93,225 @@ fn engagement_needs_a_clutch_release_and_does_not_jump() {
 }
 
 #[test]
-fn increments_are_scaled_and_rotated_into_the_slave_frame() {
-    // Camera rolled 90 deg about z relative to the slave base.
-    let c = no_filter()
-        .with(|r| {
-            r.teleop.endoscope_from_slave_rpy_rad[1] = [0.0, 0.0, core::f64::consts::FRAC_PI_2]
-        })
-        .unwrap();
+fn increments_are_scaled_and_rotated_by_the_measured_endoscope_pose() {
+    // The endoscope panned, tilted, inserted and rolled: R_ES comes from its measured joints
+    // and the registration every cycle (eq. 26), not from a constant.
+    let c = no_filter();
+    let q_e = [0.3, -0.2, 0.02, 1.2];
+    let frames = camera::CameraFrames::new(&c);
     let kp = c.teleop.motion_scale;
     let mut t = Teleop::new(&c).unwrap();
     let s = safety(true, 0);
     t.observe_slave(1, &slave_home(), 0.2);
-    let mut seq = 0;
-    run(&mut t, &mut seq, 2, [0.2, -0.25, 0.0], true, &s);
-    run(&mut t, &mut seq, 1, [0.2, -0.25, 0.0], false, &s);
-    let out = run(&mut t, &mut seq, 1, [0.21, -0.25, 0.0], false, &s);
+    let at = |t: &mut Teleop, seq: u64, p: [f64; 3], clutch: bool| {
+        t.step(
+            &master(seq, p, Matrix3::identity(), clutch),
+            Some(&s),
+            Some(&q_e),
+            seq,
+        )
+        .0
+    };
+    at(&mut t, 1, [0.2, -0.25, 0.0], true);
+    at(&mut t, 2, [0.2, -0.25, 0.0], false);
+    let out = at(&mut t, 3, [0.21, -0.25, 0.0], false);
+    assert_ne!(out.arms[1].flags & flags::ENGAGED, 0);
     let d = out.arms[1].pose.position() - slave_home().position();
-    // R_ES^-1 maps a master +x motion (seen on the monitor) to slave -y.
+    let dp = Vector3::new(0.01, 0.0, 0.0);
     assert!(
-        (d - Vector3::new(0.0, -kp * 0.01, 0.0)).norm() < 1e-12,
+        (d - kp * frames.map(&q_e, 1).unwrap() * dp).norm() < 1e-12,
         "{d:?}"
     );
+    // Seen from the camera, the tip moved as the hand did on the monitor (R_ES d = Kp R_DM dp).
+    let r_dm = microhand_types::screw::rpy(c.teleop.monitor_from_master_rpy_rad[1]);
+    let seen = frames.r_es(&q_e, 1).unwrap() * d;
+    assert!((seen - kp * r_dm * dp).norm() < 1e-12, "{seen:?}");
+    // Not the home mapping: the camera pose matters.
+    assert!((d - kp * frames.map(&HOME, 1).unwrap() * dp).norm() > 1e-4);
+}
+
+#[test]
+fn without_an_endoscope_measurement_the_engaged_arm_holds_and_re_anchors() {
+    let c = no_filter();
+    let (mut t, mut seq) = engaged(&c);
+    let s = safety(true, 0);
+    let before = one(&mut t, &mut seq, [0.2, -0.25, 0.0], &s).0;
+    // Stale endoscope feedback: the target is held (no eq. 26 step with an unknown R_ES),
+    // flagged with the typed error; the hand's motion meanwhile is not replayed.
+    for k in 1..=5 {
+        seq += 1;
+        let p = [0.2 + 0.002 * f64::from(k), -0.25, 0.0];
+        let (out, ev) = t.step(
+            &master(seq, p, Matrix3::identity(), false),
+            Some(&s),
+            None,
+            seq,
+        );
+        assert_eq!(out.arms[1].pose, before.arms[1].pose);
+        assert_ne!(out.arms[1].flags & flags::HOLD, 0);
+        assert_eq!(out.arms[1].error, TeleopError::EndoscopeUnmeasured.code());
+        assert_eq!(ev.endoscope_error, 307);
+        assert_eq!(t.state(1), Engage::Suspended);
+    }
+    // Measured again: resumes from the held target, the next increment only.
+    let out = one(&mut t, &mut seq, [0.21, -0.25, 0.0], &s).0;
+    assert_close(
+        &out.arms[1].pose,
+        &before.arms[1].pose,
+        "re-anchored: no step",
+    );
+    let out = one(&mut t, &mut seq, [0.211, -0.25, 0.0], &s).0;
+    let d = (out.arms[1].pose.position() - before.arms[1].pose.position()).norm();
+    assert!((d - c.teleop.motion_scale * 0.001).abs() < 1e-12, "{d}");
+}
+
+/// The same pose up to rounding (a re-anchored orientation is recomposed).
+fn assert_close(a: &Pose, b: &Pose, what: &str) {
+    let d =
+        a.r.iter()
+            .zip(&b.r)
+            .chain(a.p_m.iter().zip(&b.p_m))
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f64::max);
+    assert!(d < 1e-12, "{what}: {a:?} vs {b:?}");
+}
+
+/// A safety sample in camera mode.
+fn camera_mode() -> SafetySample {
+    SafetySample {
+        mode: mode::CAMERA,
+        ..safety(true, 0)
+    }
+}
+
+#[test]
+fn camera_mode_holds_the_instruments_moves_the_endoscope_and_re_anchors_at_exit() {
+    let c = no_filter();
+    let (mut t, mut seq) = engaged(&c);
+    let s = safety(true, 0);
+    let cam = camera_mode();
+    let before = one(&mut t, &mut seq, [0.2, -0.25, 0.0], &s).0;
+    assert_eq!(before.endoscope.q, HOME);
+    assert_eq!(before.endoscope.flags & flags::CAMERA, 0);
+    // Entering: the camera starts at its target (no jump) and the instruments are frozen.
+    let mut q = HOME;
+    let mut last = before;
+    for k in 0..200 {
+        seq += 1;
+        // Both hands move left on the monitor (master -x... in D: -x for both): pan.
+        let p = [0.2 - 1e-4 * f64::from(k), -0.25, 0.0];
+        let (out, ev) = t.step(
+            &master(seq, p, Matrix3::identity(), false),
+            Some(&cam),
+            Some(&q),
+            seq,
+        );
+        if k == 0 {
+            assert_eq!(ev.camera, Some(true));
+            assert_eq!(out.endoscope.q, HOME, "entry: no jump");
+        }
+        assert_eq!(out.arms[1].pose, before.arms[1].pose, "instrument frozen");
+        assert_ne!(out.arms[1].flags & flags::CAMERA, 0);
+        assert_ne!(out.endoscope.flags & flags::CAMERA, 0);
+        assert_eq!(out.endoscope.error, 0);
+        let max = c.endoscope.velocity_limits();
+        let dt = f64::from(c.pipeline.cycle_period_us) * 1e-6;
+        for j in 0..4 {
+            assert!((out.endoscope.q[j] - last.endoscope.q[j]).abs() <= max[j] * dt * (1.0 + 1e-9));
+        }
+        // The holder follows its target (as measured by the next cycle).
+        q = out.endoscope.q;
+        last = out;
+    }
+    assert!(
+        (q[0] - HOME[0]).abs() + (q[1] - HOME[1]).abs() > 1e-3,
+        "the camera panned: {q:?}"
+    );
+    // Leaving: the instruments re-anchor (the first output is the held target), then follow
+    // with the new R_ES.
+    seq += 1;
+    let p = [0.18, -0.25, 0.0];
+    let (out, ev) = t.step(
+        &master(seq, p, Matrix3::identity(), false),
+        Some(&s),
+        Some(&q),
+        seq,
+    );
+    assert_eq!(ev.camera, Some(false));
+    assert_close(&out.arms[1].pose, &before.arms[1].pose, "no jump at exit");
+    assert_eq!(out.endoscope.q, q, "the endoscope holds where it is");
+    seq += 1;
+    let p2 = [0.19, -0.25, 0.0];
+    let (out, _) = t.step(
+        &master(seq, p2, Matrix3::identity(), false),
+        Some(&s),
+        Some(&q),
+        seq,
+    );
+    let d = out.arms[1].pose.position() - before.arms[1].pose.position();
+    let frames = camera::CameraFrames::new(&c);
+    let want = c.teleop.motion_scale * frames.map(&q, 1).unwrap() * Vector3::new(0.01, 0.0, 0.0);
+    assert!((d - want).norm() < 1e-12, "{d:?} vs {want:?}");
+}
+
+#[test]
+fn camera_mode_holds_the_endoscope_on_a_clutch_and_without_its_feedback() {
+    let c = no_filter();
+    let (mut t, mut seq) = engaged(&c);
+    let cam = camera_mode();
+    seq += 1;
+    let (out, _) = t.step(
+        &master(seq, [0.2, -0.25, 0.0], Matrix3::identity(), false),
+        Some(&cam),
+        Some(&HOME),
+        seq,
+    );
+    assert_eq!(out.endoscope.q, HOME);
+    // Clutch: the camera holds while the hands move.
+    for k in 1..20 {
+        seq += 1;
+        let p = [0.2 + 1e-3 * f64::from(k), -0.25, 0.0];
+        let (out, _) = t.step(
+            &master(seq, p, Matrix3::identity(), true),
+            Some(&cam),
+            Some(&HOME),
+            seq,
+        );
+        assert_eq!(out.endoscope.q, HOME);
+        assert_ne!(out.endoscope.flags & flags::HOLD, 0);
+    }
+    // Feedback stale: held, with the typed error.
+    seq += 1;
+    let (out, _) = t.step(
+        &master(seq, [0.3, -0.25, 0.0], Matrix3::identity(), false),
+        Some(&cam),
+        None,
+        seq,
+    );
+    assert_eq!(out.endoscope.q, HOME);
+    assert_eq!(out.endoscope.error, TeleopError::EndoscopeUnmeasured.code());
+    // Back: new references, no jump for the motion made meanwhile.
+    seq += 1;
+    let (out, _) = t.step(
+        &master(seq, [0.3, -0.25, 0.0], Matrix3::identity(), false),
+        Some(&cam),
+        Some(&HOME),
+        seq,
+    );
+    assert_eq!(out.endoscope.q, HOME);
+    // A hold withdraws the mode (the watchdog's permit wins).
+    seq += 1;
+    let (out, _) = t.step(
+        &master(seq, [0.31, -0.25, 0.0], Matrix3::identity(), false),
+        Some(&SafetySample {
+            mode: mode::CAMERA,
+            ..held(0)
+        }),
+        Some(&HOME),
+        seq,
+    );
+    assert_eq!(out.endoscope.q, HOME);
+    assert_eq!(out.endoscope.flags & flags::CAMERA, 0);
 }
 
 #[test]
@@ -150,6 +357,7 @@ fn scale_change_affects_only_later_increments() {
     let (_, ev) = t.step(
         &master(seq + 1, [0.204, -0.25, 0.0], Matrix3::identity(), false),
         Some(&s),
+        Some(&HOME),
         0,
     );
     assert_eq!(
@@ -171,14 +379,14 @@ fn invalid_master_data_or_lost_permit_holds_until_the_operator_engages_again() {
     // NaN in the master pose: hold.
     let mut m = master(seq + 1, [f64::NAN, 0.0, 0.0], Matrix3::identity(), false);
     seq += 1;
-    let (out, _) = t.step(&m, Some(&s), 0);
+    let (out, _) = t.step(&m, Some(&s), Some(&HOME), 0);
     assert_eq!(out.arms[1].pose, at.arms[1].pose);
     assert_ne!(out.arms[1].flags & flags::HOLD, 0);
     assert_eq!(out.arms[1].flags & flags::ENGAGED, 0);
     // Valid again with the clutch released: still holding (needs press + release).
     m = master(seq + 1, [0.25, -0.25, 0.0], Matrix3::identity(), false);
     seq += 1;
-    let (out, _) = t.step(&m, Some(&s), 0);
+    let (out, _) = t.step(&m, Some(&s), Some(&HOME), 0);
     assert_eq!(out.arms[1].pose, at.arms[1].pose);
     assert_eq!(out.arms[1].flags & flags::ENGAGED, 0);
     // Permit lost: holding; permit back: still holding.
@@ -222,8 +430,13 @@ fn absolute_mode_waits_for_alignment_then_blends_without_a_jump() {
     let near = rpy([0.0, 0.0, 0.04]);
     let step = |t: &mut Teleop, seq: &mut u64, r: Matrix3<f64>, clutch: bool| {
         *seq += 1;
-        t.step(&master(*seq, [0.2, -0.25, 0.0], r, clutch), Some(&s), *seq)
-            .0
+        t.step(
+            &master(*seq, [0.2, -0.25, 0.0], r, clutch),
+            Some(&s),
+            Some(&HOME),
+            *seq,
+        )
+        .0
     };
     step(&mut t, &mut seq, far, true);
     let out = step(&mut t, &mut seq, far, false);
@@ -287,7 +500,12 @@ fn grip_follows_the_open_and_close_algorithm() {
 /// Steps once with the master at `p` (identity orientation, clutch released).
 fn one(t: &mut Teleop, seq: &mut u64, p: [f64; 3], s: &SafetySample) -> (TargetSample, Events) {
     *seq += 1;
-    t.step(&master(*seq, p, Matrix3::identity(), false), Some(s), *seq)
+    t.step(
+        &master(*seq, p, Matrix3::identity(), false),
+        Some(s),
+        Some(&HOME),
+        *seq,
+    )
 }
 
 /// An engaged right arm (press, then release).
@@ -411,6 +629,7 @@ fn an_orientation_mode_change_waits_until_no_arm_is_engaged() {
     let (_, ev) = t.step(
         &master(seq, [0.2, -0.25, 0.0], Matrix3::identity(), true),
         Some(&s),
+        Some(&HOME),
         seq,
     );
     assert_eq!(ev.orientation_change, None, "applied from the next step");
@@ -418,6 +637,7 @@ fn an_orientation_mode_change_waits_until_no_arm_is_engaged() {
     let (_, ev) = t.step(
         &master(seq, [0.2, -0.25, 0.0], Matrix3::identity(), true),
         Some(&s),
+        Some(&HOME),
         seq,
     );
     assert_eq!(
@@ -431,6 +651,7 @@ fn an_orientation_mode_change_waits_until_no_arm_is_engaged() {
     let (_, ev) = t.step(
         &master(seq, [0.2, -0.25, 0.0], Matrix3::identity(), true),
         Some(&s),
+        Some(&HOME),
         seq,
     );
     assert_eq!(
@@ -538,6 +759,7 @@ fn a_latch_or_a_reset_during_a_hold_needs_a_new_engagement() {
     t.step(
         &master(seq, p, Matrix3::identity(), true),
         Some(&held(0)),
+        Some(&HOME),
         seq,
     );
     assert_eq!(t.state(1), Engage::Holding { armed: true });
@@ -556,7 +778,12 @@ fn absolute_mode_resumes_through_the_alignment_gate() {
     let far = rpy([0.0, 0.0, 0.5]);
     let mut step = |t: &mut Teleop, r: Matrix3<f64>, clutch: bool, s: &SafetySample| {
         seq += 1;
-        t.step(&master(seq, [0.2, -0.25, 0.0], r, clutch), Some(s), seq)
+        t.step(
+            &master(seq, [0.2, -0.25, 0.0], r, clutch),
+            Some(s),
+            Some(&HOME),
+            seq,
+        )
     };
     step(&mut t, aligned, true, &ok);
     step(&mut t, aligned, false, &ok);

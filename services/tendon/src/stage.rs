@@ -2,12 +2,17 @@
 //! out, through eq. 27 (tendons and least-squares motor angles) and the drive transmissions.
 //! A residual above the bound, or counts out of range, holds the last good targets and is
 //! flagged. [`FeedbackDecoder`] maps drive feedback back to joints (for the other stages' seeds).
+//! The endoscope's joints go to its drives through its own drivetrain
+//! ([`EndoscopeTransmission`]: gear heads, the insertion's lead screw); a command that cannot be
+//! expressed in counts holds its last good targets and is flagged.
 
 use crate::{TendonMap, Transmission, WristJoints};
 use microhand_runtime::{Pacing, Role, StdIo, Topic, Transport};
+use microhand_slave_ik::endoscope::transmission::EndoscopeTransmission;
 use microhand_types::config::{Config, SlaveGeometry};
 use microhand_types::sample::{
-    ARMS, DRIVES_PER_ARM, JointSample, MotorArm, MotorSample, flags, stage,
+    ARMS, DRIVES_PER_ARM, EndoscopeJoints, EndoscopeMotors, JointSample, MotorArm, MotorSample,
+    flags, stage,
 };
 
 /// The pure tendon allocation stage.
@@ -16,6 +21,8 @@ pub struct TendonStage {
     map: TendonMap,
     tx: Transmission,
     last: [Option<MotorArm>; ARMS],
+    endoscope_tx: EndoscopeTransmission,
+    endoscope_last: Option<EndoscopeMotors>,
     /// Allocations refused since start.
     pub failures: u64,
 }
@@ -35,8 +42,46 @@ impl TendonStage {
             map: TendonMap::new(&cfg.tendon)?,
             tx: Transmission::new(&cfg.drivetrain),
             last: [None; ARMS],
+            endoscope_tx: EndoscopeTransmission::new(&cfg.endoscope),
+            endoscope_last: None,
             failures: 0,
         })
+    }
+
+    /// The endoscope's drive targets from its joint command; the last good ones held (flagged)
+    /// when the command is not valid or not expressible in counts.
+    fn endoscope_step(&mut self, j: &EndoscopeJoints) -> EndoscopeMotors {
+        let pass = j.flags & (PASS | flags::HOLD | flags::CAMERA);
+        if j.flags & flags::VALID == 0 {
+            return self
+                .endoscope_last
+                .map_or_else(EndoscopeMotors::default, |mut l| {
+                    l.flags = flags::VALID | flags::HOLD;
+                    l
+                });
+        }
+        let m = self.endoscope_tx.motor_rad(&j.q);
+        match self.endoscope_tx.to_counts(&m) {
+            Ok(c) => {
+                let out = EndoscopeMotors {
+                    target_counts: c,
+                    motor_rad: m,
+                    flags: flags::VALID | pass,
+                    error: j.error,
+                };
+                self.endoscope_last = Some(out);
+                out
+            }
+            Err(e) => {
+                self.failures += 1;
+                self.endoscope_last
+                    .map_or_else(EndoscopeMotors::default, |mut l| {
+                        l.flags = flags::VALID | flags::HOLD | flags::INPUT_REJECTED | pass;
+                        l.error = e.code();
+                        l
+                    })
+            }
+        }
     }
 
     /// One cycle.
@@ -44,6 +89,7 @@ impl TendonStage {
         let mut out = MotorSample {
             header: j.header,
             arms: [MotorArm::default(); ARMS],
+            endoscope: self.endoscope_step(&j.endoscope),
         };
         for i in 0..ARMS {
             let ja = &j.arms[i];
@@ -209,5 +255,39 @@ impl microhand_runtime::Stage for TendonService {
 
     fn counters(&self) -> Vec<(String, u64)> {
         vec![("tendon.failures".into(), self.tendon.failures)]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    // Tests report failures by panicking.
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+    use microhand_types::config::Config;
+
+    #[test]
+    fn endoscope_joints_become_counts_through_its_drivetrain_and_a_bad_one_holds() {
+        let cfg = Config::default_description().unwrap();
+        let mut st = TendonStage::new(&cfg).unwrap();
+        let tx = EndoscopeTransmission::new(&cfg.endoscope);
+        let mut j = JointSample::default();
+        // Nothing valid yet: nothing to hold, no target.
+        assert_eq!(st.step(&j, 0).endoscope.flags, 0);
+        j.endoscope = EndoscopeJoints {
+            q: [0.1, -0.05, 0.01, 0.3],
+            flags: flags::VALID | flags::CAMERA,
+            error: 0,
+        };
+        let out = st.step(&j, 1).endoscope;
+        let want = tx.to_counts(&tx.motor_rad(&j.endoscope.q)).unwrap();
+        assert_eq!(out.target_counts, want);
+        assert_eq!(out.flags, flags::VALID | flags::CAMERA);
+        // Not expressible in counts: the last good targets held, flagged with the code.
+        j.endoscope.q[2] = 1e9;
+        let held = st.step(&j, 2).endoscope;
+        assert_eq!(held.target_counts, want);
+        assert_ne!(held.flags & flags::HOLD, 0);
+        assert_eq!(held.error, 432);
+        assert_eq!(st.failures, 1);
     }
 }

@@ -26,7 +26,11 @@
 //! * `reset` is refused while the cause persists, and never re-engages by itself: it bumps the
 //!   generation, and the teleop stage then requires the operator to engage again;
 //! * a clutch from any console holds the slave, whatever the master's pedal says;
-//! * `mode hold` from any console stops motion until that console sets `mode teleop`;
+//! * `mode hold` from any console stops motion until that console sets `mode teleop` (or
+//!   `mode camera`);
+//! * `mode camera` (camera control: the instruments hold, the hands move the endoscope) is a
+//!   setting: the last of `mode camera` / `mode teleop` from any console is in force, under any
+//!   console's hold; a reset returns to teleop (the operator chooses the mode again);
 //! * the motion scale in force is the smallest one any console asked for (and one that breaks
 //!   Llewellyn's criterion, `microhand stability`, is refused);
 //! * the other run-time parameters (grip amplitude, tremor cutoff, orientation mode) are
@@ -118,6 +122,8 @@ pub enum AckCode {
     TremorSet = 9,
     /// Orientation engage mode in force from the next engagement.
     OrientationSet = 10,
+    /// Camera-control mode in force (and this console no longer holds).
+    ModeCamera = 11,
     /// The command table is full (at most [`MAX_SOURCES`] consoles with requests).
     TooManySources = 100,
     /// A sequence number not above the source's last one (a replay or reordering).
@@ -132,7 +138,7 @@ pub enum AckCode {
     ScaleOutOfRange = 105,
     /// Motion scale that breaks Llewellyn's absolute stability criterion (eqs. 28-37).
     ScaleUnstable = 106,
-    /// Mode value other than teleop or hold.
+    /// Mode value other than teleop, hold or camera.
     UnknownMode = 107,
     /// A command kind this watchdog does not know.
     UnknownKind = 108,
@@ -151,7 +157,7 @@ impl AckCode {
     pub const FIRST_REFUSAL: u32 = 100;
 
     /// Every code, for the text table.
-    pub const ALL: [Self; 23] = [
+    pub const ALL: [Self; 24] = [
         Self::EstopLatched,
         Self::ResetDone,
         Self::ClutchOn,
@@ -162,6 +168,7 @@ impl AckCode {
         Self::GripSet,
         Self::TremorSet,
         Self::OrientationSet,
+        Self::ModeCamera,
         Self::TooManySources,
         Self::DuplicateOrOutOfOrder,
         Self::NothingToReset,
@@ -190,6 +197,7 @@ impl AckCode {
             Self::GripSet => "grip amplitude set",
             Self::TremorSet => "tremor filter cutoff set",
             Self::OrientationSet => "orientation mode set (applies at the next engagement)",
+            Self::ModeCamera => "mode camera: the instruments hold, the hands move the endoscope",
             Self::TooManySources => "too many command sources",
             Self::DuplicateOrOutOfOrder => "duplicate or out-of-order command",
             Self::NothingToReset => "nothing to reset",
@@ -332,6 +340,8 @@ pub struct Watchdog {
     grip_amplitude: Option<f64>,
     tremor_cutoff_hz: Option<f64>,
     orientation: Option<u8>,
+    /// Camera-control mode requested (`mode camera`, until `mode teleop` or a reset).
+    camera: bool,
     latched: u32,
     generation: u32,
     seq: u64,
@@ -380,6 +390,7 @@ impl Watchdog {
             grip_amplitude: None,
             tremor_cutoff_hz: None,
             orientation: None,
+            camera: false,
             latched: 0,
             generation: 0,
             seq: 0,
@@ -556,6 +567,7 @@ impl Watchdog {
                 }
                 self.latched = 0;
                 self.generation = self.generation.wrapping_add(1);
+                self.camera = false;
                 self.drive_grace_until_ns = now_ns + DRIVE_RESET_GRACE_NS;
                 // A fresh minute for the hold budget.
                 self.holds.recent.clear();
@@ -591,7 +603,12 @@ impl Watchdog {
                     AckCode::ModeHold
                 } else if c.value == f64::from(mode::TELEOP) {
                     src.hold = false;
+                    self.camera = false;
                     AckCode::ModeTeleop
+                } else if c.value == f64::from(mode::CAMERA) {
+                    src.hold = false;
+                    self.camera = true;
+                    AckCode::ModeCamera
                 } else {
                     AckCode::UnknownMode
                 }
@@ -702,7 +719,13 @@ impl Watchdog {
             reason: self.latched | if ready { 0 } else { reason::NOT_READY },
             motion_permitted: u8::from(permitted),
             estop_latched: u8::from(self.latched != 0),
-            mode: if hold { mode::HOLD } else { mode::TELEOP },
+            mode: if hold {
+                mode::HOLD
+            } else if self.camera {
+                mode::CAMERA
+            } else {
+                mode::TELEOP
+            },
             console_clutch: u8::from(console_clutch),
             generation: self.generation,
             grip_amplitude: self.grip_amplitude.unwrap_or(0.0),
@@ -1113,6 +1136,43 @@ mod tests {
         let (s, _) = w.step(&fresh(2), 2);
         assert_eq!(s.console_clutch, 0);
         assert_eq!(s.motion_permitted, 1);
+    }
+
+    #[test]
+    fn camera_mode_is_a_setting_under_any_hold_and_a_reset_ends_it() {
+        let mut w = Watchdog::new(&cfg());
+        let camera = f64::from(mode::CAMERA);
+        let o = w.command(&cmd(command::MODE, camera, 1, 1), &fresh(0), 0);
+        assert_eq!(o.code(), AckCode::ModeCamera);
+        let (s, _) = w.step(&fresh(1), 1);
+        assert_eq!((s.mode, s.motion_permitted), (mode::CAMERA, 1));
+        // Another console's hold wins; releasing it returns to camera control.
+        w.command(
+            &cmd(command::MODE, f64::from(mode::HOLD), 2, 1),
+            &fresh(1),
+            1,
+        );
+        let (s, _) = w.step(&fresh(2), 2);
+        assert_eq!((s.mode, s.motion_permitted), (mode::HOLD, 0));
+        w.command(&cmd(command::MODE, camera, 2, 2), &fresh(2), 2);
+        let (s, _) = w.step(&fresh(3), 3);
+        assert_eq!((s.mode, s.motion_permitted), (mode::CAMERA, 1));
+        // `mode teleop` from any console ends it.
+        w.command(
+            &cmd(command::MODE, f64::from(mode::TELEOP), 1, 2),
+            &fresh(3),
+            3,
+        );
+        let (s, _) = w.step(&fresh(4), 4);
+        assert_eq!(s.mode, mode::TELEOP);
+        // A reset after a latch returns to teleop.
+        w.command(&cmd(command::MODE, camera, 1, 3), &fresh(4), 4);
+        w.command(&cmd(command::ESTOP, 0.0, 1, 4), &fresh(4), 4);
+        w.command(&cmd(command::RESET, 0.0, 1, 5), &fresh(5), 5);
+        let (s, _) = w.step(&fresh(6), 6);
+        assert_eq!(s.mode, mode::TELEOP);
+        let o = w.command(&cmd(command::MODE, 7.0, 1, 6), &fresh(6), 6);
+        assert_eq!(o.code(), AckCode::UnknownMode);
     }
 
     #[test]

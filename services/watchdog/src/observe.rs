@@ -231,6 +231,36 @@ mod tests {
     }
 
     #[test]
+    fn the_endoscope_drives_are_watched_as_the_instruments() {
+        use microhand_types::sample::{DRIVES, ENDOSCOPE_DRIVE0};
+        let c = cfg();
+        let late = (c.watchdog.stage_timeout_us / c.pipeline.cycle_period_us).max(MISSING_CYCLES);
+        let mut o = Observer::new(&c);
+        let ok = feedback(State402::OperationEnabled, true);
+        o.observe(&seen(&ok));
+        let mut e = ok;
+        e.drives[DRIVES - 1].emcy_code = 0x8130;
+        assert!(o.observe(&seen(&e)).drive_fault);
+        assert_eq!(
+            o.drive_fault(),
+            Some(DriveFault::Emcy {
+                drive: DRIVES - 1,
+                code: 0x8130
+            })
+        );
+        let mut quiet = ok;
+        quiet.drives[ENDOSCOPE_DRIVE0].fresh = 0;
+        let mut obs = *o.observe(&seen(&quiet));
+        for _ in 0..late {
+            obs = *o.observe(&seen(&quiet));
+        }
+        assert!(
+            obs.drive_late && !obs.drive_fault,
+            "a silent endoscope drive holds"
+        );
+    }
+
+    #[test]
     fn a_silent_drive_counts_only_after_every_drive_was_enabled_and_after_the_timeout() {
         let c = cfg();
         let late = (c.watchdog.stage_timeout_us / c.pipeline.cycle_period_us).max(MISSING_CYCLES);

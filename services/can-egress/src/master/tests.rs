@@ -260,7 +260,7 @@ fn sample(seq: u64, targets: [i32; DRIVES]) -> MotorSample {
     let mut s = MotorSample::default();
     s.header.seq = seq;
     for (i, t) in targets.iter().enumerate() {
-        s.arms[i / DRIVES_PER_ARM].target_counts[i % DRIVES_PER_ARM] = *t;
+        s.set_target_counts(i, *t);
     }
     s
 }
@@ -660,6 +660,59 @@ fn jump_is_refused_not_clamped() {
     assert_eq!(out.feedback.moving, 1);
     assert_eq!(out.feedback.sent_counts, t);
     assert_eq!(rig.egress.counters().jumps_refused, 2);
+}
+
+#[test]
+fn endoscope_drives_follow_and_a_jump_of_one_is_refused_as_a_whole() {
+    let mut rig = Rig::new();
+    rig.enable();
+    let steps = rig.egress.max_steps();
+    assert_eq!(&steps[ENDOSCOPE_DRIVE0..], &[54, 54, 411, 34]);
+    let held = rig.actuals();
+    // The insertion drive (q3) follows a step at its limit, carried in the endoscope part.
+    let q3 = ENDOSCOPE_DRIVE0 + 2;
+    let mut t = held;
+    t[q3] += steps[q3];
+    let c = rig.cmd(t).unwrap();
+    assert_eq!(c.endoscope.target_counts[2], t[q3]);
+    let out = rig.cycle(Some(c), Rig::permit());
+    assert_eq!(out.report.jump_refused, None);
+    assert_eq!(sent(&out, &rig.slots, q3).unwrap().target, t[q3]);
+    // Just over the roll drive's limit: every drive holds (the instruments too).
+    let mut u = t;
+    u[0] += 1;
+    u[DRIVES - 1] += steps[DRIVES - 1] + 1;
+    let c = rig.cmd(u);
+    let out = rig.cycle(c, Rig::permit());
+    assert_eq!(
+        out.report.jump_refused,
+        Some((DRIVES - 1, i64::from(steps[DRIVES - 1] + 1)))
+    );
+    assert_eq!(out.feedback.sent_counts, t);
+}
+
+#[test]
+fn an_endoscope_drive_fault_quick_stops_every_drive() {
+    let mut rig = Rig::new();
+    rig.enable();
+    let t = rig.actuals();
+    let d = ENDOSCOPE_DRIVE0 + 1;
+    rig.drives[d].state = State402::Fault;
+    let mut faulted = false;
+    for _ in 0..3 {
+        let c = rig.cmd(t);
+        let out = rig.cycle(c, Rig::permit());
+        faulted |= out.report.fault_mask & (1 << d) != 0;
+    }
+    assert!(faulted, "the endoscope drive's fault is reported");
+    assert_eq!(rig.egress.phase(), Phase::QuickStop);
+    let c = rig.cmd(t);
+    let out = rig.cycle(c, Rig::permit());
+    assert!(
+        (0..DRIVES)
+            .filter(|i| *i != d)
+            .all(|i| sent(&out, &rig.slots, i).unwrap().controlword == 0x02)
+    );
 }
 
 #[test]

@@ -396,3 +396,164 @@ fn bad_master_datagrams_hold_the_slave() {
     }
     t.assert_no_ipc_left();
 }
+
+/// Camera-control mode in the running pipeline (`microhand up`, both hands tracing circles):
+/// `cmd mode camera` freezes both instrument arms' targets while the endoscope's drives follow
+/// the hands; `cmd mode teleop` re-engages the instruments with no step beyond the velocity
+/// limits (joints and drive targets), and the CAN log carries the endoscope's moving targets.
+#[test]
+fn camera_mode_moves_the_endoscope_and_holds_the_instruments() {
+    use microhand_types::sample::{ENDOSCOPE_DRIVE0, ENDOSCOPE_DRIVES};
+    let _g = pipeline_lock();
+    let t = TestEnv::new("camera");
+    let log = t.path("can.log");
+    let p = up(
+        &t,
+        &[
+            "--source",
+            "synthetic",
+            "circle",
+            "--can-log",
+            log.to_str().unwrap(),
+        ],
+    );
+    let (mut entered, mut left) = (false, false);
+    let tr = record(&t, 10.0, |s| {
+        if s > 3.0 && !entered {
+            entered = true;
+            let out = cmd(&t, &["mode", "camera"]);
+            assert!(out.contains("mode=camera"), "{out}");
+        }
+        if s > 7.0 && !left {
+            left = true;
+            let out = cmd(&t, &["mode", "teleop"]);
+            assert!(out.contains("mode=teleop"), "{out}");
+        }
+    });
+    let logs = stop(p);
+    let cfg = Config::default_description().unwrap();
+    assert!(logs.contains("camera control: instruments held"), "{logs}");
+    assert!(logs.contains("camera control ended"), "{logs}");
+
+    // The camera window, as teleop published it.
+    let in_camera = |s: &TargetSample| s.endoscope.flags & flags::CAMERA != 0;
+    let cam: Vec<&TargetSample> = tr.targets.iter().filter(|s| in_camera(s)).collect();
+    assert!(
+        cam.len() > 2_000,
+        "only {} camera cycles\n{logs}",
+        cam.len()
+    );
+    let engaged_before = tr
+        .targets
+        .iter()
+        .take_while(|s| !in_camera(s))
+        .filter(|s| s.arms[1].flags & flags::ENGAGED != 0)
+        .count();
+    assert!(engaged_before > 500, "not engaged before: {engaged_before}");
+    // Instrument targets frozen, the endoscope's moving.
+    for s in &cam {
+        for arm in 0..ARMS {
+            assert_eq!(s.arms[arm].pose, cam[0].arms[arm].pose, "arm {arm} moved");
+        }
+    }
+    let q_span: f64 = (0..ENDOSCOPE_DRIVES)
+        .map(|k| {
+            let v = cam.iter().map(|s| s.endoscope.q[k]);
+            v.clone().fold(f64::MIN, f64::max) - v.fold(f64::MAX, f64::min)
+        })
+        .sum();
+    assert!(q_span > 0.01, "the endoscope hardly moved: {q_span}");
+
+    // The drives: the endoscope's sent targets move, the instruments' stand still (after the
+    // IK's few cycles of catching up with the frozen target).
+    let seqs: std::collections::HashSet<u64> = cam.iter().map(|s| s.header.seq).collect();
+    let fb: Vec<&FeedbackSample> = tr
+        .feedback
+        .iter()
+        .filter(|f| seqs.contains(&f.header.seq) && f.moving == 1)
+        .skip(100)
+        .collect();
+    assert!(fb.len() > 1_000, "only {} moving camera cycles", fb.len());
+    let distinct = |d: usize| {
+        fb.iter()
+            .map(|f| f.sent_counts[d])
+            .collect::<std::collections::HashSet<_>>()
+            .len()
+    };
+    for d in 0..ENDOSCOPE_DRIVE0 {
+        assert_eq!(distinct(d), 1, "instrument drive {d} moved in camera mode");
+    }
+    let moving: usize = (ENDOSCOPE_DRIVE0..ENDOSCOPE_DRIVE0 + ENDOSCOPE_DRIVES)
+        .map(distinct)
+        .sum();
+    assert!(moving > 100, "endoscope drive targets: {moving} distinct");
+
+    // No jump anywhere, in particular at the entry and the exit: joint steps within the
+    // velocity limits, the egress never refused a target as a jump.
+    let lim = limits_per_cycle(&cfg);
+    let steps = max_joint_steps(&tr.joints);
+    for arm in 0..ARMS {
+        for j in 0..6 {
+            assert!(
+                steps[arm][j] <= lim[j] * 1.0001,
+                "arm {arm} joint {j}: step {} > {}",
+                steps[arm][j],
+                lim[j]
+            );
+        }
+    }
+    let dt = f64::from(cfg.pipeline.cycle_period_us) * 1e-6;
+    let v = cfg.endoscope.velocity_limits();
+    for w in tr.joints.windows(2) {
+        let (a, b) = (&w[0].endoscope, &w[1].endoscope);
+        if w[1].header.seq != w[0].header.seq + 1 || a.flags & b.flags & flags::VALID == 0 {
+            continue;
+        }
+        for k in 0..ENDOSCOPE_DRIVES {
+            assert!(
+                (b.q[k] - a.q[k]).abs() <= v[k] * dt * 1.0001,
+                "endoscope joint {k} stepped {}",
+                b.q[k] - a.q[k]
+            );
+        }
+    }
+    assert!(!logs.contains("target jump refused"), "{logs}");
+    // After the exit the right arm follows the hand again (re-anchored, engaged).
+    let after = tr
+        .targets
+        .iter()
+        .skip_while(|s| !in_camera(s))
+        .skip_while(|s| in_camera(s))
+        .collect::<Vec<_>>();
+    assert!(after.len() > 1_000);
+    assert!(
+        after
+            .iter()
+            .skip(100)
+            .all(|s| s.arms[1].flags & flags::ENGAGED != 0)
+    );
+    let first = after[0].arms[1].pose.position();
+    let moved = after
+        .iter()
+        .map(|s| (s.arms[1].pose.position() - first).norm())
+        .fold(0.0, f64::max);
+    assert!(
+        moved > 1e-3,
+        "the instrument did not follow after the exit: {moved}"
+    );
+
+    // The CAN log carries the endoscope's moving targets on its buses (mh7, mh8).
+    let text = std::fs::read_to_string(&log).unwrap();
+    let endo_rpdos: std::collections::HashSet<&str> = text
+        .lines()
+        .filter(|l| l.contains(" mh7 20") || l.contains(" mh8 20"))
+        .filter_map(|l| l.split_whitespace().nth(2))
+        .collect();
+    assert!(
+        endo_rpdos.len() > 100,
+        "{} distinct endoscope RPDOs",
+        endo_rpdos.len()
+    );
+
+    t.assert_no_ipc_left();
+}

@@ -1045,6 +1045,7 @@ mod tests {
         JointSample {
             header: Header::new(seq, seq * 1_000_000),
             arms,
+            ..JointSample::default()
         }
     }
 

@@ -275,14 +275,8 @@ fn since(start_ns: u64, ts_ns: u64) -> f64 {
 
 /// The name of global drive index `d` (arm-major, as `can.bus[].drives`).
 pub fn drive_name(d: usize) -> String {
-    use microhand_types::config::{ARM_NAMES, DRIVE_AXES};
-    match (
-        ARM_NAMES.get(d / DRIVE_AXES.len()),
-        DRIVE_AXES.get(d % DRIVE_AXES.len()),
-    ) {
-        (Some(a), Some(x)) => format!("{a}.{x}"),
-        _ => format!("drive {d}"),
-    }
+    let (a, x) = microhand_types::config::drive_name(d);
+    format!("{a}.{x}")
 }
 
 /// Statistics of a candump log; times relative to `start_ns`.
@@ -472,7 +466,7 @@ pub fn from_events(records: &[Record], start_ns: u64) -> RunReport {
                 let n = microhand_types::sample::DRIVES;
                 let drives = (0..n)
                     .map(|d| {
-                        let bit = |m: u16| m & (1 << d) != 0;
+                        let bit = |m: u32| m & (1 << d) != 0;
                         let state = if bit(*fault_mask) {
                             "fault"
                         } else if bit(*dead_mask) {

@@ -58,8 +58,8 @@ pub struct EgressService {
     reset_sent: bool,
     last_phase: Phase,
     last_permit_ok: bool,
-    last_fault_mask: u16,
-    last_drives: Option<(Phase, [u16; 4])>,
+    last_fault_mask: u32,
+    last_drives: Option<(Phase, [u32; 4])>,
 }
 
 impl EgressService {

@@ -148,13 +148,13 @@ pub enum Event {
         /// The egress phase (`Running`, `Halted`, `QuickStop`, ...).
         phase: String,
         /// Bit d: drive d in Operation enabled.
-        enabled_mask: u16,
+        enabled_mask: u32,
         /// Bit d: drive d faulted.
-        fault_mask: u16,
+        fault_mask: u32,
         /// Bit d: drive d silent (halt).
-        lost_mask: u16,
+        lost_mask: u32,
         /// Bit d: drive d dead (quick stop).
-        dead_mask: u16,
+        dead_mask: u32,
     },
     /// CAN egress: an EMCY from a drive.
     Emcy {

@@ -1719,7 +1719,12 @@ mod tests {
     fn default_is_valid() {
         let cfg = Config::default_description().unwrap();
         assert_eq!(cfg.pipeline.cycle_period_us, 1000);
-        assert_eq!(cfg.drive_slots().unwrap().len(), 14);
+        assert_eq!(cfg.drive_slots().unwrap().len(), crate::sample::DRIVES);
+        assert_eq!(
+            crate::sample::DRIVES,
+            18,
+            "two instrument arms of 7 drives, the endoscope 4"
+        );
     }
 
     #[test]

@@ -1044,6 +1044,7 @@ mod tests {
         JointSample {
             header: Header::new(seq, seq * 1_000_000),
             arms,
+            ..JointSample::default()
         }
     }
 

@@ -196,6 +196,41 @@ pub struct MasterSample {
     pub arms: [MasterArm; ARMS],
 }
 
+/// Which side-input samples a chain stage's step read (the newest of each topic at the step).
+///
+/// A stage steps on its input but reads the *newest* safety state and drive feedback, so which
+/// of those it saw is not known from the log times; the stage writes their identities here, so
+/// that `microhand replay` feeds exactly the samples the stage used. A sample is identified by
+/// its publish stamp (unique across restarts of its producer); the sequence number is for
+/// people. All zero: none was read (none received yet).
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, Serialize, Deserialize, JsonSchema,
+)]
+#[type_name("microhand::SideSeen::v1")]
+#[repr(C)]
+pub struct SideSeen {
+    /// [`SafetySample::seq`] of the safety state read, 0 = none.
+    pub safety_seq: u64,
+    /// [`SafetySample::t_ns`] (its publish time, ns) of that safety state, 0 = none.
+    pub safety_t_ns: u64,
+    /// `header.seq` of the drive feedback read (the motor command it answered), 0 = none.
+    pub feedback_seq: u64,
+    /// `header.t_stage_ns[stage::EGRESS]` (its publish time, ns) of that feedback, 0 = none.
+    pub feedback_t_ns: u64,
+}
+
+impl SideSeen {
+    /// The identities of `safety` and `feedback` (None: not read).
+    pub fn of(safety: Option<&SafetySample>, feedback: Option<&FeedbackSample>) -> Self {
+        Self {
+            safety_seq: safety.map_or(0, |s| s.seq),
+            safety_t_ns: safety.map_or(0, |s| s.t_ns),
+            feedback_seq: feedback.map_or(0, |f| f.header.seq),
+            feedback_t_ns: feedback.map_or(0, |f| f.header.t_stage_ns[stage::EGRESS]),
+        }
+    }
+}
+
 /// One arm's desired slave tool pose.
 #[derive(
     Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Serialize, Deserialize, JsonSchema,
@@ -217,7 +252,7 @@ pub struct TargetArm {
 #[derive(
     Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Serialize, Deserialize, JsonSchema,
 )]
-#[type_name("microhand::TargetSample::v1")]
+#[type_name("microhand::TargetSample::v2")]
 #[repr(C)]
 pub struct TargetSample {
     /// Common header.
@@ -226,6 +261,8 @@ pub struct TargetSample {
     pub arms: [TargetArm; ARMS],
     /// Motion scale Kp in force this cycle.
     pub motion_scale: f64,
+    /// The safety and feedback samples the step read (for a replay of a recording).
+    pub side: SideSeen,
 }
 
 /// One arm's joint command.
@@ -251,13 +288,15 @@ pub struct JointArm {
 #[derive(
     Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Serialize, Deserialize, JsonSchema,
 )]
-#[type_name("microhand::JointSample::v1")]
+#[type_name("microhand::JointSample::v2")]
 #[repr(C)]
 pub struct JointSample {
     /// Common header.
     pub header: Header,
     /// Left and right arm.
     pub arms: [JointArm; ARMS],
+    /// The safety and feedback samples the step read (for a replay of a recording).
+    pub side: SideSeen,
 }
 
 /// One arm's drive targets.
@@ -769,9 +808,10 @@ const _: () = assert!(core::mem::size_of::<Pose>() == 96);
 const _: () = assert!(core::mem::size_of::<MasterArm>() == 160);
 const _: () = assert!(core::mem::size_of::<MasterSample>() == 64 + 2 * 160);
 const _: () = assert!(core::mem::size_of::<TargetArm>() == 112);
-const _: () = assert!(core::mem::size_of::<TargetSample>() == 64 + 2 * 112 + 8);
+const _: () = assert!(core::mem::size_of::<SideSeen>() == 32);
+const _: () = assert!(core::mem::size_of::<TargetSample>() == 64 + 2 * 112 + 8 + 32);
 const _: () = assert!(core::mem::size_of::<JointArm>() == 112);
-const _: () = assert!(core::mem::size_of::<JointSample>() == 64 + 2 * 112);
+const _: () = assert!(core::mem::size_of::<JointSample>() == 64 + 2 * 112 + 32);
 const _: () = assert!(core::mem::size_of::<MotorArm>() == 32 + 56 + 32 + 8);
 const _: () = assert!(core::mem::size_of::<MotorSample>() == 64 + 2 * 128);
 const _: () = assert!(core::mem::size_of::<DriveFeedback>() == 12);

@@ -9,8 +9,8 @@ use crate::kinematics::SlaveKinematics;
 use microhand_runtime::{Latest, Pacing, Role, StdIo, Topic, Transport};
 use microhand_types::config::{Config, SlaveGeometry};
 use microhand_types::sample::{
-    ARMS, DRIVES_PER_ARM, FeedbackSample, JointArm, JointSample, SafetySample, TargetSample, flags,
-    stage,
+    ARMS, DRIVES_PER_ARM, FeedbackSample, JointArm, JointSample, SafetySample, SideSeen,
+    TargetSample, flags, stage,
 };
 use microhand_types::screw::Rigid;
 
@@ -72,6 +72,7 @@ impl IkStage {
         let mut out = JointSample {
             header: t.header,
             arms: [JointArm::default(); ARMS],
+            side: SideSeen::default(),
         };
         for i in 0..ARMS {
             let ta = &t.arms[i];
@@ -256,6 +257,7 @@ impl<D: JointDecoder> microhand_runtime::Stage for IkService<D> {
             }
         }
         *out = self.ik.step(t, now_ns);
+        out.side = SideSeen::of(side.0.get(), side.1.get());
     }
 
     fn after(&mut self, out: &JointSample, _now_ns: u64) {

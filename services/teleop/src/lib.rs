@@ -46,8 +46,8 @@ pub mod stability;
 
 use microhand_types::config::{Config, OrientationMode};
 use microhand_types::sample::{
-    ARMS, MasterSample, Pose, SafetySample, TargetArm, TargetSample, flags, orientation, param,
-    stage,
+    ARMS, MasterSample, Pose, SafetySample, SideSeen, TargetArm, TargetSample, flags, orientation,
+    param, stage,
 };
 use microhand_types::screw::{rotation_angle, rpy};
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
@@ -551,6 +551,8 @@ impl Teleop {
             header: master.header,
             arms: [TargetArm::default(); ARMS],
             motion_scale: self.kp,
+            // Filled by the stage, which knows the side inputs it read.
+            side: SideSeen::default(),
         };
         for i in 0..ARMS {
             let m = &master.arms[i];

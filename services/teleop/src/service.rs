@@ -1,5 +1,11 @@
 //! The teleop mapping process's stage: [`Teleop`] on every master sample, with the slave's
 //! measured pose from the drive feedback for holding and engagement.
+//!
+//! The step is a function of its master sample and of the *newest* safety state and feedback
+//! at the step (and the stage's state): `prepare` only precomputes the measured pose (forward
+//! kinematics, in the poll window), which the step takes over; the output records which safety
+//! and feedback samples it used ([`TargetSample::side`]), so a replay of a recording can feed
+//! exactly those.
 
 use crate::{Engage, Events, Teleop, TeleopError, TeleopErrorKind};
 use microhand_runtime::{Emit, Latest, Pacing, Role, StdIo, Topic, Transport};
@@ -7,7 +13,8 @@ use microhand_slave_ik::kinematics::SlaveKinematics;
 use microhand_tendon::stage::FeedbackDecoder;
 use microhand_types::config::Config;
 use microhand_types::sample::{
-    ARMS, DRIVES_PER_ARM, FeedbackSample, MasterSample, Pose, SafetySample, TargetSample,
+    ARMS, DRIVES, DRIVES_PER_ARM, DriveFeedback, FeedbackSample, MasterSample, Pose, SafetySample,
+    SideSeen, TargetSample,
 };
 
 /// A step's output: the targets, what changed, and the engagement states before the step.
@@ -30,12 +37,19 @@ impl Emit for TeleopOut {
     }
 }
 
+/// The measured slave pose and grip of each arm (None: not known from that feedback).
+type Measured = [Option<(Pose, f64)>; ARMS];
+
 /// The teleop process's stage.
 pub struct TeleopService {
     /// The pure mapping.
     pub teleop: Teleop,
     decoder: FeedbackDecoder,
     kin: SlaveKinematics,
+    /// The measured pose and grip of each arm (`None` for an arm: not all drives fresh, or the
+    /// counts do not decode) from these drive readings: a pure function of them, so a cached
+    /// value is used only for the same readings.
+    measured: Option<([DriveFeedback; DRIVES], Measured)>,
     /// Operator parameter requests refused so far (reported as the process's errors).
     refusals: u64,
 }
@@ -47,8 +61,43 @@ impl TeleopService {
             teleop: Teleop::new(cfg)?,
             decoder: FeedbackDecoder::new(cfg)?,
             kin: SlaveKinematics::new(&cfg.slave, &cfg.limits),
+            measured: None,
             refusals: 0,
         })
+    }
+
+    /// The measured pose and grip of each arm from `fb` (no IO, no allocation).
+    fn measure(&self, fb: &FeedbackSample) -> Measured {
+        let mut out = [None; ARMS];
+        if !fb.drives.iter().all(|d| d.fresh == 1) {
+            return out;
+        }
+        for (arm, o) in out.iter_mut().enumerate() {
+            let mut c = [0i32; DRIVES_PER_ARM];
+            for (k, d) in fb.drives[arm * DRIVES_PER_ARM..(arm + 1) * DRIVES_PER_ARM]
+                .iter()
+                .enumerate()
+            {
+                c[k] = d.actual_counts;
+            }
+            if let Some((q, grip)) = self.decoder.joints(&c) {
+                let g = self.kin.fk(&q);
+                *o = Some((Pose::from_parts(&g.r, &g.p), grip));
+            }
+        }
+        out
+    }
+
+    /// The measured poses of the newest feedback, computed now unless `prepare` did.
+    fn measured_for(&mut self, fb: &FeedbackSample) -> Measured {
+        match &self.measured {
+            Some((d, m)) if *d == fb.drives => *m,
+            _ => {
+                let m = self.measure(fb);
+                self.measured = Some((fb.drives, m));
+                m
+            }
+        }
     }
 }
 
@@ -86,27 +135,10 @@ impl microhand_runtime::Stage for TeleopService {
     }
 
     /// The slave's measured pose from the newest drive feedback (needs no master sample: in the
-    /// poll window it is done before the sample arrives).
+    /// poll window it is done before the sample arrives); the step takes it over.
     fn prepare(&mut self, side: &Self::Side, _now_ns: u64) {
-        let Some(fb) = side.1.get() else {
-            return;
-        };
-        if !fb.drives.iter().all(|d| d.fresh == 1) {
-            return;
-        }
-        for arm in 0..ARMS {
-            let mut c = [0i32; DRIVES_PER_ARM];
-            for (k, d) in fb.drives[arm * DRIVES_PER_ARM..(arm + 1) * DRIVES_PER_ARM]
-                .iter()
-                .enumerate()
-            {
-                c[k] = d.actual_counts;
-            }
-            if let Some((q, grip)) = self.decoder.joints(&c) {
-                let g = self.kin.fk(&q);
-                self.teleop
-                    .observe_slave(arm, &Pose::from_parts(&g.r, &g.p), grip);
-            }
+        if let Some(fb) = side.1.get() {
+            self.measured_for(fb);
         }
     }
 
@@ -120,9 +152,20 @@ impl microhand_runtime::Stage for TeleopService {
         let Some(m) = input else {
             return;
         };
+        // The measured slave pose of the newest feedback (the held target before engagement
+        // and while motion is not permitted).
+        if let Some(fb) = side.1.get() {
+            let measured = self.measured_for(fb);
+            for (arm, pose) in measured.iter().enumerate() {
+                if let Some((p, grip)) = pose {
+                    self.teleop.observe_slave(arm, p, *grip);
+                }
+            }
+        }
         out.before = [Some(self.teleop.state(0)), Some(self.teleop.state(1))];
         let (t, ev) = self.teleop.step(m, side.0.get(), now_ns);
         out.target = t;
+        out.target.side = SideSeen::of(side.0.get(), side.1.get());
         out.events = ev;
         out.after = [Some(self.teleop.state(0)), Some(self.teleop.state(1))];
     }

@@ -280,5 +280,24 @@ fn up_record_writes_every_topic_of_the_running_pipeline() {
         "microhand::MasterArmMessage::v1"
     );
     assert_eq!(v["schemas"]["/safety"], "microhand::SafetySample::v3");
+
+    // The determinism check: the recorded inputs through the stages again, bit for bit.
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_microhand"));
+    cmd.arg("replay").arg(&out).arg("--json");
+    let (st, stdout, stderr) = microhand_testkit::run(cmd, None, Duration::from_secs(300));
+    let report: serde_json::Value = serde_json::from_str(stdout.trim())
+        .unwrap_or_else(|e| panic!("replay --json: {e}\n{stdout}\n{stderr}"));
+    assert!(st.success(), "replay: {st}\n{stdout}\n{stderr}");
+    for s in report["stages"].as_array().unwrap() {
+        assert_eq!(s["outcome"]["verdict"], "identical", "{s}\n{stdout}");
+        assert_eq!(s["start_checked"], true, "{s}");
+        let n = s["identical"].as_u64().unwrap();
+        assert!(n > 2000, "{} compared {n}: {s}", s["stage"]);
+    }
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_microhand"));
+    cmd.arg("replay").arg(&out);
+    let (st, stdout, stderr) = microhand_testkit::run(cmd, None, Duration::from_secs(300));
+    assert!(st.success(), "replay: {st}\n{stdout}\n{stderr}");
+    assert_eq!(stdout.trim().lines().last(), Some("identical"), "{stdout}");
     t.assert_no_ipc_left();
 }

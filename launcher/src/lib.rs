@@ -5,7 +5,8 @@
 //! * [`supervisor`]: `microhand up`, starting, watching and stopping the pipeline;
 //! * [`console`]: `microhand status` and `microhand cmd`;
 //! * [`availability`]: the safety summary (holds, latches, availability) of status and up;
-//! * [`record`]: `microhand record` (the flight recorder) and `microhand export`;
+//! * [`record`]: `microhand record` (the flight recorder), `microhand export` and `microhand
+//!   replay`;
 //! * [`hmi`]: `microhand console`, the surgeon's terminal console;
 //! * [`doctor`]: `microhand doctor`, whether this host can run a configuration;
 //! * [`preflight`]: the checks made before anything starts (`config check`, `up`);

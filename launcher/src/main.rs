@@ -67,6 +67,9 @@ enum Cmd {
     Record(microhand::record::RecordArgs),
     /// Export a recording as CSV, one file per channel.
     Export(microhand::record::ExportArgs),
+    /// Determinism check: a recording's inputs through the pure stages again, every output
+    /// compared bit for bit (exit 0 identical, 1 a difference, 3 not verifiable).
+    Replay(microhand::record::ReplayArgs),
     /// Fault injection on a running pipeline: kill and freeze each process, measure detection.
     Chaos(microhand::chaos::ChaosArgs),
     /// Experiments of the paper on the real pipeline (tracking response: Table 1, Figure 15).
@@ -192,6 +195,7 @@ fn run(cli: Cli) -> anyhow::Result<u8> {
             let ok = microhand::record::export_csv(&args, &mut stdout.lock())?;
             Ok(if ok { 0 } else { 1 })
         }
+        Cmd::Replay(args) => microhand::record::replay(&args, &mut stdout.lock()),
         Cmd::Chaos(args) => {
             let cfg = load(&args.config, &args.prefix)?;
             Ok(if microhand::chaos::run(&args, &cfg, &mut stdout.lock())? {

@@ -1,4 +1,5 @@
-//! `microhand record` (the flight recorder process) and `microhand export` (CSV).
+//! `microhand record` (the flight recorder process), `microhand export` (CSV) and
+//! `microhand replay` (the determinism check, `microhand-replay`).
 //!
 //! The recorder attaches to a running pipeline (or waits for one: the topics are opened with the
 //! pipeline's own settings, so the pipeline may start after it) with one [`Reader`] per topic:
@@ -48,6 +49,32 @@ pub struct ExportArgs {
     /// Directory for the CSV files, one per channel (created when missing).
     #[arg(long)]
     pub csv: PathBuf,
+}
+
+/// Arguments of `microhand replay`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct ReplayArgs {
+    /// The recording (a torn one is replayed up to its last complete chunk).
+    pub file: PathBuf,
+    /// Print the report as one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `microhand replay FILE`: the recorded inputs through the pure stages, every output compared
+/// bit for bit. Returns the exit status: 0 identical, 1 a difference, 3 not (wholly)
+/// verifiable (an input missing, nothing to compare).
+pub fn replay(args: &ReplayArgs, out: &mut dyn Write) -> anyhow::Result<u8> {
+    let rec = microhand_replay::load(&args.file)
+        .with_context(|| format!("reading {}", args.file.display()))?;
+    let report = microhand_replay::replay(&rec)
+        .with_context(|| format!("replaying {}", args.file.display()))?;
+    if args.json {
+        writeln!(out, "{}", serde_json::to_string(&report)?)?;
+    } else {
+        writeln!(out, "{report}")?;
+    }
+    Ok(report.exit_code())
 }
 
 /// One subscriber, typed by its topic's sample.
@@ -176,7 +203,11 @@ pub fn record(args: &RecordArgs, cfg: &Config, out: &mut dyn Write) -> anyhow::R
         .map_or("<built-in microhand-a.toml>".to_string(), |p| {
             p.display().to_string()
         });
+    // The effective configuration (file, overrides and prefix applied): a replay builds its
+    // stages from it and needs nothing else.
+    let config_toml = toml::to_string(cfg).context("serialising the configuration")?;
     let meta = [
+        (writer::CONFIG_KEY.to_string(), config_toml),
         ("service_prefix".to_string(), prefix.clone()),
         ("config".to_string(), config_name),
         (

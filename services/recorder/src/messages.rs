@@ -5,7 +5,7 @@
 //! |---|---|---|
 //! | `MasterSample` | `/master/left`, `/master/right` | [`ArmMessage<MasterArm>`] |
 //! | `TargetSample` | `/target/left`, `/target/right` | [`TargetArmMessage`] |
-//! | `JointSample` | `/joints/left`, `/joints/right` | [`ArmMessage<JointArm>`] |
+//! | `JointSample` | `/joints/left`, `/joints/right` | [`JointArmMessage`] |
 //! | `MotorSample` | `/motors/left`, `/motors/right` | [`ArmMessage<MotorArm>`] |
 //! | `FeedbackSample` | `/feedback/left`, `/feedback/right` | [`FeedbackArmMessage`] |
 //! | `SafetySample` | `/safety` | the sample |
@@ -36,8 +36,8 @@
 use crate::RecorderError;
 use microhand_types::sample::{
     ARMS, CanBatch, DRIVES_PER_ARM, DriveFeedback, FeedbackSample, Header, JointArm, JointSample,
-    MasterArm, MasterSample, MotorArm, MotorSample, ProcessStatus, SafetySample, TargetArm,
-    TargetSample, UserCommand, stage,
+    MasterArm, MasterSample, MotorArm, MotorSample, ProcessStatus, SafetySample, SideSeen,
+    TargetArm, TargetSample, UserCommand, stage,
 };
 use schemars::JsonSchema;
 use serde::de::{
@@ -75,6 +75,21 @@ pub struct TargetArmMessage {
     pub arm: TargetArm,
     /// Motion scale Kp in force this cycle (both arms).
     pub motion_scale: f64,
+    /// The safety and feedback samples the step read (both arms).
+    pub side: SideSeen,
+}
+
+/// One arm's part of a [`JointSample`]: header, the arm's joints and the sample-wide side
+/// inputs.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct JointArmMessage {
+    /// The sample's header.
+    pub header: Header,
+    /// This arm's joint command.
+    pub arm: JointArm,
+    /// The safety and feedback samples the step read (both arms).
+    pub side: SideSeen,
 }
 
 /// One arm's part of a [`FeedbackSample`]: header, the arm's seven drives (arm-major slice of
@@ -176,8 +191,8 @@ impl Kind {
     pub const fn schema_name(self) -> &'static str {
         match self {
             Kind::Master => "microhand::MasterArmMessage::v1",
-            Kind::Target => "microhand::TargetArmMessage::v1",
-            Kind::Joints => "microhand::JointArmMessage::v1",
+            Kind::Target => "microhand::TargetArmMessage::v2",
+            Kind::Joints => "microhand::JointArmMessage::v2",
             Kind::Motors => "microhand::MotorArmMessage::v1",
             Kind::Feedback => "microhand::FeedbackArmMessage::v3",
             Kind::Safety => "microhand::SafetySample::v3",
@@ -192,7 +207,7 @@ impl Kind {
         match self {
             Kind::Master => schema_for::<ArmMessage<MasterArm>>(self),
             Kind::Target => schema_for::<TargetArmMessage>(self),
-            Kind::Joints => schema_for::<ArmMessage<JointArm>>(self),
+            Kind::Joints => schema_for::<JointArmMessage>(self),
             Kind::Motors => schema_for::<ArmMessage<MotorArm>>(self),
             Kind::Feedback => schema_for::<FeedbackArmMessage>(self),
             Kind::Safety => schema_for::<SafetySample>(self),
@@ -356,7 +371,6 @@ macro_rules! split_arm_sample {
     };
 }
 split_arm_sample!(MasterSample, MasterArm);
-split_arm_sample!(JointSample, JointArm);
 split_arm_sample!(MotorSample, MotorArm);
 
 impl SplitSample for TargetSample {
@@ -366,12 +380,14 @@ impl SplitSample for TargetSample {
             header: self.header,
             arm: self.arms[arm.min(ARMS - 1)],
             motion_scale: self.motion_scale,
+            side: self.side,
         }
     }
     fn join([l, r]: [Self::Part; ARMS]) -> Result<Self, RecorderError> {
         same_header(&l.header, &r.header)?;
-        if l.motion_scale.to_bits() != r.motion_scale.to_bits()
-            && !(l.motion_scale.is_nan() && r.motion_scale.is_nan())
+        if (l.motion_scale.to_bits() != r.motion_scale.to_bits()
+            && !(l.motion_scale.is_nan() && r.motion_scale.is_nan()))
+            || l.side != r.side
         {
             return Err(RecorderError::ArmMismatch {
                 left_seq: l.header.seq,
@@ -382,6 +398,32 @@ impl SplitSample for TargetSample {
             header: l.header,
             arms: [l.arm, r.arm],
             motion_scale: l.motion_scale,
+            side: l.side,
+        })
+    }
+}
+
+impl SplitSample for JointSample {
+    type Part = JointArmMessage;
+    fn part(&self, arm: usize) -> Self::Part {
+        JointArmMessage {
+            header: self.header,
+            arm: self.arms[arm.min(ARMS - 1)],
+            side: self.side,
+        }
+    }
+    fn join([l, r]: [Self::Part; ARMS]) -> Result<Self, RecorderError> {
+        same_header(&l.header, &r.header)?;
+        if l.side != r.side {
+            return Err(RecorderError::ArmMismatch {
+                left_seq: l.header.seq,
+                right_seq: r.header.seq,
+            });
+        }
+        Ok(Self {
+            header: l.header,
+            arms: [l.arm, r.arm],
+            side: l.side,
         })
     }
 }

@@ -23,7 +23,7 @@
 //! ```
 
 use crate::RecorderError;
-use crate::writer::{METADATA_NAME, OFFSET_KEY};
+use crate::writer::{CONFIG_KEY, METADATA_NAME, OFFSET_KEY};
 use mcap::records::{Record, op};
 use std::collections::{BTreeMap, VecDeque};
 use std::fs::File;
@@ -221,6 +221,16 @@ impl<R: Read> Reader<R> {
             .find(|(n, _)| n == METADATA_NAME)
             .and_then(|(_, m)| m.get(OFFSET_KEY))
             .and_then(|v| v.parse().ok())
+    }
+
+    /// The effective configuration of the recorded pipeline (TOML text), from the metadata
+    /// record, once read (None: a recording made without it).
+    pub fn config_toml(&self) -> Option<&str> {
+        self.metadata
+            .iter()
+            .find(|(n, _)| n == METADATA_NAME)
+            .and_then(|(_, m)| m.get(CONFIG_KEY))
+            .map(String::as_str)
     }
 
     /// How the file ended, once [`Reader::next_message`] returned `None`.

@@ -321,6 +321,14 @@ proptest! {
             fb.drives[d].state = (u[d % 8] >> 20) as u8;
             fb.sent_counts[d] = i[14 + d];
         }
+        let side = microhand_types::sample::SideSeen {
+            safety_seq: u64::from(u[0]),
+            safety_t_ns: h.t_acquire_ns,
+            feedback_seq: u64::from(u[1]),
+            feedback_t_ns: h.seq,
+        };
+        t.side = side;
+        j.side = side;
         round_trip(m, Sample::Master);
         round_trip(t, Sample::Target);
         round_trip(j, Sample::Joints);
@@ -510,7 +518,7 @@ fn chunks_hold_at_most_one_period_of_data_and_times_are_converted() {
     // Log time = the stage's publish stamp, publish time = receive time, both + the offset.
     let m = rec.on("/joints/right");
     assert_eq!(m.len(), 1000);
-    let j: ArmMessage<microhand_types::sample::JointArm> = messages::decode(&m[3].data).unwrap();
+    let j: messages::JointArmMessage = messages::decode(&m[3].data).unwrap();
     let stamp = j.header.t_stage_ns[stage::SLAVE_IK];
     assert_eq!(
         m[3].log_time,
@@ -854,6 +862,33 @@ fn whole_sample_schemas_carry_the_sample_type_version() {
             kind.schema_name(),
             name,
             "{kind:?}: bump the schema with the sample"
+        );
+    }
+}
+
+#[test]
+fn per_arm_schemas_carry_the_sample_type_version() {
+    use iceoryx2::prelude::ZeroCopySend;
+    use microhand_types::sample::{
+        FeedbackSample, JointSample, MasterSample, MotorSample, TargetSample,
+    };
+    // SAFETY: type_name only returns the static name given by `#[type_name]`.
+    let names = unsafe {
+        [
+            (Kind::Master, MasterSample::type_name()),
+            (Kind::Target, TargetSample::type_name()),
+            (Kind::Joints, JointSample::type_name()),
+            (Kind::Motors, MotorSample::type_name()),
+            (Kind::Feedback, FeedbackSample::type_name()),
+        ]
+    };
+    let version = |n: &str| n.rsplit("::").next().unwrap_or_default().to_string();
+    for (kind, name) in names {
+        assert_eq!(
+            version(kind.schema_name()),
+            version(name),
+            "{kind:?} ({}): bump the schema with the sample {name}",
+            kind.schema_name()
         );
     }
 }

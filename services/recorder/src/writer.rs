@@ -50,6 +50,9 @@ use std::time::Duration;
 pub const METADATA_NAME: &str = "microhand.recording";
 /// Key of the clock offset in that record: Unix-epoch ns = `CLOCK_MONOTONIC` ns + this.
 pub const OFFSET_KEY: &str = "monotonic_to_unix_offset_ns";
+/// Key of the effective configuration of the recorded pipeline (TOML text) in the metadata
+/// record: what `microhand replay` builds its stages from.
+pub const CONFIG_KEY: &str = "config_toml";
 /// Upper bound of a chunk's uncompressed size, bytes (a safety net; the period bounds first).
 const CHUNK_SIZE_LIMIT: u64 = 16 * 1024 * 1024;
 

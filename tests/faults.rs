@@ -220,6 +220,7 @@ fn a_dead_drive_controller_stops_the_run_safely() {
             max_subscribers: 4,
             history: 1,
             buffer: 2,
+            recorder_buffer: 2,
         };
         let inlet = microhand_types::ipc::Inlet::<microhand_types::sample::ProcessStatus>::open(
             &node,

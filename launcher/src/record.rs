@@ -113,14 +113,16 @@ fn open_ports(
     buses: usize,
     roles: &[String],
 ) -> anyhow::Result<Vec<Port>> {
+    // The deep recorder queues: a stall of this normal-priority process loses nothing that
+    // a replay needs (see `TopicSpec::recorder_buffer`).
     let mut v = vec![
-        Port::Master(Reader::open(node, prefix, &ipc::MASTER, None)?),
-        Port::Target(Reader::open(node, prefix, &ipc::TARGET, None)?),
-        Port::Joints(Reader::open(node, prefix, &ipc::JOINTS, None)?),
-        Port::Motors(Reader::open(node, prefix, &ipc::MOTORS, None)?),
-        Port::Feedback(Reader::open(node, prefix, &ipc::FEEDBACK, None)?),
-        Port::Safety(Reader::open(node, prefix, &ipc::SAFETY, None)?),
-        Port::Command(Reader::open(node, prefix, &ipc::COMMAND, None)?),
+        Port::Master(Reader::open_recorder(node, prefix, &ipc::MASTER, None)?),
+        Port::Target(Reader::open_recorder(node, prefix, &ipc::TARGET, None)?),
+        Port::Joints(Reader::open_recorder(node, prefix, &ipc::JOINTS, None)?),
+        Port::Motors(Reader::open_recorder(node, prefix, &ipc::MOTORS, None)?),
+        Port::Feedback(Reader::open_recorder(node, prefix, &ipc::FEEDBACK, None)?),
+        Port::Safety(Reader::open_recorder(node, prefix, &ipc::SAFETY, None)?),
+        Port::Command(Reader::open_recorder(node, prefix, &ipc::COMMAND, None)?),
     ];
     for b in 0..buses {
         for name in [ipc::bus_tx_name(b), ipc::bus_rx_name(b)] {

@@ -36,7 +36,16 @@ pub struct TopicSpec {
     pub history: usize,
     /// Subscriber queue length.
     pub buffer: usize,
+    /// Queue length of a recording observer's subscriber ([`Reader::open_recorder`], the flight
+    /// recorder): the service's maximum, while the pipeline's own subscribers keep `buffer`. A
+    /// deep queue lets a normal-priority recorder through a host stall without losing samples
+    /// (the publisher's shared memory grows with it; its cycle does not).
+    pub recorder_buffer: usize,
 }
+
+/// [`TopicSpec::recorder_buffer`] of the chain topics and the safety state: 64 ms of the
+/// watchdog's 4 kHz safety, 256 ms of a 1 kHz chain topic.
+pub const RECORDER_BUFFER: usize = 256;
 
 /// Subscribers a pipeline edge accepts: its consumers in the pipeline (at most 3), plus the
 /// observers that attach to a running pipeline (`microhand console`, several at once; `microhand
@@ -51,6 +60,7 @@ const fn edge(name: &'static str, history: usize) -> TopicSpec {
         max_subscribers: MAX_OBSERVERS,
         history,
         buffer: 8,
+        recorder_buffer: RECORDER_BUFFER,
     }
 }
 
@@ -74,6 +84,7 @@ pub const COMMAND: TopicSpec = TopicSpec {
     max_subscribers: 4,
     history: 0,
     buffer: 64,
+    recorder_buffer: 64,
 };
 
 /// A sample type's topic: where it is published unless a name is given (the sim buses and the
@@ -112,6 +123,7 @@ pub const COMMAND_ACK: TopicSpec = TopicSpec {
     max_subscribers: MAX_OBSERVERS,
     history: 0,
     buffer: 64,
+    recorder_buffer: 64,
 };
 /// Every process's liveness report ([`crate::sample::ProcessStatus`]) under
 /// [`status_name`]`(role)`: the latest report is kept for late joiners.
@@ -121,6 +133,7 @@ pub const STATUS: TopicSpec = TopicSpec {
     max_subscribers: MAX_OBSERVERS,
     history: 1,
     buffer: 2,
+    recorder_buffer: 2,
 };
 
 /// A device link's counters ([`crate::sample::LinkStatus`]) under [`link_name`]`(role)`: the
@@ -131,6 +144,7 @@ pub const LINK: TopicSpec = TopicSpec {
     max_subscribers: MAX_OBSERVERS,
     history: 1,
     buffer: 2,
+    recorder_buffer: 2,
 };
 /// Link counters of process `role` ([`crate::sample::LinkStatus`]).
 pub fn link_name(role: &str) -> String {
@@ -153,6 +167,7 @@ pub const fn bus_spec(name: &'static str) -> TopicSpec {
         max_subscribers: 3,
         history: 0,
         buffer: 8,
+        recorder_buffer: 8,
     }
 }
 /// The sim CAN bus topics (named [`bus_tx_name`], [`bus_rx_name`]).
@@ -229,7 +244,7 @@ pub fn topic<T: ZeroCopySend + Debug + 'static>(
         .max_publishers(spec.max_publishers)
         .max_subscribers(spec.max_subscribers)
         .history_size(spec.history)
-        .subscriber_max_buffer_size(spec.buffer)
+        .subscriber_max_buffer_size(spec.buffer.max(spec.recorder_buffer))
         .enable_safe_overflow(true)
         .max_nodes(24)
         .open_or_create()
@@ -434,11 +449,31 @@ impl<T: ZeroCopySend + Debug + Copy + 'static> Reader<T> {
         spec: &TopicSpec,
         name: Option<&str>,
     ) -> Result<Self, IpcError> {
+        Self::open_with(node, prefix, spec, name, spec.buffer)
+    }
+
+    /// Opens the topic with the flight recorder's deep queue ([`TopicSpec::recorder_buffer`]).
+    pub fn open_recorder(
+        node: &Node<Svc>,
+        prefix: &str,
+        spec: &TopicSpec,
+        name: Option<&str>,
+    ) -> Result<Self, IpcError> {
+        Self::open_with(node, prefix, spec, name, spec.recorder_buffer)
+    }
+
+    fn open_with(
+        node: &Node<Svc>,
+        prefix: &str,
+        spec: &TopicSpec,
+        name: Option<&str>,
+        buffer: usize,
+    ) -> Result<Self, IpcError> {
         let n = name.unwrap_or(spec.name);
         let topic = topic::<T>(node, prefix, spec, name)?;
         let subscriber = topic
             .subscriber_builder()
-            .buffer_size(spec.buffer)
+            .buffer_size(buffer)
             .create()
             .map_err(iox("subscriber", n))?;
         Ok(Self {

@@ -263,8 +263,8 @@ fn chain_channel(topic: &str) -> Option<(Kind, usize)> {
 }
 
 /// Reads a recording (a torn one up to its last complete chunk) and decodes the samples replay
-/// needs. Memory: the chain, safety and feedback samples of the whole run (about 120 MB for a
-/// 60 s run); the CAN channels are counted, not decoded.
+/// needs. Memory: the chain, safety and feedback samples of the whole run (a 60 s run: 250 MB
+/// resident, 5 s); the CAN channels are counted, not decoded.
 pub fn load(path: &Path) -> Result<Recording, ReplayError> {
     let mut r = Reader::open(path)?;
     let mut master = Joiner::<MasterSample>::new();

@@ -1,4 +1,5 @@
-//! `microhand record` (the flight recorder process) and `microhand export` (CSV).
+//! `microhand record` (the flight recorder process), `microhand export` (CSV) and
+//! `microhand replay` (the determinism check, `microhand-replay`).
 //!
 //! The recorder attaches to a running pipeline (or waits for one: the topics are opened with the
 //! pipeline's own settings, so the pipeline may start after it) with one [`Reader`] per topic:
@@ -50,6 +51,32 @@ pub struct ExportArgs {
     pub csv: PathBuf,
 }
 
+/// Arguments of `microhand replay`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct ReplayArgs {
+    /// The recording (a torn one is replayed up to its last complete chunk).
+    pub file: PathBuf,
+    /// Print the report as one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `microhand replay FILE`: the recorded inputs through the pure stages, every output compared
+/// bit for bit. Returns the exit status: 0 identical, 1 a difference, 3 not (wholly)
+/// verifiable (an input missing, nothing to compare).
+pub fn replay(args: &ReplayArgs, out: &mut dyn Write) -> anyhow::Result<u8> {
+    let rec = microhand_replay::load(&args.file)
+        .with_context(|| format!("reading {}", args.file.display()))?;
+    let report = microhand_replay::replay(&rec)
+        .with_context(|| format!("replaying {}", args.file.display()))?;
+    if args.json {
+        writeln!(out, "{}", serde_json::to_string(&report)?)?;
+    } else {
+        writeln!(out, "{report}")?;
+    }
+    Ok(report.exit_code())
+}
+
 /// One subscriber, typed by its topic's sample.
 enum Port {
     Master(Reader<MasterSample>),
@@ -86,14 +113,16 @@ fn open_ports(
     buses: usize,
     roles: &[String],
 ) -> anyhow::Result<Vec<Port>> {
+    // The deep recorder queues: a stall of this normal-priority process loses nothing that
+    // a replay needs (see `TopicSpec::recorder_buffer`).
     let mut v = vec![
-        Port::Master(Reader::open(node, prefix, &ipc::MASTER, None)?),
-        Port::Target(Reader::open(node, prefix, &ipc::TARGET, None)?),
-        Port::Joints(Reader::open(node, prefix, &ipc::JOINTS, None)?),
-        Port::Motors(Reader::open(node, prefix, &ipc::MOTORS, None)?),
-        Port::Feedback(Reader::open(node, prefix, &ipc::FEEDBACK, None)?),
-        Port::Safety(Reader::open(node, prefix, &ipc::SAFETY, None)?),
-        Port::Command(Reader::open(node, prefix, &ipc::COMMAND, None)?),
+        Port::Master(Reader::open_recorder(node, prefix, &ipc::MASTER, None)?),
+        Port::Target(Reader::open_recorder(node, prefix, &ipc::TARGET, None)?),
+        Port::Joints(Reader::open_recorder(node, prefix, &ipc::JOINTS, None)?),
+        Port::Motors(Reader::open_recorder(node, prefix, &ipc::MOTORS, None)?),
+        Port::Feedback(Reader::open_recorder(node, prefix, &ipc::FEEDBACK, None)?),
+        Port::Safety(Reader::open_recorder(node, prefix, &ipc::SAFETY, None)?),
+        Port::Command(Reader::open_recorder(node, prefix, &ipc::COMMAND, None)?),
     ];
     for b in 0..buses {
         for name in [ipc::bus_tx_name(b), ipc::bus_rx_name(b)] {
@@ -176,7 +205,11 @@ pub fn record(args: &RecordArgs, cfg: &Config, out: &mut dyn Write) -> anyhow::R
         .map_or("<built-in microhand-a.toml>".to_string(), |p| {
             p.display().to_string()
         });
+    // The effective configuration (file, overrides and prefix applied): a replay builds its
+    // stages from it and needs nothing else.
+    let config_toml = toml::to_string(cfg).context("serialising the configuration")?;
     let meta = [
+        (writer::CONFIG_KEY.to_string(), config_toml),
         ("service_prefix".to_string(), prefix.clone()),
         ("config".to_string(), config_name),
         (

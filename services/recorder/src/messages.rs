@@ -5,7 +5,7 @@
 //! |---|---|---|
 //! | `MasterSample` | `/master/left`, `/master/right` | [`ArmMessage<MasterArm>`] |
 //! | `TargetSample` | `/target/left`, `/target/right` | [`TargetArmMessage`] |
-//! | `JointSample` | `/joints/left`, `/joints/right` | [`EndoscopeArmMessage<JointArm, EndoscopeJoints>`] |
+//! | `JointSample` | `/joints/left`, `/joints/right` | [`JointArmMessage`] |
 //! | `MotorSample` | `/motors/left`, `/motors/right` | [`EndoscopeArmMessage<MotorArm, EndoscopeMotors>`] |
 //! | `FeedbackSample` | `/feedback/left`, `/feedback/right` | [`FeedbackArmMessage`] |
 //! | `SafetySample` | `/safety` | the sample |
@@ -41,8 +41,8 @@ use crate::RecorderError;
 use microhand_types::sample::{
     ARMS, CanBatch, DRIVES_PER_ARM, DriveFeedback, ENDOSCOPE_DRIVE0, ENDOSCOPE_DRIVES,
     EndoscopeJoints, EndoscopeMotors, FeedbackSample, Header, JointArm, JointSample, MasterArm,
-    MasterSample, MotorArm, MotorSample, ProcessStatus, SafetySample, TargetArm, TargetSample,
-    UserCommand, stage,
+    MasterSample, MotorArm, MotorSample, ProcessStatus, SafetySample, SideSeen, TargetArm,
+    TargetSample, UserCommand, stage,
 };
 use schemars::JsonSchema;
 use serde::de::{
@@ -95,6 +95,23 @@ pub struct TargetArmMessage {
     pub motion_scale: f64,
     /// The endoscope's joint target (both arms).
     pub endoscope: EndoscopeJoints,
+    /// The safety and feedback samples the step read (both arms).
+    pub side: SideSeen,
+}
+
+/// One arm's part of a [`JointSample`]: header, the arm's joints and the sample-wide endoscope
+/// command and side inputs.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct JointArmMessage {
+    /// The sample's header.
+    pub header: Header,
+    /// This arm's joint command.
+    pub arm: JointArm,
+    /// The endoscope's joint command (both arms).
+    pub endoscope: EndoscopeJoints,
+    /// The safety and feedback samples the step read (both arms).
+    pub side: SideSeen,
 }
 
 /// One arm's part of a [`FeedbackSample`]: header, the arm's seven drives (arm-major slice of
@@ -200,8 +217,8 @@ impl Kind {
     pub const fn schema_name(self) -> &'static str {
         match self {
             Kind::Master => "microhand::MasterArmMessage::v1",
-            Kind::Target => "microhand::TargetArmMessage::v2",
-            Kind::Joints => "microhand::JointArmMessage::v2",
+            Kind::Target => "microhand::TargetArmMessage::v3",
+            Kind::Joints => "microhand::JointArmMessage::v3",
             Kind::Motors => "microhand::MotorArmMessage::v2",
             Kind::Feedback => "microhand::FeedbackArmMessage::v4",
             Kind::Safety => "microhand::SafetySample::v3",
@@ -216,7 +233,7 @@ impl Kind {
         match self {
             Kind::Master => schema_for::<ArmMessage<MasterArm>>(self),
             Kind::Target => schema_for::<TargetArmMessage>(self),
-            Kind::Joints => schema_for::<EndoscopeArmMessage<JointArm, EndoscopeJoints>>(self),
+            Kind::Joints => schema_for::<JointArmMessage>(self),
             Kind::Motors => schema_for::<EndoscopeArmMessage<MotorArm, EndoscopeMotors>>(self),
             Kind::Feedback => schema_for::<FeedbackArmMessage>(self),
             Kind::Safety => schema_for::<SafetySample>(self),
@@ -417,7 +434,6 @@ macro_rules! split_endoscope_sample {
         }
     };
 }
-split_endoscope_sample!(JointSample, JointArm, EndoscopeJoints);
 split_endoscope_sample!(MotorSample, MotorArm, EndoscopeMotors);
 
 impl SplitSample for TargetSample {
@@ -428,12 +444,14 @@ impl SplitSample for TargetSample {
             arm: self.arms[arm.min(ARMS - 1)],
             motion_scale: self.motion_scale,
             endoscope: self.endoscope,
+            side: self.side,
         }
     }
     fn join([l, r]: [Self::Part; ARMS]) -> Result<Self, RecorderError> {
         same_header(&l.header, &r.header)?;
-        if l.motion_scale.to_bits() != r.motion_scale.to_bits()
-            && !(l.motion_scale.is_nan() && r.motion_scale.is_nan())
+        if (l.motion_scale.to_bits() != r.motion_scale.to_bits()
+            && !(l.motion_scale.is_nan() && r.motion_scale.is_nan()))
+            || l.side != r.side
         {
             return Err(RecorderError::ArmMismatch {
                 left_seq: l.header.seq,
@@ -446,6 +464,35 @@ impl SplitSample for TargetSample {
             arms: [l.arm, r.arm],
             motion_scale: l.motion_scale,
             endoscope: l.endoscope,
+            side: l.side,
+        })
+    }
+}
+
+impl SplitSample for JointSample {
+    type Part = JointArmMessage;
+    fn part(&self, arm: usize) -> Self::Part {
+        JointArmMessage {
+            header: self.header,
+            arm: self.arms[arm.min(ARMS - 1)],
+            endoscope: self.endoscope,
+            side: self.side,
+        }
+    }
+    fn join([l, r]: [Self::Part; ARMS]) -> Result<Self, RecorderError> {
+        same_header(&l.header, &r.header)?;
+        same_part(&l.endoscope, &r.endoscope, &l.header)?;
+        if l.side != r.side {
+            return Err(RecorderError::ArmMismatch {
+                left_seq: l.header.seq,
+                right_seq: r.header.seq,
+            });
+        }
+        Ok(Self {
+            header: l.header,
+            arms: [l.arm, r.arm],
+            endoscope: l.endoscope,
+            side: l.side,
         })
     }
 }

@@ -16,7 +16,7 @@ use microhand_runtime::{Latest, Pacing, Role, StdIo, Topic, Transport};
 use microhand_types::config::{Config, SlaveGeometry};
 use microhand_types::sample::{
     ARMS, DRIVES_PER_ARM, ENDOSCOPE_DRIVE0, ENDOSCOPE_DRIVES, EndoscopeJoints, FeedbackSample,
-    JointArm, JointSample, SafetySample, TargetSample, flags, stage,
+    JointArm, JointSample, SafetySample, SideSeen, TargetSample, flags, stage,
 };
 use microhand_types::screw::Rigid;
 
@@ -141,6 +141,7 @@ impl IkStage {
             header: t.header,
             arms: [JointArm::default(); ARMS],
             endoscope: self.endoscope_step(&t.endoscope),
+            side: SideSeen::default(),
         };
         for i in 0..ARMS {
             let ta = &t.arms[i];
@@ -342,6 +343,7 @@ impl<D: JointDecoder> microhand_runtime::Stage for IkService<D> {
             }
         }
         *out = self.ik.step(t, now_ns);
+        out.side = SideSeen::of(side.0.get(), side.1.get());
     }
 
     fn after(&mut self, out: &JointSample, _now_ns: u64) {

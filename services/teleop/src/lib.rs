@@ -57,8 +57,8 @@ pub mod stability;
 
 use microhand_types::config::{Config, OrientationMode};
 use microhand_types::sample::{
-    ARMS, ENDOSCOPE_DRIVES, EndoscopeJoints, MasterSample, Pose, SafetySample, TargetArm,
-    TargetSample, flags, mode, orientation, param, stage,
+    ARMS, ENDOSCOPE_DRIVES, EndoscopeJoints, MasterSample, Pose, SafetySample, SideSeen,
+    TargetArm, TargetSample, flags, mode, orientation, param, stage,
 };
 use microhand_types::screw::{rotation_angle, rpy};
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
@@ -617,6 +617,8 @@ impl Teleop {
             arms: [TargetArm::default(); ARMS],
             motion_scale: self.kp,
             endoscope: EndoscopeJoints::default(),
+            // Filled by the stage, which knows the side inputs it read.
+            side: SideSeen::default(),
         };
         // The instruments stand still in camera mode and without R_ES: suspended as in a hold.
         let suspend = hold || (permitted && (camera_mode || map_error != 0));

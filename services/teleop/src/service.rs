@@ -1,8 +1,15 @@
 //! The teleop mapping process's stage: [`Teleop`] on every master sample, with the slave's
 //! measured pose from the drive feedback for holding and engagement, and the endoscope's
 //! measured joints (for R_ES and the camera-control mode): valid only while each of its four
-//! drives answered (a fresh TPDO) in a feedback sample received within
-//! `watchdog.stage_timeout_us` (one late TPDO is not a loss; a silent drive is).
+//! drives answered (a fresh TPDO) in a feedback sample published within
+//! `watchdog.stage_timeout_us` of the step (one late TPDO is not a loss; a silent drive is).
+//!
+//! The step is a function of its master sample and of the *newest* safety state and feedback
+//! at the step (and the stage's state): `prepare` only precomputes the measured pose (forward
+//! kinematics, in the poll window), which the step takes over; the output records which safety
+//! and feedback samples it used ([`TargetSample::side`]), so a replay of a recording can feed
+//! exactly those. The endoscope's freshness is judged on the feedback's own publish stamp, which
+//! the recording has, not on its receive time.
 
 use crate::{Engage, Events, Teleop, TeleopError, TeleopErrorKind};
 use microhand_runtime::{Emit, Latest, Pacing, Role, StdIo, Topic, Transport};
@@ -11,8 +18,8 @@ use microhand_slave_ik::kinematics::SlaveKinematics;
 use microhand_tendon::stage::FeedbackDecoder;
 use microhand_types::config::Config;
 use microhand_types::sample::{
-    ARMS, DRIVES_PER_ARM, ENDOSCOPE_DRIVE0, ENDOSCOPE_DRIVES, FeedbackSample, MasterSample, Pose,
-    SafetySample, TargetSample,
+    ARMS, DRIVES, DRIVES_PER_ARM, DriveFeedback, ENDOSCOPE_DRIVE0, ENDOSCOPE_DRIVES,
+    FeedbackSample, MasterSample, Pose, SafetySample, SideSeen, TargetSample, stage,
 };
 
 /// A step's output: the targets, what changed, and the engagement states before the step.
@@ -35,6 +42,9 @@ impl Emit for TeleopOut {
     }
 }
 
+/// The measured slave pose and grip of each arm (None: not known from that feedback).
+type Measured = [Option<(Pose, f64)>; ARMS];
+
 /// The teleop process's stage.
 pub struct TeleopService {
     /// The pure mapping.
@@ -46,10 +56,14 @@ pub struct TeleopService {
     stale_ns: u64,
     /// The endoscope's joints measured for this cycle (`None`: stale or missing).
     endoscope: Option<[f64; ENDOSCOPE_DRIVES]>,
-    /// Each endoscope drive's last fresh position, counts, and its feedback's receive time.
+    /// Each endoscope drive's last fresh position, counts, and its feedback's publish stamp.
     endoscope_counts: [(i32, Option<u64>); ENDOSCOPE_DRIVES],
     /// The last endoscope error logged (0 = none).
     logged_endoscope_error: u32,
+    /// The measured pose and grip of each arm (`None` for an arm: not all drives fresh, or the
+    /// counts do not decode) from these drive readings: a pure function of them, so a cached
+    /// value is used only for the same readings.
+    measured: Option<([DriveFeedback; DRIVES], Measured)>,
     /// Operator parameter requests refused so far (reported as the process's errors).
     refusals: u64,
 }
@@ -66,8 +80,66 @@ impl TeleopService {
             endoscope: None,
             endoscope_counts: [(0, None); ENDOSCOPE_DRIVES],
             logged_endoscope_error: 0,
+            measured: None,
             refusals: 0,
         })
+    }
+
+    /// The measured pose and grip of each arm from `fb` (no IO, no allocation).
+    fn measure(&self, fb: &FeedbackSample) -> Measured {
+        let mut out = [None; ARMS];
+        if !fb.drives.iter().all(|d| d.fresh == 1) {
+            return out;
+        }
+        for (arm, o) in out.iter_mut().enumerate() {
+            let mut c = [0i32; DRIVES_PER_ARM];
+            for (k, d) in fb.drives[arm * DRIVES_PER_ARM..(arm + 1) * DRIVES_PER_ARM]
+                .iter()
+                .enumerate()
+            {
+                c[k] = d.actual_counts;
+            }
+            if let Some((q, grip)) = self.decoder.joints(&c) {
+                let g = self.kin.fk(&q);
+                *o = Some((Pose::from_parts(&g.r, &g.p), grip));
+            }
+        }
+        out
+    }
+
+    /// The endoscope's joints for a step at `now_ns` from the step's feedback `fb`: each drive's
+    /// last fresh position, valid while every drive's is at most `stale_ns` old (by the
+    /// feedback's publish stamp).
+    fn measure_endoscope(&mut self, fb: Option<&FeedbackSample>, now_ns: u64) {
+        if let Some(fb) = fb {
+            let t = fb.header.t_stage_ns[stage::EGRESS];
+            let endo = &fb.drives[ENDOSCOPE_DRIVE0..ENDOSCOPE_DRIVE0 + ENDOSCOPE_DRIVES];
+            for (last, d) in self.endoscope_counts.iter_mut().zip(endo) {
+                if d.fresh == 1 {
+                    *last = (d.actual_counts, Some(t));
+                }
+            }
+        }
+        let fresh = self
+            .endoscope_counts
+            .iter()
+            .all(|(_, t)| t.is_some_and(|t| now_ns.saturating_sub(t) <= self.stale_ns));
+        self.endoscope = fresh.then(|| {
+            self.endoscope_tx
+                .from_counts(&self.endoscope_counts.map(|c| c.0))
+        });
+    }
+
+    /// The measured poses of the newest feedback, computed now unless `prepare` did.
+    fn measured_for(&mut self, fb: &FeedbackSample) -> Measured {
+        match &self.measured {
+            Some((d, m)) if *d == fb.drives => *m,
+            _ => {
+                let m = self.measure(fb);
+                self.measured = Some((fb.drives, m));
+                m
+            }
+        }
     }
 }
 
@@ -105,45 +177,10 @@ impl microhand_runtime::Stage for TeleopService {
     }
 
     /// The slave's measured pose from the newest drive feedback (needs no master sample: in the
-    /// poll window it is done before the sample arrives).
-    fn prepare(&mut self, side: &Self::Side, now_ns: u64) {
-        self.endoscope = None;
-        let Some(fb) = side.1.get() else {
-            return;
-        };
-        // (The drives' positions are judged below; the instruments' only when all answered.)
-        let endo = &fb.drives[ENDOSCOPE_DRIVE0..ENDOSCOPE_DRIVE0 + ENDOSCOPE_DRIVES];
-        for (last, d) in self.endoscope_counts.iter_mut().zip(endo) {
-            if d.fresh == 1 {
-                *last = (d.actual_counts, Some(side.1.rx_ns));
-            }
-        }
-        let fresh = self
-            .endoscope_counts
-            .iter()
-            .all(|(_, t)| t.is_some_and(|t| now_ns.saturating_sub(t) <= self.stale_ns));
-        if fresh {
-            self.endoscope = Some(
-                self.endoscope_tx
-                    .from_counts(&self.endoscope_counts.map(|c| c.0)),
-            );
-        }
-        if !fb.drives.iter().all(|d| d.fresh == 1) {
-            return;
-        }
-        for arm in 0..ARMS {
-            let mut c = [0i32; DRIVES_PER_ARM];
-            for (k, d) in fb.drives[arm * DRIVES_PER_ARM..(arm + 1) * DRIVES_PER_ARM]
-                .iter()
-                .enumerate()
-            {
-                c[k] = d.actual_counts;
-            }
-            if let Some((q, grip)) = self.decoder.joints(&c) {
-                let g = self.kin.fk(&q);
-                self.teleop
-                    .observe_slave(arm, &Pose::from_parts(&g.r, &g.p), grip);
-            }
+    /// poll window it is done before the sample arrives); the step takes it over.
+    fn prepare(&mut self, side: &Self::Side, _now_ns: u64) {
+        if let Some(fb) = side.1.get() {
+            self.measured_for(fb);
         }
     }
 
@@ -157,11 +194,23 @@ impl microhand_runtime::Stage for TeleopService {
         let Some(m) = input else {
             return;
         };
+        // The measured slave pose of the newest feedback (the held target before engagement
+        // and while motion is not permitted).
+        if let Some(fb) = side.1.get() {
+            let measured = self.measured_for(fb);
+            for (arm, pose) in measured.iter().enumerate() {
+                if let Some((p, grip)) = pose {
+                    self.teleop.observe_slave(arm, p, *grip);
+                }
+            }
+        }
+        self.measure_endoscope(side.1.get(), now_ns);
         out.before = [Some(self.teleop.state(0)), Some(self.teleop.state(1))];
         let (t, ev) = self
             .teleop
             .step(m, side.0.get(), self.endoscope.as_ref(), now_ns);
         out.target = t;
+        out.target.side = SideSeen::of(side.0.get(), side.1.get());
         out.events = ev;
         out.after = [Some(self.teleop.state(0)), Some(self.teleop.state(1))];
     }

@@ -339,7 +339,7 @@ fn the_console_shows_the_pipeline_and_its_keys_command_it() {
         "the 80x24 layout",
         Duration::from_secs(5),
         &|| p.stderr(),
-        |s| s.lines().count() >= 24 && s.contains("drive-sim x7"),
+        |s| s.lines().count() >= 24 && s.contains("drive-sim x9"),
     );
     for needle in [
         "MOTION PERMITTED",

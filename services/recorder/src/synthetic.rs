@@ -10,7 +10,8 @@
 //! let s = Synthetic::default_pipeline();
 //! let mut out = Vec::new();
 //! s.cycle(0, 1_000_000, &mut out);
-//! assert_eq!(out.len(), 5 + 4 + 2 * 7 + 13); // cycle 0 carries the status reports
+//! // 5 chain samples, 4 safety, a tx and an rx batch per bus (9), a status per process (15):
+//! assert_eq!(out.len(), 5 + 4 + 2 * 9 + 15); // cycle 0 carries the status reports
 //! ```
 
 use crate::capture::{Source, pipeline_sources};

@@ -52,7 +52,8 @@ pub mod sim;
 
 use microhand_recorder::RecorderError;
 use microhand_recorder::messages::{
-    self, ArmMessage, FeedbackArmMessage, JointArmMessage, Kind, SplitSample, TargetArmMessage,
+    self, ArmMessage, EndoscopeArmMessage, FeedbackArmMessage, JointArmMessage, Kind, SplitSample,
+    TargetArmMessage,
 };
 use microhand_recorder::reader::{End, Reader};
 use microhand_runtime::{Latest, Stage};
@@ -61,8 +62,8 @@ use microhand_teleop::service::{TeleopOut, TeleopService};
 use microhand_tendon::stage::{FeedbackDecoder, TendonService};
 use microhand_types::config::{Config, RawConfig};
 use microhand_types::sample::{
-    FeedbackSample, JointSample, MasterArm, MasterSample, MotorArm, MotorSample, ProcessStatus,
-    SafetySample, SideSeen, TargetSample, bytes_of, stage,
+    EndoscopeMotors, FeedbackSample, JointSample, MasterArm, MasterSample, MotorArm, MotorSample,
+    ProcessStatus, SafetySample, SideSeen, TargetSample, bytes_of, stage,
 };
 use serde::Serialize;
 use serde_json::Value;
@@ -316,7 +317,8 @@ pub fn load(path: &Path) -> Result<Recording, ReplayError> {
                     joints.add(p.header.seq, arm, p);
                 }
                 Kind::Motors => {
-                    let p: ArmMessage<MotorArm> = decode(&topic, index, d)?;
+                    let p: EndoscopeArmMessage<MotorArm, EndoscopeMotors> =
+                        decode(&topic, index, d)?;
                     motors.add(p.header.seq, arm, p);
                 }
                 _ => {

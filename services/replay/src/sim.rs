@@ -21,8 +21,8 @@ use microhand_teleop::service::{TeleopOut, TeleopService};
 use microhand_tendon::stage::{FeedbackDecoder, TendonService};
 use microhand_types::config::Config;
 use microhand_types::sample::{
-    ARMS, DRIVES_PER_ARM, DriveFeedback, FeedbackSample, JointSample, MotorSample, ProcessStatus,
-    SafetySample, UserCommand, command, reason, stage,
+    ARMS, DRIVES, DRIVES_PER_ARM, DriveFeedback, ENDOSCOPE_DRIVE0, FeedbackSample, JointSample,
+    MotorSample, ProcessStatus, SafetySample, UserCommand, command, flags, reason, stage,
 };
 use std::path::Path;
 
@@ -107,7 +107,7 @@ pub fn run(cfg: &Config, plan: &Plan) -> Result<Run, ReplayError> {
     let mut m_out = MotorSample::default();
     let mut safety: Latest<SafetySample> = Latest::default();
     let mut feedback: Latest<FeedbackSample> = Latest::default();
-    let mut actual = [0i32; ARMS * DRIVES_PER_ARM];
+    let mut actual = [0i32; DRIVES];
     let mut safety_seq = 0u64;
     let mut scale = 0.0;
     let mut outputs = [(0u64, 0u64); 3];
@@ -201,15 +201,19 @@ pub fn run(cfg: &Config, plan: &Plan) -> Result<Run, ReplayError> {
                 ..DriveFeedback::default()
             };
         }
-        for arm in 0..ARMS {
-            for d in 0..DRIVES_PER_ARM {
-                let i = arm * DRIVES_PER_ARM + d;
-                let valid = motors.arms[arm].flags & microhand_types::sample::flags::VALID != 0;
-                if permitted && valid {
-                    actual[i] = motors.arms[arm].target_counts[d];
-                }
-                fb.sent_counts[i] = actual[i];
+        for (i, a) in actual.iter_mut().enumerate() {
+            let f = if i < ENDOSCOPE_DRIVE0 {
+                motors.arms[i / DRIVES_PER_ARM].flags
+            } else {
+                motors.endoscope.flags
+            };
+            if permitted
+                && f & flags::VALID != 0
+                && let Some(c) = motors.target_counts(i)
+            {
+                *a = c;
             }
+            fb.sent_counts[i] = *a;
         }
         feedback.value = Some(fb);
         push(&mut out, FEEDBACK, t, Sample::Feedback(fb));

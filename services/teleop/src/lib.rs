@@ -57,8 +57,8 @@ pub mod stability;
 
 use microhand_types::config::{Config, OrientationMode};
 use microhand_types::sample::{
-    ARMS, ENDOSCOPE_DRIVES, EndoscopeJoints, MasterSample, Pose, SafetySample, SideSeen,
-    TargetArm, TargetSample, flags, mode, orientation, param, stage,
+    ARMS, ENDOSCOPE_DRIVES, EndoscopeJoints, MasterSample, Pose, SafetySample, SideSeen, TargetArm,
+    TargetSample, flags, mode, orientation, param, stage,
 };
 use microhand_types::screw::{rotation_angle, rpy};
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};

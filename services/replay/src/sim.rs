@@ -21,7 +21,7 @@ use microhand_teleop::service::{TeleopOut, TeleopService};
 use microhand_tendon::stage::{FeedbackDecoder, TendonService};
 use microhand_types::config::Config;
 use microhand_types::sample::{
-    ARMS, DRIVES, DRIVES_PER_ARM, DriveFeedback, ENDOSCOPE_DRIVE0, FeedbackSample, JointSample,
+    DRIVES, DRIVES_PER_ARM, DriveFeedback, ENDOSCOPE_DRIVE0, FeedbackSample, JointSample,
     MotorSample, ProcessStatus, SafetySample, UserCommand, command, flags, reason, stage,
 };
 use std::path::Path;

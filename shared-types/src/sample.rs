@@ -464,6 +464,23 @@ pub struct FeedbackSample {
     pub _pad: [u8; 4],
 }
 
+impl FeedbackSample {
+    /// Arm `arm`'s drives' position actual values (0x6064), counts, in drive order; zeros for an
+    /// arm that does not exist.
+    pub fn arm_counts(&self, arm: usize) -> [i32; DRIVES_PER_ARM] {
+        let mut c = [0i32; DRIVES_PER_ARM];
+        if let Some(d) = self
+            .drives
+            .get(arm * DRIVES_PER_ARM..(arm + 1) * DRIVES_PER_ARM)
+        {
+            for (c, d) in c.iter_mut().zip(d) {
+                *c = d.actual_counts;
+            }
+        }
+        c
+    }
+}
+
 /// Operating mode published by the watchdog.
 pub mod mode {
     /// Teleoperation: the slaves follow the masters when engaged.

@@ -394,10 +394,7 @@ impl Model {
                 if ta.flags & flags::ENGAGED == 0 || !d.iter().all(|x| x.fresh == 1) {
                     continue;
                 }
-                let mut c = [0i32; DRIVES_PER_ARM];
-                for k in 0..DRIVES_PER_ARM {
-                    c[k] = d[k].actual_counts;
-                }
+                let c = fb.arm_counts(arm);
                 if let Some((q, _)) = self.decoder.joints(&c) {
                     let g = self.kin.fk(&q);
                     let err = (g.p - ta.pose.position()).norm();

@@ -317,14 +317,7 @@ impl<D: JointDecoder> microhand_runtime::Stage for IkService<D> {
                 if !seed {
                     continue;
                 }
-                let mut c = [0i32; DRIVES_PER_ARM];
-                for (k, d) in fb.drives[arm * DRIVES_PER_ARM..(arm + 1) * DRIVES_PER_ARM]
-                    .iter()
-                    .enumerate()
-                {
-                    c[k] = d.actual_counts;
-                }
-                if let Some((q, grip)) = self.decoder.joints(&c) {
+                if let Some((q, grip)) = self.decoder.joints(&fb.arm_counts(arm)) {
                     self.ik.seed(arm, q, grip);
                 }
             }

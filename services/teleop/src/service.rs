@@ -18,8 +18,8 @@ use microhand_slave_ik::kinematics::SlaveKinematics;
 use microhand_tendon::stage::FeedbackDecoder;
 use microhand_types::config::Config;
 use microhand_types::sample::{
-    ARMS, DRIVES, DRIVES_PER_ARM, DriveFeedback, ENDOSCOPE_DRIVE0, ENDOSCOPE_DRIVES,
-    FeedbackSample, MasterSample, Pose, SafetySample, SideSeen, TargetSample, stage,
+    ARMS, DRIVES, DriveFeedback, ENDOSCOPE_DRIVE0, ENDOSCOPE_DRIVES, FeedbackSample, MasterSample,
+    Pose, SafetySample, SideSeen, TargetSample, stage,
 };
 
 /// A step's output: the targets, what changed, and the engagement states before the step.
@@ -92,14 +92,7 @@ impl TeleopService {
             return out;
         }
         for (arm, o) in out.iter_mut().enumerate() {
-            let mut c = [0i32; DRIVES_PER_ARM];
-            for (k, d) in fb.drives[arm * DRIVES_PER_ARM..(arm + 1) * DRIVES_PER_ARM]
-                .iter()
-                .enumerate()
-            {
-                c[k] = d.actual_counts;
-            }
-            if let Some((q, grip)) = self.decoder.joints(&c) {
+            if let Some((q, grip)) = self.decoder.joints(&fb.arm_counts(arm)) {
                 let g = self.kin.fk(&q);
                 *o = Some((Pose::from_parts(&g.r, &g.p), grip));
             }

@@ -577,9 +577,6 @@ pub fn run_trials(
                 std::thread::sleep(Duration::from_millis(200));
                 continue;
             };
-            if sigs[k].0 != "pause" {
-                restarts.push((r, now));
-            }
             let role = &roles[r];
             let (signal, sig) = &sigs[k];
             let t = one_trial(
@@ -593,6 +590,16 @@ pub fn run_trials(
                 &mut next_rand,
                 log,
             );
+            if sigs[k].0 != "pause" {
+                // The launcher counts the death, at the kill (a random moment in the trial),
+                // plus a margin for a hang's kill 200 ms later and the launcher's reaction.
+                let at = if t.kill_mono_ns > 0 {
+                    t.kill_mono_ns
+                } else {
+                    now
+                };
+                restarts.push((r, at.saturating_add(SOAK_RESTART_MARGIN_NS)));
+            }
             trials.push(t);
         }
         return Ok(trials);
@@ -617,6 +624,9 @@ pub fn run_trials(
     }
     Ok(trials)
 }
+
+/// Margin added to a soak's kill times when it keeps within the launcher's restart window, ns.
+pub const SOAK_RESTART_MARGIN_NS: u64 = 2_000_000_000;
 
 /// The signal a soak sends to role `role` at `now_ns`: `signal` (an index of the signals),
 /// unless it restarts the process (`restarting`: kill, or a hang ended by a kill) and the role

@@ -335,34 +335,30 @@ fn the_console_shows_the_pipeline_and_its_keys_command_it() {
 
     // Layouts.
     c.resize(80, 24);
-    let small = c.wait_for(
-        "the 80x24 layout",
-        Duration::from_secs(5),
-        &|| p.stderr(),
-        |s| s.lines().count() >= 24 && s.contains("drive-sim x9"),
-    );
-    for needle in [
+    // Every panel of the small layout, once the redraw after the resize is complete (a capture
+    // can fall between the top and the bottom of one redraw).
+    let small_needles = [
         "MOTION PERMITTED",
         "Processes",
         "watchdog",
         "master",
+        "drive-sim x9",
         "Left:",
         "Right:",
         "latency",
         "E-STOP",
         "5 Log",
-    ] {
-        assert!(small.contains(needle), "80x24: {needle:?} missing\n{small}");
-    }
-    assert!(small.lines().all(|l| l.chars().count() <= 80), "{small}");
-    c.resize(200, 60);
-    let big = c.wait_for(
-        "the 200x60 layout",
+    ];
+    let small = c.wait_for(
+        "the 80x24 layout with all its panels",
         Duration::from_secs(5),
         &|| p.stderr(),
-        |s| s.contains("Drives (CiA 402)"),
+        |s| s.lines().count() >= 24 && small_needles.iter().all(|n| s.contains(n)),
     );
-    for needle in [
+    assert!(small.lines().all(|l| l.chars().count() <= 80), "{small}");
+    c.resize(200, 60);
+    let big_needles = [
+        "Drives (CiA 402)",
         "Bus load",
         "mh6",
         "right.m4",
@@ -371,9 +367,13 @@ fn the_console_shows_the_pipeline_and_its_keys_command_it() {
         "Watchdog",
         "end-to-end latency",
         "*4242",
-    ] {
-        assert!(big.contains(needle), "200x60: {needle:?} missing\n{big}");
-    }
+    ];
+    c.wait_for(
+        "the 200x60 layout with all its panels",
+        Duration::from_secs(5),
+        &|| p.stderr(),
+        |s| big_needles.iter().all(|n| s.contains(n)),
+    );
     // The parameters page: the scale's stability verdict.
     c.keys(&["3"]);
     c.wait_for(

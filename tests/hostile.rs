@@ -66,6 +66,7 @@ fn datagram(arm: usize, seq: u64, clutch: bool, q: [f64; 6]) -> [u8; LEN] {
         q_rad: q,
         grip_rad: 0.3,
         clutch,
+        camera_pedal: false,
     })
 }
 

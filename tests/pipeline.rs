@@ -310,6 +310,7 @@ fn bad_master_datagrams_hold_the_slave() {
             q_rad: q,
             grip_rad: 0.3,
             clutch,
+            camera_pedal: false,
         };
         let mut b = encode(&d);
         if mangle == 1 {
@@ -555,5 +556,310 @@ fn camera_mode_moves_the_endoscope_and_holds_the_instruments() {
         endo_rpdos.len()
     );
 
+    t.assert_no_ipc_left();
+}
+
+/// Hand positions in the monitor frame D (x image right, y image down, m), both arms, at `s`
+/// seconds of the pedal test's script, with its clutch and camera pedal.
+struct Script {
+    home: [nalgebra::Vector3<f64>; ARMS],
+}
+
+/// Minimum-jerk blend 0..1.
+fn min_jerk(tau: f64) -> f64 {
+    let t = tau.clamp(0.0, 1.0);
+    t * t * t * (10.0 - 15.0 * t + 6.0 * t * t)
+}
+
+/// The pedal test's script: (start s, phase).
+const PAN_S: f64 = 3.0;
+const ROLL_S: f64 = 5.0;
+const STROKE_S: f64 = 4.5;
+const STROKES: usize = 3;
+const STROKE_RAD: f64 = std::f64::consts::FRAC_PI_6;
+const PAN_M: f64 = 0.05;
+const RELEASE_S: f64 = ROLL_S + STROKES as f64 * STROKE_S;
+const RIGHT_S: f64 = RELEASE_S + 1.0;
+const RIGHT_M: f64 = 0.02;
+const END_S: f64 = RIGHT_S + 2.5;
+
+impl Script {
+    /// (hands in D, clutch, camera pedal) at `s`.
+    fn at(&self, s: f64) -> ([nalgebra::Vector3<f64>; ARMS], bool, bool) {
+        use nalgebra::Vector3;
+        let left = Vector3::new(-1.0, 0.0, 0.0);
+        let mid = (self.home[0] + self.home[1]) / 2.0;
+        let half = (self.home[1] - self.home[0]) / 2.0;
+        let pan = left * PAN_M * min_jerk((s - PAN_S) / 1.5);
+        // The line between the hands turned by `b` on the monitor plane about its midpoint.
+        let turned = |b: f64| {
+            let r = nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), b);
+            [mid + pan - r * half, mid + pan + r * half]
+        };
+        if s < 1.5 {
+            return (self.home, true, false);
+        }
+        if s < PAN_S {
+            // Engaged from 1.5 s; the pedal pressed from 2.5 s, the hands still.
+            return (self.home, false, s >= 2.5);
+        }
+        if s < ROLL_S {
+            return (turned(0.0), false, true);
+        }
+        if s < RELEASE_S {
+            // Strokes: turn the line by STROKE_RAD in 3 s, clutch, turn it back, release.
+            let u = (s - ROLL_S) % STROKE_S;
+            return if u < 3.0 {
+                (turned(STROKE_RAD * min_jerk(u / 3.0)), false, true)
+            } else if u < 3.4 {
+                (turned(STROKE_RAD), true, true)
+            } else if u < 4.2 {
+                (
+                    turned(STROKE_RAD * (1.0 - min_jerk((u - 3.4) / 0.8))),
+                    true,
+                    true,
+                )
+            } else {
+                (turned(0.0), false, true)
+            };
+        }
+        // The pedal released; then both hands move right on the monitor.
+        let right = -left * RIGHT_M * min_jerk((s - RIGHT_S) / 1.5);
+        let h = turned(0.0);
+        ([h[0] + right, h[1] + right], false, false)
+    }
+}
+
+/// Master joints putting the handle at `p` (master base frame M, m) with the handle frame
+/// unturned (theta4 = -theta2, theta5 = theta6 = 0): Newton on theta1..theta3 from `q0`.
+fn master_ik(
+    kin: &microhand_master::kinematics::MasterKinematics,
+    p: &nalgebra::Vector3<f64>,
+    q0: [f64; 6],
+) -> [f64; 6] {
+    let mut q = q0;
+    for _ in 0..30 {
+        q[3] = -q[1];
+        let e = p - kin.fk(&q).p;
+        if e.norm() < 1e-12 {
+            break;
+        }
+        let mut j = nalgebra::Matrix3::zeros();
+        for k in 0..3 {
+            let mut d = q;
+            d[k] += 1e-7;
+            d[3] = -d[1];
+            j.set_column(k, &((kin.fk(&d).p - kin.fk(&q).p) / 1e-7));
+        }
+        let dq = j.lu().solve(&e).expect("master Jacobian singular");
+        for k in 0..3 {
+            q[k] += dq[k];
+        }
+    }
+    q[3] = -q[1];
+    assert!((kin.fk(&q).p - p).norm() < 1e-9, "master IK failed for {p}");
+    q
+}
+
+/// Camera control by the surgeon's camera pedal (master datagram flag bit 1), and intuition
+/// after the camera moved (eq. 25 with g_ES from the measured endoscope joints): the hands pan
+/// the view and roll it by three strokes of 30 deg (clutching in between, as a surgeon
+/// ratchets); releasing the pedal re-engages the instruments, and a hand motion to the right on
+/// the monitor then moves each instrument tip to the right in the new endoscope image (its
+/// direction in the camera frame E within 2 deg of the commanded one).
+#[test]
+fn camera_pedal_pans_and_rolls_the_view_and_the_instruments_follow_it_intuitively() {
+    use microhand_master::datagram::{Datagram, encode};
+    use microhand_master::kinematics::MasterKinematics;
+    use microhand_slave_ik::SlaveKinematics;
+    use microhand_teleop::camera::CameraFrames;
+    use microhand_types::sample::SafetySample;
+    use nalgebra::Vector3;
+    let _g = pipeline_lock();
+    let t = TestEnv::new("pedal");
+    let cfg = Config::default_description().unwrap();
+    let mkin = MasterKinematics::new(&cfg.master);
+    let base: [Vector3<f64>; ARMS] =
+        [0, 1].map(|i| Vector3::from(cfg.camera_control.master_base_in_monitor_m[i]));
+    // The default R_DM is the identity (a hand in D = base + p in M).
+    assert_eq!(cfg.teleop.monitor_from_master_rpy_rad, [[0.0; 3]; 2]);
+    let script = Script {
+        home: [0, 1].map(|i| base[i] + mkin.fk(&[0.0; 6]).p),
+    };
+    let port = 40_000 + ((std::process::id() + 7) % 20_000) as u16;
+    let addr = format!("127.0.0.1:{port}");
+    let p = up(&t, &["--source", "udp", &addr]);
+    let sock = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let node = ipc::node(&t.prefix, "test-observer").unwrap();
+    let targets = Inlet::<TargetSample>::open(&node, &t.prefix, &ipc::TARGET, None).unwrap();
+    let joints = Inlet::<JointSample>::open(&node, &t.prefix, &ipc::JOINTS, None).unwrap();
+    let safety = Inlet::<SafetySample>::open(&node, &t.prefix, &ipc::SAFETY, None).unwrap();
+    let mut tg: Vec<(f64, TargetSample)> = Vec::new();
+    let mut js: Vec<(f64, JointSample)> = Vec::new();
+    let mut q = [[0.0; 6]; ARMS];
+    let start = Instant::now();
+    // The script's clock starts when the watchdog first permits motion (the clutch is held
+    // until then, as an operator waits for the ready light).
+    let mut permitted_at: Option<f64> = None;
+    let mut k = 0u64;
+    loop {
+        let now = start.elapsed().as_secs_f64();
+        while let Ok(Some(x)) = safety.receive() {
+            if x.motion_permitted == 1 && permitted_at.is_none() {
+                permitted_at = Some(now);
+            }
+        }
+        assert!(
+            permitted_at.is_some() || now < 30.0,
+            "motion never permitted"
+        );
+        let s = permitted_at.map_or(0.0, |p| now - p);
+        if s >= END_S {
+            break;
+        }
+        let (hands, clutch, camera_pedal) = script.at(s);
+        for arm in 0..ARMS {
+            q[arm] = master_ik(&mkin, &(hands[arm] - base[arm]), q[arm]);
+            let d = Datagram {
+                arm,
+                seq: k + 1,
+                device_time_ns: 0,
+                q_rad: q[arm],
+                grip_rad: 0.3,
+                clutch,
+                camera_pedal,
+            };
+            sock.send_to(&encode(&d), &addr).unwrap();
+        }
+        while let Ok(Some(x)) = targets.receive() {
+            tg.push((s, x));
+        }
+        while let Ok(Some(x)) = joints.receive() {
+            js.push((s, x));
+        }
+        k += 1;
+        if let Some(d) = Duration::from_micros(1000 * k).checked_sub(start.elapsed()) {
+            std::thread::sleep(d);
+        }
+    }
+    drop((targets, joints, safety, node));
+    let logs = stop(p);
+    assert!(logs.contains("camera control: instruments held"), "{logs}");
+    assert!(logs.contains("camera control ended"), "{logs}");
+
+    // The pedal alone (no `cmd mode`) switched the mode, while held only.
+    let in_camera = |x: &TargetSample| x.endoscope.flags & flags::CAMERA != 0;
+    let camera_between = |a: f64, b: f64| {
+        let w: Vec<bool> = tg
+            .iter()
+            .filter(|(s, _)| *s >= a && *s < b)
+            .map(|(_, x)| in_camera(x))
+            .collect();
+        assert!(w.len() > 100, "{} targets in {a}..{b} s\n{logs}", w.len());
+        w
+    };
+    assert!(
+        camera_between(1.5, 2.4).iter().all(|c| !c),
+        "camera before the pedal"
+    );
+    assert!(
+        camera_between(2.7, RELEASE_S).iter().all(|c| *c),
+        "camera mode left while the pedal was held\n{logs}"
+    );
+    assert!(
+        camera_between(RELEASE_S + 0.2, END_S).iter().all(|c| !c),
+        "camera mode after the pedal's release"
+    );
+    for arm in 0..ARMS {
+        let engaged = |a: f64, b: f64| {
+            tg.iter()
+                .filter(|(s, _)| *s >= a && *s < b)
+                .all(|(_, x)| x.arms[arm].flags & flags::ENGAGED != 0)
+        };
+        assert!(
+            engaged(2.0, 2.4),
+            "arm {arm} not engaged before the pedal\n{logs}"
+        );
+        assert!(
+            engaged(RIGHT_S, END_S),
+            "arm {arm} not engaged after the pedal\n{logs}"
+        );
+    }
+
+    // The camera frame before and after: panned, and rolled by about 90 deg (three strokes).
+    let frames = CameraFrames::new(&cfg);
+    let endo_at = |at: f64| {
+        js.iter()
+            .rev()
+            .find(|(s, j)| *s <= at && j.endoscope.flags & flags::VALID != 0)
+            .map(|(_, j)| j.endoscope.q)
+            .unwrap_or_else(|| panic!("no endoscope joints before {at} s"))
+    };
+    let (q_before, q_after) = (endo_at(2.4), endo_at(RIGHT_S));
+    let (e0, e1) = (
+        frames.g_we(&q_before).unwrap(),
+        frames.g_we(&q_after).unwrap(),
+    );
+    // The image roll: the new image x axis in the old image plane.
+    let x1 = e1.r.column(0).into_owned();
+    let roll = (x1.dot(&e0.r.column(1)))
+        .atan2(x1.dot(&e0.r.column(0)))
+        .abs();
+    assert!(
+        roll > 80f64.to_radians() && roll < 110f64.to_radians(),
+        "the image rolled {:.1} deg (endoscope {q_before:?} -> {q_after:?})",
+        roll.to_degrees()
+    );
+    let z_turn = e0.r.column(2).angle(&e1.r.column(2));
+    assert!(
+        z_turn > 2f64.to_radians(),
+        "the view axis turned only {:.2} deg",
+        z_turn.to_degrees()
+    );
+    println!(
+        "image roll {:.1} deg, view axis turned {:.1} deg, endoscope {q_before:?} -> {q_after:?}",
+        roll.to_degrees(),
+        z_turn.to_degrees()
+    );
+
+    // Intuition: each instrument tip's motion seen from the camera, where the hands moved right.
+    let skin = SlaveKinematics::new(&cfg.slave, &cfg.limits);
+    let arm_at = |arm: usize, at: f64| {
+        js.iter()
+            .rev()
+            .find(|(s, j)| *s <= at && j.arms[arm].flags & flags::VALID != 0)
+            .map(|(_, j)| j.arms[arm].q)
+            .unwrap_or_else(|| panic!("no joints of arm {arm} before {at} s"))
+    };
+    for arm in 0..ARMS {
+        let g_ws = frames.g_ws(arm).unwrap();
+        let tip = |at: f64| g_ws.apply(&skin.fk(&arm_at(arm, at)).p);
+        let d_w = tip(END_S) - tip(RIGHT_S);
+        let d_e = e1.r.transpose() * d_w;
+        assert!(
+            d_e.norm() > 0.5 * cfg.teleop.motion_scale * RIGHT_M,
+            "arm {arm}: the tip moved {} m\n{logs}",
+            d_e.norm()
+        );
+        let in_3d = d_e.angle(&Vector3::x());
+        let in_image = Vector3::new(d_e.x, d_e.y, 0.0).angle(&Vector3::x());
+        println!(
+            "arm {arm}: tip moved {:.2} mm, {:.3} deg off the hands' direction in E ({:.3} deg on the image plane)",
+            d_e.norm() * 1e3,
+            in_3d.to_degrees(),
+            in_image.to_degrees()
+        );
+        assert!(
+            in_3d < 2f64.to_radians() && in_image < 2f64.to_radians(),
+            "arm {arm}: tip direction in E {d_e} is {:.2} deg off +x",
+            in_3d.to_degrees()
+        );
+        // The mapping of the endoscope's first pose would have moved it far off.
+        let stale = e0.r.transpose() * d_w;
+        assert!(
+            stale.angle(&Vector3::x()) > 45f64.to_radians(),
+            "arm {arm}: the view hardly changed"
+        );
+    }
     t.assert_no_ipc_left();
 }

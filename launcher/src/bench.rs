@@ -215,6 +215,8 @@ struct Measured {
     cpu: BTreeMap<String, ProcCpu>,
     segments: u32,
     seconds: f64,
+    /// Each segment's end-to-end p99, µs, in segment order (the spread a comparison must beat).
+    segment_p99_us: Vec<f64>,
 }
 
 /// What one segment measured.
@@ -448,6 +450,8 @@ fn transport_json(m: &Measured, cycles_per_s: f64) -> Value {
         "coalesced": counter(set, "egress.coalesced"),
         "segments": m.segments,
         "seconds": m.seconds,
+        "segment_e2e_p99_us": m.segment_p99_us,
+        "segment_e2e_p99_median_us": median(&m.segment_p99_us),
         "cpu": cpu,
         "counters": set.counters,
         "host": {
@@ -691,22 +695,24 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<i32> {
     if consumers.is_empty() {
         consumers.push(0);
     }
-    let mut fanout: Vec<(u32, Vec<(TransportKind, Measured)>)> = Vec::new();
-    for n in &consumers {
-        // One output directory per fan-out when several are compared.
-        let dir = if consumers.len() == 1 {
-            out.clone()
-        } else {
-            out.join(format!("consumers-{n}"))
-        };
-        let ts: Vec<TransportKind> = transports
-            .iter()
-            .copied()
-            .filter(|t| *n == 0 || *t != TransportKind::Local)
-            .collect();
-        let done = measure(&cfg, &ts, *n, args.segments, seg_s, &dir, &term)?;
-        fanout.push((*n, done));
-    }
+    let plan: Vec<FanOut> = consumers
+        .iter()
+        .map(|n| FanOut {
+            consumers: *n,
+            // One output directory per fan-out when several are compared.
+            dir: if consumers.len() == 1 {
+                out.clone()
+            } else {
+                out.join(format!("consumers-{n}"))
+            },
+            transports: transports
+                .iter()
+                .copied()
+                .filter(|t| *n == 0 || *t != TransportKind::Local)
+                .collect(),
+        })
+        .collect();
+    let fanout = measure(&cfg, &plan, args.segments, seg_s, &term)?;
     let Some((_, done)) = fanout.first() else {
         bail!("no measurement");
     };
@@ -824,45 +830,84 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<i32> {
     Ok(0)
 }
 
-/// Runs `segments` alternating segments of every transport in `ts`, with `consumers` extra
-/// consumers per chain topic, and writes each transport's merged report under `out`.
+/// What one fan-out measured: its consumer count, each transport's result.
+type FanOutResult = (u32, Vec<(TransportKind, Measured)>);
+
+/// One fan-out of the bench: this many extra consumers per chain topic, on these transports,
+/// written under `dir`.
+struct FanOut {
+    consumers: u32,
+    transports: Vec<TransportKind>,
+    dir: PathBuf,
+}
+
+/// Runs `segments` rounds; each round runs one segment of every transport of every fan-out,
+/// so that a drift of the host (another tenant, a thermal change) falls on all of them alike
+/// and a comparison between fan-outs is not a comparison between times. Writes each
+/// transport's merged report under its fan-out's directory.
 fn measure(
     cfg: &Config,
-    ts: &[TransportKind],
-    consumers: u32,
+    plan: &[FanOut],
     segments: u32,
     seg_s: f64,
-    out: &Path,
     term: &AtomicBool,
-) -> anyhow::Result<Vec<(TransportKind, Measured)>> {
-    std::fs::create_dir_all(out).with_context(|| format!("output dir {}", out.display()))?;
-    let mut results: Vec<(TransportKind, Measured, Vec<HistogramSet>)> = ts
-        .iter()
-        .map(|t| (*t, Measured::default(), Vec::new()))
-        .collect();
+) -> anyhow::Result<Vec<FanOutResult>> {
+    type Acc = (TransportKind, Measured, Vec<HistogramSet>);
+    let mut results: Vec<Vec<Acc>> = Vec::new();
+    for f in plan {
+        std::fs::create_dir_all(&f.dir)
+            .with_context(|| format!("output dir {}", f.dir.display()))?;
+        results.push(
+            f.transports
+                .iter()
+                .map(|t| (*t, Measured::default(), Vec::new()))
+                .collect(),
+        );
+    }
     for i in 0..segments {
-        for (t, m, sets) in results.iter_mut() {
-            let r = segment(cfg, *t, consumers, i, seg_s, out, term)?;
-            sets.push(r.merged);
-            m.host.add(r.host);
-            for (role, c) in r.cpu {
-                m.cpu.entry(role).or_default().add(c);
+        for (f, acc) in plan.iter().zip(results.iter_mut()) {
+            for (t, m, sets) in acc.iter_mut() {
+                let r = segment(cfg, *t, f.consumers, i, seg_s, &f.dir, term)?;
+                if let Some(h) = r.merged.get(END_TO_END) {
+                    m.segment_p99_us.push(quantile_us(&h.hist, 0.99));
+                }
+                sets.push(r.merged);
+                m.host.add(r.host);
+                for (role, c) in r.cpu {
+                    m.cpu.entry(role).or_default().add(c);
+                }
+                m.segments += 1;
+                m.seconds += seg_s;
             }
-            m.segments += 1;
-            m.seconds += seg_s;
         }
     }
-    let mut done: Vec<(TransportKind, Measured)> = Vec::new();
-    for (t, mut m, sets) in results {
-        m.merged = merge(&sets)?;
-        m.merged.write_report(&out.join(t.name()))?;
-        done.push((t, m));
+    let mut fanout = Vec::new();
+    for (f, acc) in plan.iter().zip(results) {
+        let mut done: Vec<(TransportKind, Measured)> = Vec::new();
+        for (t, mut m, sets) in acc {
+            m.merged = merge(&sets)?;
+            m.merged.write_report(&f.dir.join(t.name()))?;
+            done.push((t, m));
+        }
+        fanout.push((f.consumers, done));
     }
-    Ok(done)
+    Ok(fanout)
+}
+
+/// Median of `v` (None when empty).
+fn median(v: &[f64]) -> Option<f64> {
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    let n = s.len();
+    match n {
+        0 => None,
+        _ if n % 2 == 1 => Some(s[n / 2]),
+        _ => Some((s[n / 2 - 1] + s[n / 2]) / 2.0),
+    }
 }
 
 /// End to end p50 / p99 / p99.99 per transport and fan-out, side by side.
-fn fanout_table(fanout: &[(u32, Vec<(TransportKind, Measured)>)]) -> String {
+fn fanout_table(fanout: &[FanOutResult]) -> String {
     let mut s = String::new();
     let _ = writeln!(
         s,
@@ -873,6 +918,36 @@ fn fanout_table(fanout: &[(u32, Vec<(TransportKind, Measured)>)]) -> String {
         "  {:>9}  {:>26}  {:>26}",
         "consumers", "iceoryx2", "sockets"
     );
+    let base = |k: TransportKind| {
+        fanout
+            .first()
+            .and_then(|(_, d)| d.iter().find(|(t, _)| *t == k))
+            .and_then(|(_, m)| median(&m.segment_p99_us))
+    };
+    let mut per_segment = String::new();
+    for (n, d) in fanout {
+        for (t, m) in d {
+            let Some(med) = median(&m.segment_p99_us) else {
+                continue;
+            };
+            let lo = m.segment_p99_us.iter().copied().fold(f64::MAX, f64::min);
+            let hi = m.segment_p99_us.iter().copied().fold(f64::MIN, f64::max);
+            let vs = base(*t)
+                .filter(|b| *n > 0 && *b > 0.0)
+                .map_or(String::new(), |b| {
+                    format!(", {:+.1} % vs 0", (med / b - 1.0) * 100.0)
+                });
+            let _ = writeln!(
+                per_segment,
+                "  {n:>9}  {:<9} median {} (min {}, max {}, {} segments{vs})",
+                t.name(),
+                fmt_us(med),
+                fmt_us(lo),
+                fmt_us(hi),
+                m.segment_p99_us.len()
+            );
+        }
+    }
     for (n, d) in fanout {
         let cell = |k: TransportKind| {
             d.iter()
@@ -894,6 +969,11 @@ fn fanout_table(fanout: &[(u32, Vec<(TransportKind, Measured)>)]) -> String {
             cell(TransportKind::Sockets)
         );
     }
+    let _ = writeln!(
+        s,
+        "\nend to end p99 per segment, µs (the fan-outs' segments interleaved in time):"
+    );
+    s.push_str(&per_segment);
     s
 }
 

@@ -283,11 +283,6 @@ pub struct Teleop {
     pub tremor_filter_cutoff_hz: f64,
     /// Smallest and largest tremor cutoff accepted at run time, Hz (0 = off is always accepted).
     pub tremor_filter_cutoff_range_hz: [f64; 2],
-    /// R_ES per arm at the endoscope's home (q = 0): rotation of the slave base frame S seen
-    /// from the endoscope frame E, as roll-pitch-yaw (x, y, z fixed axes), rad. A reference only:
-    /// the teleop mapping computes R_ES every cycle from `[registration]` and the endoscope's
-    /// measured joints.
-    pub endoscope_from_slave_rpy_rad: [[f64; 3]; 2],
     /// R_DM per arm: rotation of the master base frame M seen from the monitor frame D, rpy, rad.
     pub monitor_from_master_rpy_rad: [[f64; 3]; 2],
 }
@@ -1423,10 +1418,6 @@ impl Teleop {
         }
         for arm in 0..2 {
             for k in 0..3 {
-                finite(
-                    &format!("teleop.endoscope_from_slave_rpy_rad[{arm}][{k}]"),
-                    te.endoscope_from_slave_rpy_rad[arm][k],
-                )?;
                 finite(
                     &format!("teleop.monitor_from_master_rpy_rad[{arm}][{k}]"),
                     te.monitor_from_master_rpy_rad[arm][k],

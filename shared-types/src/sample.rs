@@ -172,6 +172,9 @@ pub mod flags {
     pub const FILTERED: u32 = 1 << 9;
     /// Camera-control mode in force: the instrument arms hold, the hands move the endoscope.
     pub const CAMERA: u32 = 1 << 10;
+    /// Master sample: the console's camera pedal is pressed (camera-control mode while held;
+    /// the watchdog arbitrates it with the operator's mode commands).
+    pub const CAMERA_PEDAL: u32 = 1 << 11;
 }
 
 /// One master manipulator's reading.

@@ -6,7 +6,7 @@
 //! | 0 | 4 | magic `MHM1` |
 //! | 4 | 2 | version, u16 = 1 |
 //! | 6 | 1 | arm, u8: 0 left, 1 right |
-//! | 7 | 1 | flags, u8: bit 0 clutch pressed; other bits must be 0 |
+//! | 7 | 1 | flags, u8: bit 0 clutch pressed, bit 1 camera pedal pressed; other bits must be 0 |
 //! | 8 | 8 | sequence number, u64, increasing per arm (see [`Sessions`]) |
 //! | 16 | 8 | device timestamp, u64 ns (informative) |
 //! | 24 | 48 | joints theta1..theta6, 6 x f64, rad |
@@ -28,7 +28,7 @@
 //! ```
 //! use microhand_master::datagram::{Datagram, Sessions, Verdict};
 //! let mut s = Sessions::new(1000, 3);
-//! let d = |seq, clutch| Datagram { arm: 0, seq, device_time_ns: 0, q_rad: [0.0; 6], grip_rad: 0.0, clutch };
+//! let d = |seq, clutch| Datagram { arm: 0, seq, device_time_ns: 0, q_rad: [0.0; 6], grip_rad: 0.0, clutch, camera_pedal: false };
 //! assert_eq!(s.accept(&d(500, false)), Ok(Verdict::InSession));
 //! assert!(s.accept(&d(u64::MAX, false)).is_err()); // far ahead: refused, the window stays
 //! assert_eq!(s.accept(&d(501, false)), Ok(Verdict::InSession));
@@ -63,6 +63,9 @@ pub struct Datagram {
     pub grip_rad: f64,
     /// Clutch pressed.
     pub clutch: bool,
+    /// The console's camera pedal pressed (held: camera-control mode). The console's driver
+    /// sets it in both arms' datagrams; either one pressed is enough.
+    pub camera_pedal: bool,
 }
 
 /// Why a datagram was rejected. Reaction for all: the datagram is dropped, the arm is held
@@ -198,7 +201,7 @@ pub fn decode(b: &[u8]) -> Result<Datagram, DatagramError> {
     if b[6] > 1 {
         return Err(DatagramError::Arm(b[6]));
     }
-    if b[7] & !1 != 0 {
+    if b[7] & !0b11 != 0 {
         return Err(DatagramError::Flags(b[7]));
     }
     let mut q = [0.0; 6];
@@ -219,6 +222,7 @@ pub fn decode(b: &[u8]) -> Result<Datagram, DatagramError> {
         q_rad: q,
         grip_rad: grip,
         clutch: b[7] & 1 != 0,
+        camera_pedal: b[7] & 0b10 != 0,
     })
 }
 
@@ -228,7 +232,7 @@ pub fn encode(d: &Datagram) -> [u8; LEN] {
     b[0..4].copy_from_slice(&MAGIC);
     b[4..6].copy_from_slice(&VERSION.to_le_bytes());
     b[6] = d.arm as u8;
-    b[7] = u8::from(d.clutch);
+    b[7] = u8::from(d.clutch) | u8::from(d.camera_pedal) << 1;
     b[8..16].copy_from_slice(&d.seq.to_le_bytes());
     b[16..24].copy_from_slice(&d.device_time_ns.to_le_bytes());
     for (i, q) in d.q_rad.iter().enumerate() {
@@ -347,6 +351,7 @@ mod tests {
             q_rad: [0.1, -0.2, 0.3, -0.4, 0.5, -0.6],
             grip_rad: 0.7,
             clutch: true,
+            camera_pedal: true,
         }
     }
 
@@ -384,6 +389,25 @@ mod tests {
         let crc = crc32fast::hash(&b[..80]);
         b[80..].copy_from_slice(&crc.to_le_bytes());
         assert_eq!(decode(&b), Err(DatagramError::Flags(0x81)));
+        let mut b = encode(&sample());
+        b[7] = 0b100;
+        let crc = crc32fast::hash(&b[..80]);
+        b[80..].copy_from_slice(&crc.to_le_bytes());
+        assert_eq!(decode(&b), Err(DatagramError::Flags(0b100)));
+    }
+
+    #[test]
+    fn clutch_and_camera_pedal_are_separate_bits() {
+        for (clutch, camera_pedal) in [(false, false), (true, false), (false, true), (true, true)] {
+            let d = Datagram {
+                clutch,
+                camera_pedal,
+                ..sample()
+            };
+            let b = encode(&d);
+            assert_eq!(b[7], u8::from(clutch) | u8::from(camera_pedal) << 1);
+            assert_eq!(decode(&b), Ok(d));
+        }
     }
 
     fn at(arm: usize, seq: u64, clutch: bool) -> Datagram {

@@ -36,6 +36,8 @@ pub struct Reading {
     pub grip_rad: f64,
     /// Clutch pedal pressed.
     pub clutch: bool,
+    /// Camera pedal pressed (the console's; camera-control mode while held).
+    pub camera_pedal: bool,
 }
 
 /// What the source delivered for one arm this cycle.
@@ -136,7 +138,13 @@ impl Acquisition {
                         q_rad: r.q_rad,
                         grip_rad: r.grip_rad,
                         pose: Pose::from_parts(&g.r, &g.p),
-                        flags: flags::VALID | if r.clutch { flags::CLUTCH } else { 0 },
+                        flags: flags::VALID
+                            | if r.clutch { flags::CLUTCH } else { 0 }
+                            | if r.camera_pedal {
+                                flags::CAMERA_PEDAL
+                            } else {
+                                0
+                            },
                         error: 0,
                     }
                 }

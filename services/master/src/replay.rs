@@ -4,8 +4,10 @@
 //!
 //! * CSV with this exact header, one row per arm reading:
 //!   `t_s,arm,q1_rad,q2_rad,q3_rad,q4_rad,q5_rad,q6_rad,grip_rad,clutch`
-//!   (`arm` is `left`/`right` or `0`/`1`; `clutch` is `0`/`1` or `true`/`false`);
-//! * JSON Lines: `{"t_s": 0.001, "arm": "right", "q_rad": [6 numbers], "grip_rad": 0.2, "clutch": false}`.
+//!   (`arm` is `left`/`right` or `0`/`1`; `clutch` is `0`/`1` or `true`/`false`), or the same
+//!   header with an eleventh column `camera_pedal` (`0`/`1` or `true`/`false`);
+//! * JSON Lines: `{"t_s": 0.001, "arm": "right", "q_rad": [6 numbers], "grip_rad": 0.2, "clutch": false}`,
+//!   optionally with `"camera_pedal": true` (absent: not pressed).
 //!
 //! Times are seconds from the start of the replay and must not decrease per arm. The whole file
 //! is checked when it is loaded and refused with the line number and reason if anything is
@@ -37,7 +39,7 @@ pub enum ReplayError {
     #[error("replay file has no readings")]
     Empty,
     /// CSV header is not the documented one.
-    #[error("line 1: CSV header must be `{expected}`")]
+    #[error("line 1: CSV header must be `{expected}`, optionally with `,camera_pedal` at the end")]
     Header {
         /// The expected header.
         expected: &'static str,
@@ -65,6 +67,10 @@ pub enum ReplayError {
 /// The CSV header.
 pub const CSV_HEADER: &str = "t_s,arm,q1_rad,q2_rad,q3_rad,q4_rad,q5_rad,q6_rad,grip_rad,clutch";
 
+/// The CSV header with the console's camera pedal as an eleventh column.
+pub const CSV_HEADER_PEDAL: &str =
+    "t_s,arm,q1_rad,q2_rad,q3_rad,q4_rad,q5_rad,q6_rad,grip_rad,clutch,camera_pedal";
+
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct JsonRow {
@@ -73,6 +79,8 @@ struct JsonRow {
     q_rad: [f64; 6],
     grip_rad: f64,
     clutch: bool,
+    #[serde(default)]
+    camera_pedal: bool,
 }
 
 fn parse_arm(v: &str) -> Option<usize> {
@@ -103,6 +111,7 @@ impl Replay {
         let mut rows: [Vec<Row>; 2] = [Vec::new(), Vec::new()];
         let json = text.trim_start().starts_with('{');
         let mut saw_header = json;
+        let mut fields = 10;
         for (i, raw) in text.lines().enumerate() {
             let line = i + 1;
             let l = raw.trim();
@@ -110,11 +119,15 @@ impl Replay {
                 continue;
             }
             if !saw_header {
-                if l != CSV_HEADER {
-                    return Err(ReplayError::Header {
-                        expected: CSV_HEADER,
-                    });
-                }
+                fields = match l {
+                    CSV_HEADER => 10,
+                    CSV_HEADER_PEDAL => 11,
+                    _ => {
+                        return Err(ReplayError::Header {
+                            expected: CSV_HEADER,
+                        });
+                    }
+                };
                 saw_header = true;
                 continue;
             }
@@ -136,12 +149,16 @@ impl Replay {
                         q_rad: r.q_rad,
                         grip_rad: r.grip_rad,
                         clutch: r.clutch,
+                        camera_pedal: r.camera_pedal,
                     },
                 }
             } else {
                 let f: Vec<&str> = l.split(',').map(str::trim).collect();
-                if f.len() != 10 {
-                    return Err(line_err(line, format!("{} fields, expected 10", f.len())));
+                if f.len() != fields {
+                    return Err(line_err(
+                        line,
+                        format!("{} fields, expected {fields}", f.len()),
+                    ));
                 }
                 let num = |k: usize| -> Result<f64, ReplayError> {
                     f[k].parse::<f64>().map_err(|_| {
@@ -157,16 +174,16 @@ impl Replay {
                 for (j, qj) in q.iter_mut().enumerate() {
                     *qj = num(2 + j)?;
                 }
-                let clutch = match f[9] {
-                    "1" | "true" => true,
-                    "0" | "false" => false,
-                    other => {
-                        return Err(line_err(
-                            line,
-                            format!("clutch {other:?} must be 0, 1, true or false"),
-                        ));
-                    }
+                let flag = |k: usize, name: &str| match f[k] {
+                    "1" | "true" => Ok(true),
+                    "0" | "false" => Ok(false),
+                    other => Err(line_err(
+                        line,
+                        format!("{name} {other:?} must be 0, 1, true or false"),
+                    )),
                 };
+                let clutch = flag(9, "clutch")?;
+                let camera_pedal = fields == 11 && flag(10, "camera_pedal")?;
                 Row {
                     t_s: num(0)?,
                     arm,
@@ -174,6 +191,7 @@ impl Replay {
                         q_rad: q,
                         grip_rad: num(8)?,
                         clutch,
+                        camera_pedal,
                     },
                 }
             };
@@ -256,6 +274,29 @@ mod tests {
                 assert_eq!(a.reading(arm, t), b.reading(arm, t), "t {t} arm {arm}");
             }
         }
+    }
+
+    #[test]
+    fn the_camera_pedal_column_is_read_in_both_formats() {
+        let csv = format!(
+            "{CSV_HEADER_PEDAL}\n0.0,left,0,0,0,0,0,0,0.1,0,1\n0.5,left,0,0,0,0,0,0,0.1,0,0\n"
+        );
+        let jsonl = r#"{"t_s": 0.0, "arm": "left", "q_rad": [0,0,0,0,0,0], "grip_rad": 0.1, "clutch": false, "camera_pedal": true}
+{"t_s": 0.5, "arm": "left", "q_rad": [0,0,0,0,0,0], "grip_rad": 0.1, "clutch": false}"#;
+        for text in [csv.as_str(), jsonl] {
+            let mut r = Replay::parse(text).unwrap();
+            assert!(r.reading(0, 0.2).unwrap().camera_pedal);
+            assert!(!r.reading(0, 0.5).unwrap().camera_pedal);
+        }
+        // Ten columns under the eleven-column header, a bad pedal value: refused with the line.
+        let short = format!("{CSV_HEADER_PEDAL}\n0.0,left,0,0,0,0,0,0,0.1,0\n");
+        assert!(matches!(
+            Replay::parse(&short),
+            Err(ReplayError::Line { line: 2, .. })
+        ));
+        let bad = format!("{CSV_HEADER_PEDAL}\n0.0,left,0,0,0,0,0,0,0.1,0,2\n");
+        let e = Replay::parse(&bad).unwrap_err().to_string();
+        assert!(e.contains("camera_pedal"), "{e}");
     }
 
     #[test]

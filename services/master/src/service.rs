@@ -261,6 +261,7 @@ impl Stage for MasterService {
                                 q_rad: d.q_rad,
                                 grip_rad: d.grip_rad,
                                 clutch: d.clutch,
+                                camera_pedal: d.camera_pedal,
                             });
                         }
                         Err(e) => {
@@ -525,6 +526,7 @@ mod tests {
             q_rad: [0.0, 0.3, 0.0, 0.0, 0.0, 0.0],
             grip_rad: 0.3,
             clutch,
+            camera_pedal: false,
         })
     }
 

@@ -140,6 +140,7 @@ impl Script {
                         q_rad: H,
                         grip_rad: 0.3,
                         clutch: true,
+                        camera_pedal: false,
                     };
                 }
                 // Ramp the amplitude in over 1 s so the start is smooth.
@@ -158,6 +159,7 @@ impl Script {
                     ],
                     grip_rad: 0.3 + 0.2 * ramp * (0.5 * ph).sin().abs(),
                     clutch: false,
+                    camera_pedal: false,
                 }
             }
         }
@@ -197,6 +199,7 @@ fn sample_keys(keys: &[Key], t_s: f64) -> Reading {
                 q_rad: q,
                 grip_rad: prev.grip_rad + s * (next.grip_rad - prev.grip_rad),
                 clutch: prev.clutch,
+                camera_pedal: false,
             };
         }
         prev = next;
@@ -205,6 +208,7 @@ fn sample_keys(keys: &[Key], t_s: f64) -> Reading {
         q_rad: last.q,
         grip_rad: last.grip_rad,
         clutch: last.clutch,
+        camera_pedal: false,
     }
 }
 

@@ -329,9 +329,9 @@ impl Teleop {
         let fs = 1e6 / f64::from(cfg.pipeline.cycle_period_us);
         let lp = LowPass::new(t.tremor_filter_cutoff_hz.max(1e-3), fs);
         let arm = |i: usize| Arm {
-            // R_ES^-1 R_DM (eq. 26)
-            map: rpy(t.endoscope_from_slave_rpy_rad[i]).transpose()
-                * rpy(t.monitor_from_master_rpy_rad[i]),
+            // R_ES^-1 R_DM (eq. 26), set every cycle from the endoscope's measured joints; no
+            // arm follows before the first measurement (EndoscopeUnmeasured suspends them).
+            map: rpy(t.monitor_from_master_rpy_rad[i]),
             state: Engage::Uninitialised,
             target: Pose::IDENTITY,
             last_master_p: Vector3::zeros(),

@@ -32,6 +32,9 @@
 //! * `mode camera` (camera control: the instruments hold, the hands move the endoscope) is a
 //!   setting: the last of `mode camera` / `mode teleop` from any console is in force, under any
 //!   console's hold; a reset returns to teleop (the operator chooses the mode again);
+//! * the surgeon's camera pedal (the master console's, in the master samples) is camera control
+//!   while it is held, whatever the mode setting (as the clinical consoles' camera pedal); its
+//!   release returns to the setting; any console's hold or an e-stop wins over it;
 //! * the motion scale in force is the smallest one any console asked for (and one that breaks
 //!   Llewellyn's criterion, `microhand stability`, is refused);
 //! * the other run-time parameters (grip amplitude, tremor cutoff, orientation mode) are
@@ -84,6 +87,9 @@ pub struct Observation {
     /// reaches them even if this watchdog permits it (the egress found the permit or the command
     /// stale). Not a cause of anything here; counted against availability.
     pub drives_halted: bool,
+    /// The master console's camera pedal is pressed (newest master sample, a valid arm with
+    /// [`flags::CAMERA_PEDAL`](microhand_types::sample::flags::CAMERA_PEDAL)): camera control.
+    pub camera_pedal: bool,
 }
 
 /// A state change to log (no allocation in the cycle).
@@ -731,7 +737,7 @@ impl Watchdog {
             estop_latched: u8::from(self.latched != 0),
             mode: if hold {
                 mode::HOLD
-            } else if self.camera {
+            } else if self.camera || obs.camera_pedal {
                 mode::CAMERA
             } else {
                 mode::TELEOP
@@ -1205,6 +1211,54 @@ mod tests {
         assert_eq!(s.mode, mode::TELEOP);
         let o = w.command(&cmd(command::MODE, 7.0, 1, 6), &fresh(6), 6);
         assert_eq!(o.code(), AckCode::UnknownMode);
+    }
+
+    #[test]
+    fn the_camera_pedal_is_camera_control_while_held_under_any_hold() {
+        let mut w = Watchdog::new(&cfg());
+        let pedal = |t| Observation {
+            camera_pedal: true,
+            ..fresh(t)
+        };
+        let (s, _) = w.step(&fresh(0), 0);
+        assert_eq!((s.mode, s.motion_permitted), (mode::TELEOP, 1));
+        let (s, _) = w.step(&pedal(1), 1);
+        assert_eq!((s.mode, s.motion_permitted), (mode::CAMERA, 1));
+        // Released: back to the setting (teleop), with no command.
+        let (s, _) = w.step(&fresh(2), 2);
+        assert_eq!(s.mode, mode::TELEOP);
+        // `mode teleop` does not override a held pedal; a console's hold does.
+        w.command(
+            &cmd(command::MODE, f64::from(mode::TELEOP), 1, 1),
+            &pedal(3),
+            3,
+        );
+        let (s, _) = w.step(&pedal(3), 3);
+        assert_eq!(s.mode, mode::CAMERA);
+        w.command(
+            &cmd(command::MODE, f64::from(mode::HOLD), 2, 1),
+            &pedal(4),
+            4,
+        );
+        let (s, _) = w.step(&pedal(4), 4);
+        assert_eq!((s.mode, s.motion_permitted), (mode::HOLD, 0));
+        w.command(
+            &cmd(command::MODE, f64::from(mode::TELEOP), 2, 2),
+            &pedal(5),
+            5,
+        );
+        // The setting camera stays after the pedal's release.
+        w.command(
+            &cmd(command::MODE, f64::from(mode::CAMERA), 1, 2),
+            &pedal(5),
+            5,
+        );
+        let (s, _) = w.step(&fresh(6), 6);
+        assert_eq!((s.mode, s.motion_permitted), (mode::CAMERA, 1));
+        // An e-stop wins: no motion in any mode.
+        w.command(&cmd(command::ESTOP, 0.0, 1, 3), &pedal(7), 7);
+        let (s, _) = w.step(&pedal(7), 7);
+        assert_eq!((s.estop_latched, s.motion_permitted), (1, 0));
     }
 
     #[test]

@@ -88,6 +88,8 @@ pub struct Seen<'a> {
     pub nodes: Option<NodeScan>,
     /// An arm is engaged in the teleop stage's newest targets.
     pub engaged: bool,
+    /// The camera pedal is pressed in the newest master sample (a valid arm).
+    pub camera_pedal: bool,
 }
 
 /// Builds the [`Observation`] the watchdog decides on (module docs).
@@ -123,6 +125,7 @@ impl Observer {
     pub fn observe(&mut self, seen: &Seen<'_>) -> &Observation {
         self.obs.last_output_ns = seen.stage_stamp_ns;
         self.obs.engaged = seen.engaged;
+        self.obs.camera_pedal = seen.camera_pedal;
         if let Some(fb) = seen.feedback {
             let mut cause = None;
             let mut late = false;

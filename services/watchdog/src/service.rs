@@ -235,6 +235,12 @@ impl Stage for WatchdogService {
                 .target
                 .get()
                 .is_some_and(|t| t.arms.iter().any(|a| a.flags & flags::ENGAGED != 0)),
+            camera_pedal: side.master.get().is_some_and(|m| {
+                m.arms.iter().any(|a| {
+                    a.flags & (flags::VALID | flags::CAMERA_PEDAL)
+                        == flags::VALID | flags::CAMERA_PEDAL
+                })
+            }),
         };
         let obs = *self.observer.observe(&seen);
         out.n_outcomes = 0;

@@ -403,15 +403,16 @@ fn error_codes_are_unique_and_nonzero() {
 }
 
 #[test]
-fn registration_defaults_match_the_constant_map_at_the_endoscope_home() {
-    // At q = 0 the per-cycle R_ES equals the configured constant teleop.endoscope_from_slave
-    // (identity): the default registration and the default mapping agree.
+fn the_default_registration_gives_r_es_identity_at_the_endoscope_home() {
+    // At q = 0 the instrument frames are turned like the camera frame (config comments).
     let c = cfg();
     let f = CameraFrames::new(&c);
     for arm in 0..2 {
         let r = f.r_es(&[0.0; 4], arm).unwrap();
-        let constant = rpy(c.teleop.endoscope_from_slave_rpy_rad[arm]);
-        assert!(max_abs(&(r - constant)) < 1e-12, "arm {arm}: {r}");
+        assert!(
+            max_abs(&(r - Matrix3::identity())) < 1e-12,
+            "arm {arm}: {r}"
+        );
     }
 }
 
@@ -569,8 +570,8 @@ fn intuition_survives_a_pan_and_a_90_deg_roll_of_the_endoscope() {
                 off3 < two_deg && off_img < two_deg,
                 "arm {arm}: {off3} {off_img} rad"
             );
-            // The constant R_ES of the configuration is the wrong map after the roll.
-            let constant = rpy(c.teleop.endoscope_from_slave_rpy_rad[arm]).transpose() * r_dm;
+            // R_ES of the endoscope's home is the wrong map after the roll.
+            let constant = f.r_es(&[0.0; 4], arm).unwrap().transpose() * r_dm;
             let (bad3, _) = image_dir(&constant);
             assert!(bad3 > 45f64.to_radians(), "arm {arm}: {bad3} rad");
         }

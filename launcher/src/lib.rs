@@ -12,7 +12,8 @@
 //! * [`hmi`]: `microhand console`, the surgeon's terminal console;
 //! * [`doctor`]: `microhand doctor`, whether this host can run a configuration;
 //! * [`preflight`]: the checks made before anything starts (`config check`, `up`);
-//! * [`kinematics_cli`], [`stability_cli`]: the offline tools.
+//! * [`kinematics_cli`], [`stability_cli`]: the offline tools;
+//! * [`link_cli`]: `microhand link`, the user-space link emulator for telesurgery tests.
 
 pub mod availability;
 pub mod bench;
@@ -22,6 +23,7 @@ pub mod doctor;
 pub mod experiment;
 pub mod hmi;
 pub mod kinematics_cli;
+pub mod link_cli;
 pub mod preflight;
 pub mod record;
 pub mod report;

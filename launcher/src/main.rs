@@ -84,6 +84,8 @@ enum Cmd {
     Doctor(microhand::doctor::DoctorArgs),
     /// Latency benchmark: the iceoryx2 pipeline against a socket baseline, histograms, report.
     Bench(microhand::bench::BenchArgs),
+    /// User-space link emulator (delay, jitter, loss) between two UDP peers, until SIGINT/SIGTERM.
+    Link(microhand::link_cli::LinkArgs),
     /// Offline kinematics: JSON Lines on stdin, one JSON line per input line on stdout.
     Kinematics {
         /// Which map.
@@ -200,6 +202,7 @@ fn run(cli: Cli) -> anyhow::Result<u8> {
             Ok(if ok { 0 } else { 1 })
         }
         Cmd::Replay(args) => microhand::record::replay(&args, &mut stdout.lock()),
+        Cmd::Link(args) => microhand::link_cli::run(&args, &mut stdout.lock()),
         Cmd::Chaos(args) => {
             let cfg = load(&args.config, &args.prefix)?;
             Ok(if microhand::chaos::run(&args, &cfg, &mut stdout.lock())? {

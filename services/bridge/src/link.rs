@@ -1,0 +1,311 @@
+//! A user-space link emulator: what `netem` does in a kernel that has it (these machines' does
+//! not). Each datagram entering the link is dropped with probability `loss`, or delayed by
+//! `delay` plus a uniform jitter in `[-jitter, +jitter]`; a datagram never overtakes the one
+//! before it (a path, not a spray: as netem with a rate limit), so jitter shows as bunching.
+//!
+//! [`LinkModel`] is the pure schedule (arrival in, release time or drop out; seeded, so a test
+//! is repeatable); [`relay`] is the process around it: a UDP relay between two sockets, one
+//! schedule per direction, used by the two-host tests between their network namespaces.
+//!
+//! ```
+//! use microhand_bridge::link::{LinkModel, LinkParams};
+//! let p = LinkParams { delay_ns: 20_000_000, jitter_ns: 0, loss: 0.0, seed: 1 };
+//! let mut l = LinkModel::new(p).unwrap();
+//! assert_eq!(l.admit(1_000), Some(20_001_000));
+//! ```
+
+use rand::rngs::StdRng;
+use rand::{RngExt, SeedableRng};
+use std::collections::VecDeque;
+use std::net::{SocketAddr, UdpSocket};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+/// A link's parameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LinkParams {
+    /// Fixed one-way delay, ns (0..=10 s).
+    pub delay_ns: u64,
+    /// Jitter amplitude, ns: uniform in `[-jitter, +jitter]` around the delay (at most the delay).
+    pub jitter_ns: u64,
+    /// Probability that a datagram is lost, 0..1.
+    pub loss: f64,
+    /// Seed of the loss and jitter draws.
+    pub seed: u64,
+}
+
+/// Parameters a link cannot have. Reaction: the emulator does not start.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum LinkError {
+    /// Delay above 10 s.
+    #[error("delay {0} ns is above 10 s")]
+    Delay(u64),
+    /// Jitter larger than the delay (a datagram would leave before it came).
+    #[error("jitter {jitter_ns} ns is larger than the delay {delay_ns} ns")]
+    Jitter {
+        /// The jitter.
+        jitter_ns: u64,
+        /// The delay.
+        delay_ns: u64,
+    },
+    /// Loss not a probability in 0..1.
+    #[error("loss {0} is not within 0..1")]
+    Loss(f64),
+}
+
+/// The schedule of one direction of a link (module docs).
+#[derive(Debug)]
+pub struct LinkModel {
+    p: LinkParams,
+    rng: StdRng,
+    last_release_ns: u64,
+    admitted: u64,
+    dropped: u64,
+}
+
+impl LinkModel {
+    /// A link with these parameters, checked.
+    pub fn new(p: LinkParams) -> Result<Self, LinkError> {
+        if p.delay_ns > 10_000_000_000 {
+            return Err(LinkError::Delay(p.delay_ns));
+        }
+        if p.jitter_ns > p.delay_ns {
+            return Err(LinkError::Jitter {
+                jitter_ns: p.jitter_ns,
+                delay_ns: p.delay_ns,
+            });
+        }
+        if !(0.0..1.0).contains(&p.loss) {
+            return Err(LinkError::Loss(p.loss));
+        }
+        Ok(Self {
+            p,
+            rng: StdRng::seed_from_u64(p.seed),
+            last_release_ns: 0,
+            admitted: 0,
+            dropped: 0,
+        })
+    }
+
+    /// A datagram entering the link at `arrival_ns`: its release time, or None if it is lost.
+    pub fn admit(&mut self, arrival_ns: u64) -> Option<u64> {
+        if self.p.loss > 0.0 && self.rng.random_bool(self.p.loss) {
+            self.dropped += 1;
+            return None;
+        }
+        let j = if self.p.jitter_ns > 0 {
+            let j = self.p.jitter_ns as i64;
+            self.rng.random_range(-j..=j)
+        } else {
+            0
+        };
+        let release = (arrival_ns + self.p.delay_ns).saturating_add_signed(j);
+        let release = release.max(self.last_release_ns).max(arrival_ns);
+        self.last_release_ns = release;
+        self.admitted += 1;
+        Some(release)
+    }
+
+    /// Datagrams passed (scheduled) so far.
+    pub fn admitted(&self) -> u64 {
+        self.admitted
+    }
+
+    /// Datagrams lost so far.
+    pub fn dropped(&self) -> u64 {
+        self.dropped
+    }
+}
+
+/// What a relay did, per direction (a to b, b to a).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct RelayStats {
+    /// Datagrams forwarded.
+    pub forwarded: [u64; 2],
+    /// Datagrams lost on purpose.
+    pub dropped: [u64; 2],
+}
+
+/// Relays datagrams between `a` (bound here, where side A sends) and `b_peer` (side B's
+/// address, reached from `b`, bound here too) through one [`LinkModel`] per direction, until
+/// `stop` is set: what side A sends to `a` goes to `b_peer`, what comes back to `b` goes to
+/// the last address A sent from. The sockets poll every 200 us; a datagram is released within
+/// that of its scheduled time.
+pub fn relay(
+    a: &UdpSocket,
+    b: &UdpSocket,
+    b_peer: SocketAddr,
+    params: [LinkParams; 2],
+    stop: &AtomicBool,
+) -> Result<RelayStats, std::io::Error> {
+    let invalid = |e: LinkError| std::io::Error::new(std::io::ErrorKind::InvalidInput, e);
+    let mut models = [
+        LinkModel::new(params[0]).map_err(invalid)?,
+        LinkModel::new(params[1]).map_err(invalid)?,
+    ];
+    for s in [a, b] {
+        s.set_nonblocking(true)?;
+    }
+    let start = Instant::now();
+    let now = || start.elapsed().as_nanos() as u64;
+    let mut queue: [VecDeque<(u64, Vec<u8>)>; 2] = [VecDeque::new(), VecDeque::new()];
+    let mut a_peer: Option<SocketAddr> = None;
+    let mut stats = RelayStats::default();
+    let mut buf = vec![0u8; 65_536];
+    while !stop.load(Ordering::Relaxed) {
+        let mut busy = false;
+        // Intake.
+        for (dir, sock) in [(0usize, a), (1, b)] {
+            loop {
+                match sock.recv_from(&mut buf) {
+                    Ok((n, from)) => {
+                        busy = true;
+                        if dir == 0 {
+                            a_peer = Some(from);
+                        }
+                        match models[dir].admit(now()) {
+                            Some(t) => queue[dir].push_back((t, buf[..n].to_vec())),
+                            None => stats.dropped[dir] += 1,
+                        }
+                    }
+                    Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => break,
+                    Err(e) => return Err(e),
+                }
+            }
+        }
+        // Release what is due.
+        let t = now();
+        for dir in 0..2 {
+            while queue[dir].front().is_some_and(|(due, _)| *due <= t) {
+                let Some((_, d)) = queue[dir].pop_front() else {
+                    break;
+                };
+                let (sock, to) = if dir == 0 {
+                    (b, Some(b_peer))
+                } else {
+                    (a, a_peer)
+                };
+                if let Some(to) = to {
+                    // A full socket buffer or an unreachable peer is the link's loss too.
+                    if sock.send_to(&d, to).is_ok() {
+                        stats.forwarded[dir] += 1;
+                    } else {
+                        stats.dropped[dir] += 1;
+                    }
+                }
+                busy = true;
+            }
+        }
+        if !busy {
+            std::thread::sleep(Duration::from_micros(200));
+        }
+    }
+    Ok(stats)
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    fn params(delay_ms: u64, jitter_ms: u64, loss: f64) -> LinkParams {
+        LinkParams {
+            delay_ns: delay_ms * 1_000_000,
+            jitter_ns: jitter_ms * 1_000_000,
+            loss,
+            seed: 7,
+        }
+    }
+
+    #[test]
+    fn delay_and_jitter_stay_in_their_band_and_keep_the_order() {
+        let mut l = LinkModel::new(params(20, 2, 0.0)).unwrap();
+        let mut last = 0;
+        let (mut lo, mut hi) = (u64::MAX, 0);
+        for k in 0..10_000u64 {
+            let at = k * 1_000_000;
+            let r = l.admit(at).unwrap();
+            assert!(r >= last, "reordered");
+            last = r;
+            lo = lo.min(r - at);
+            hi = hi.max(r - at);
+        }
+        assert!(
+            lo >= 18_000_000 && hi <= 22_000_000 + 1_000_000,
+            "{lo} {hi}"
+        );
+        assert!(hi - lo > 3_000_000, "no jitter: {lo} {hi}");
+    }
+
+    #[test]
+    fn loss_is_the_configured_share_and_repeatable() {
+        let run = || {
+            let mut l = LinkModel::new(params(1, 0, 0.05)).unwrap();
+            let lost: Vec<bool> = (0..20_000u64).map(|k| l.admit(k).is_none()).collect();
+            (lost, l.dropped(), l.admitted())
+        };
+        let (a, dropped, admitted) = run();
+        assert_eq!(dropped + admitted, 20_000);
+        let share = dropped as f64 / 20_000.0;
+        assert!((share - 0.05).abs() < 0.006, "{share}");
+        assert_eq!(run().0, a, "same seed, same losses");
+    }
+
+    #[test]
+    fn impossible_links_are_refused() {
+        assert!(matches!(
+            LinkModel::new(params(1, 2, 0.0)),
+            Err(LinkError::Jitter { .. })
+        ));
+        assert!(matches!(
+            LinkModel::new(params(1, 0, 1.0)),
+            Err(LinkError::Loss(_))
+        ));
+        assert!(matches!(
+            LinkModel::new(params(1, 0, f64::NAN)),
+            Err(LinkError::Loss(_))
+        ));
+        assert!(matches!(
+            LinkModel::new(params(20_000, 0, 0.0)),
+            Err(LinkError::Delay(_))
+        ));
+    }
+
+    /// The relay on loopback: both directions pass, each datagram no earlier than the delay.
+    #[test]
+    fn the_relay_delays_both_directions() {
+        let a = UdpSocket::bind("127.0.0.1:0").unwrap();
+        let b = UdpSocket::bind("127.0.0.1:0").unwrap();
+        let side_a = UdpSocket::bind("127.0.0.1:0").unwrap();
+        let side_b = UdpSocket::bind("127.0.0.1:0").unwrap();
+        side_b
+            .set_read_timeout(Some(Duration::from_secs(5)))
+            .unwrap();
+        side_a
+            .set_read_timeout(Some(Duration::from_secs(5)))
+            .unwrap();
+        let (a_addr, b_peer) = (a.local_addr().unwrap(), side_b.local_addr().unwrap());
+        let stop = AtomicBool::new(false);
+        let p = params(15, 0, 0.0);
+        std::thread::scope(|s| {
+            let h = s.spawn(|| relay(&a, &b, b_peer, [p, p], &stop));
+            let mut buf = [0u8; 64];
+            for k in 0..5u8 {
+                let sent = Instant::now();
+                side_a.send_to(&[k; 8], a_addr).unwrap();
+                let (n, from) = side_b.recv_from(&mut buf).unwrap();
+                assert!(sent.elapsed() >= Duration::from_millis(15));
+                assert_eq!(&buf[..n], &[k; 8]);
+                let back = Instant::now();
+                side_b.send_to(&[k + 100; 4], from).unwrap();
+                let (n, _) = side_a.recv_from(&mut buf).unwrap();
+                assert!(back.elapsed() >= Duration::from_millis(15));
+                assert_eq!(&buf[..n], &[k + 100; 4]);
+            }
+            stop.store(true, Ordering::Relaxed);
+            let st = h.join().unwrap().unwrap();
+            assert_eq!(st.forwarded, [5, 5]);
+            assert_eq!(st.dropped, [0, 0]);
+        });
+    }
+}

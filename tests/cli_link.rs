@@ -10,13 +10,8 @@ use std::net::{SocketAddr, UdpSocket};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-#[test]
-fn the_link_delays_and_thins_the_datagrams_it_relays() {
-    let side_a = UdpSocket::bind("127.0.0.1:0").unwrap();
-    let side_b = UdpSocket::bind("127.0.0.1:0").unwrap();
-    side_b
-        .set_read_timeout(Some(Duration::from_millis(500)))
-        .unwrap();
+/// `microhand link` on loopback ports of its choosing, to side B at `to`, with `params`.
+fn link(to: &str, params: &[&str]) -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_microhand"));
     c.args([
         "link",
@@ -24,17 +19,34 @@ fn the_link_delays_and_thins_the_datagrams_it_relays() {
         "127.0.0.1:0",
         "--listen-b",
         "127.0.0.1:0",
-        "--delay-ms",
-        "10",
-        "--jitter-ms",
-        "2",
-        "--loss",
-        "0.2",
-        "--seed",
-        "3",
         "--to",
+        to,
     ])
-    .arg(side_b.local_addr().unwrap().to_string());
+    .args(params);
+    c
+}
+
+#[test]
+fn the_link_delays_and_thins_the_datagrams_it_relays() {
+    let side_a = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let side_b = UdpSocket::bind("127.0.0.1:0").unwrap();
+    side_b
+        .set_read_timeout(Some(Duration::from_millis(500)))
+        .unwrap();
+    let to = side_b.local_addr().unwrap().to_string();
+    let c = link(
+        &to,
+        &[
+            "--delay-ms",
+            "10",
+            "--jitter-ms",
+            "2",
+            "--loss",
+            "0.2",
+            "--seed",
+            "3",
+        ],
+    );
     let mut p = Proc::spawn(c, None);
     p.wait_for_stdout("microhand-ready", Duration::from_secs(20));
     // "link 127.0.0.1:P -> ...": where side A sends.
@@ -98,20 +110,7 @@ fn the_link_delays_and_thins_the_datagrams_it_relays() {
 
 #[test]
 fn impossible_links_are_refused_before_anything_binds() {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_microhand"));
-    c.args([
-        "link",
-        "--listen-a",
-        "127.0.0.1:0",
-        "--listen-b",
-        "127.0.0.1:0",
-        "--to",
-        "127.0.0.1:9",
-        "--delay-ms",
-        "1",
-        "--jitter-ms",
-        "5",
-    ]);
+    let c = link("127.0.0.1:9", &["--delay-ms", "1", "--jitter-ms", "5"]);
     let (st, _, err) = microhand_testkit::run(c, None, Duration::from_secs(20));
     assert!(!st.success());
     assert!(err.contains("jitter"), "{err}");

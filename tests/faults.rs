@@ -206,8 +206,21 @@ fn every_process_killed_or_frozen_is_detected_and_stopped_safely() {
 
 #[test]
 fn a_dead_drive_controller_stops_the_run_safely() {
+    dead_drive_controller(2);
+}
+
+/// The endoscope holder's drives (buses mh7 and mh8) are watched as the instruments' are.
+#[test]
+fn a_dead_endoscope_drive_controller_stops_the_run_safely() {
+    dead_drive_controller(7);
+}
+
+/// Kills the drive simulator of bus `bus` (`drive-sim-<bus>`): the run fails, and the egress
+/// quick-stops every drive it still reaches within the reaction bound.
+fn dead_drive_controller(bus: usize) {
     let _g = pipeline_lock();
-    let t = TestEnv::new("drivedead");
+    let t = TestEnv::new(&format!("drivedead{bus}"));
+    let role = format!("drive-sim-{bus}");
     let config = t.config_with("config.toml", |_| {});
     let log = t.path("can.log");
     let mut p = up(&t, &config, &log);
@@ -226,7 +239,7 @@ fn a_dead_drive_controller_stops_the_run_safely() {
             &node,
             &t.prefix,
             &spec,
-            Some(&microhand_types::ipc::status_name("drive-sim-2")),
+            Some(&microhand_types::ipc::status_name(&role)),
         )
         .unwrap();
         let mut pid = 0;
@@ -248,7 +261,10 @@ fn a_dead_drive_controller_stops_the_run_safely() {
     let st = p.wait(Duration::from_secs(30));
     let logs = p.stderr();
     assert!(!st.success(), "a dead drive controller must fail the run");
-    assert!(logs.contains("drive-sim-2 exited unexpectedly"), "{logs}");
+    assert!(
+        logs.contains(&format!("{role} exited unexpectedly")),
+        "{logs}"
+    );
     // The egress quick-stopped every drive it still reaches within 10 ms of the loss.
     let frames = rpdos(&std::fs::read_to_string(&log).unwrap());
     let first_qs = frames
@@ -259,7 +275,7 @@ fn a_dead_drive_controller_stops_the_run_safely() {
         .min()
         .unwrap_or_else(|| panic!("no quick stop after the drive died\n{logs}"));
     let qs_ms = (first_qs - kill_us) as f64 / 1000.0;
-    println!("quick stop {qs_ms:.2} ms after the drive controller died");
+    println!("quick stop {qs_ms:.2} ms after {role} died");
     assert!(
         qs_ms <= REACTION_BOUND_MS,
         "quick stop {qs_ms} ms after the loss"

@@ -13,12 +13,20 @@
 //! };
 //! let m = Summary::of(&s);
 //! assert_eq!(m.availability_pct, Some(99.91));
+//! // Rounded down: 25 cycles lost in 524 871 is not 100.00 %.
+//! assert_eq!(microhand::availability::pct(524_846, 524_871), Some(99.99));
 //! assert_eq!(m.latch_causes, vec!["process_dead"]);
 //! assert!(m.to_string().contains("holds 2 (total 9.0 ms, longest 6.0 ms)"));
 //! ```
 
 use microhand_types::sample::{SafetySample, reason};
 use serde::Serialize;
+
+/// Availability in percent, `permitted` of `engaged` cycles, rounded *down* to 0.01 %: a run
+/// that lost a cycle never shows 100.00 % (None when never engaged).
+pub fn pct(permitted: u64, engaged: u64) -> Option<f64> {
+    (engaged > 0).then(|| (10_000.0 * permitted as f64 / engaged as f64).floor() / 100.0)
+}
 
 /// What a run's safety counters say (the watchdog's counters since it started).
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -68,10 +76,7 @@ impl Summary {
         } else {
             "not permitted"
         };
-        let availability_pct = (s.engaged_cycles > 0).then(|| {
-            let pct = 100.0 * s.engaged_permitted_cycles as f64 / s.engaged_cycles as f64;
-            (pct * 100.0).round() / 100.0
-        });
+        let availability_pct = pct(s.engaged_permitted_cycles, s.engaged_cycles);
         Self {
             state,
             latched_reasons: if s.estop_latched == 1 {

@@ -521,10 +521,7 @@ pub fn from_events(records: &[Record], start_ns: u64) -> RunReport {
             a.hold_total_ms += *ht as f64 / 1000.0;
             a.latches += l;
         }
-        a.pct = (a.engaged_cycles > 0).then(|| {
-            let pct = 100.0 * a.engaged_permitted_cycles as f64 / a.engaged_cycles as f64;
-            (pct * 100.0).round() / 100.0
-        });
+        a.pct = crate::availability::pct(a.engaged_permitted_cycles, a.engaged_cycles);
         r.availability = Some(a);
     }
     r
@@ -1224,7 +1221,8 @@ mod tests {
         assert_eq!(r.stop_s, Some(5.5));
         let a = r.availability.as_ref().unwrap();
         assert_eq!((a.engaged_cycles, a.engaged_permitted_cycles), (1100, 1000));
-        assert_eq!(a.pct, Some(90.91));
+        // 1000 of 1100 = 90.909 %, rounded down.
+        assert_eq!(a.pct, Some(90.90));
         let d = r.drives.as_ref().unwrap();
         assert_eq!(d.drives[0].name, "left.theta1");
         assert_eq!(d.drives[0].state, "enabled");
@@ -1237,7 +1235,7 @@ mod tests {
             ),
             "{t}"
         );
-        assert!(t.contains("Availability 90.91 %"), "{t}");
+        assert!(t.contains("Availability 90.90 %"), "{t}");
         assert!(t.contains("stage_deadline (tendon)"), "{t}");
         assert!(t.contains("console 1 reset 0: accepted"), "{t}");
         assert!(t.contains("ended cleanly"), "{t}");

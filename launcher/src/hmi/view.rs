@@ -156,8 +156,9 @@ fn draw_banner(f: &mut Frame, area: Rect, m: &Model) {
                 if s.holds > 0 {
                     extra.push_str(&format!(", {} holds", s.holds));
                 }
-                if s.engaged_cycles > 0 {
-                    let pct = 100.0 * s.engaged_permitted_cycles as f64 / s.engaged_cycles as f64;
+                if let Some(pct) =
+                    crate::availability::pct(s.engaged_permitted_cycles, s.engaged_cycles)
+                {
                     extra.push_str(&format!(", availability {pct:.2} %"));
                 }
                 if s.mode == mode::CAMERA {

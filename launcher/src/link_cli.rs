@@ -2,10 +2,11 @@
 //! (`microhand_bridge::link`), for tests and for trying a configuration against a bad network
 //! on a kernel without netem. Side A sends to `--listen-a`; what arrives there goes, delayed,
 //! jittered and thinned, to `--to`, from `--listen-b`; the answers to `--listen-b` go back to
-//! side A's last address. Runs until SIGINT or SIGTERM, then prints what it did.
+//! side A's last address. SIGUSR1 cuts the link (both ways, what is in flight too), SIGUSR2
+//! restores it. Runs until SIGINT or SIGTERM, then prints what it did.
 
 use anyhow::Context;
-use microhand_bridge::link::{LinkParams, relay};
+use microhand_bridge::link::{LinkParams, Switch, relay};
 use std::io::Write;
 use std::net::{SocketAddr, UdpSocket};
 
@@ -62,6 +63,15 @@ pub fn run(args: &LinkArgs, out: &mut impl Write) -> anyhow::Result<u8> {
     let b =
         UdpSocket::bind(args.listen_b).with_context(|| format!("--listen-b {}", args.listen_b))?;
     let stop = microhand_runtime::process::termination_flag()?;
+    let switch = Switch::default();
+    signal_hook::flag::register(
+        signal_hook::consts::SIGUSR1,
+        std::sync::Arc::clone(&switch.cut),
+    )?;
+    signal_hook::flag::register(
+        signal_hook::consts::SIGUSR2,
+        std::sync::Arc::clone(&switch.restore),
+    )?;
     writeln!(
         out,
         "link {} -> {} (from {}): delay {} ms, jitter {} ms, loss {}",
@@ -74,11 +84,11 @@ pub fn run(args: &LinkArgs, out: &mut impl Write) -> anyhow::Result<u8> {
     )?;
     writeln!(out, "{}", microhand_runtime::process::READY_LINE)?;
     out.flush()?;
-    let st = relay(&a, &b, args.to, [p, back], &stop)?;
+    let st = relay(&a, &b, args.to, [p, back], &stop, &switch)?;
     writeln!(
         out,
-        "forwarded a->b {} b->a {}; lost a->b {} b->a {}",
-        st.forwarded[0], st.forwarded[1], st.dropped[0], st.dropped[1]
+        "forwarded a->b {} b->a {}; lost a->b {} b->a {}; cut a->b {} b->a {}",
+        st.forwarded[0], st.forwarded[1], st.dropped[0], st.dropped[1], st.cut[0], st.cut[1]
     )?;
     Ok(0)
 }

@@ -86,6 +86,8 @@ enum Cmd {
     Bench(microhand::bench::BenchArgs),
     /// User-space link emulator (delay, jitter, loss) between two UDP peers, until SIGINT/SIGTERM.
     Link(microhand::link_cli::LinkArgs),
+    /// One side of a two-host run over zenoh (started by `microhand up --role console|patient`).
+    Bridge(microhand::bridge_cli::BridgeArgs),
     /// Offline kinematics: JSON Lines on stdin, one JSON line per input line on stdout.
     Kinematics {
         /// Which map.
@@ -203,6 +205,10 @@ fn run(cli: Cli) -> anyhow::Result<u8> {
         }
         Cmd::Replay(args) => microhand::record::replay(&args, &mut stdout.lock()),
         Cmd::Link(args) => microhand::link_cli::run(&args, &mut stdout.lock()),
+        Cmd::Bridge(args) => {
+            let cfg = load(&args.config, &args.prefix)?;
+            microhand::bridge_cli::run(&cfg, &mut stdout.lock())
+        }
         Cmd::Chaos(args) => {
             let cfg = load(&args.config, &args.prefix)?;
             Ok(if microhand::chaos::run(&args, &cfg, &mut stdout.lock())? {

@@ -19,7 +19,7 @@ use anyhow::{Context, bail};
 use microhand_runtime::Role;
 use microhand_runtime::events::{self, Event};
 use microhand_runtime::process::{self, READY_LINE};
-use microhand_types::config::{Config, MasterSource, RawConfig, RestartPolicy};
+use microhand_types::config::{Config, MasterSource, NetworkRole, RawConfig, RestartPolicy};
 use microhand_types::ipc;
 use std::io::{BufRead, BufReader, Write};
 use std::os::unix::process::ExitStatusExt;
@@ -68,10 +68,30 @@ pub struct UpArgs {
     /// priority; iceoryx2 only). The recorder is an observer: if it dies the run goes on.
     #[arg(long, value_name = "FILE.mcap")]
     pub record: Option<PathBuf>,
+    /// Which side of a two-host run this host is: `local` (one host, default), `console`
+    /// (master acquisition and the bridge; needs --peer) or `patient` (the bridge, the master
+    /// stage on the bridged samples, teleop .. CAN egress, drives, watchdog).
+    #[arg(long, value_enum)]
+    pub role: Option<RoleArg>,
+    /// The patient side's zenoh endpoint the console connects to (`udp/ADDR:PORT`); on the
+    /// patient side, where its bridge listens (default `network.listen_endpoint`).
+    #[arg(long, value_name = "ENDPOINT")]
+    pub peer: Option<String>,
     /// Seconds of the host check at start (`microhand doctor`'s probes at the pipeline's
     /// priorities and CPUs; it warns when this host cannot run the configuration); 0 skips it.
     #[arg(long, default_value_t = 1.0)]
     pub host_check_s: f64,
+}
+
+/// `microhand up --role`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum RoleArg {
+    /// One host.
+    Local,
+    /// The surgeon's console.
+    Console,
+    /// The patient side.
+    Patient,
 }
 
 /// One process of a pipeline: `microhand service <args>`.
@@ -115,9 +135,24 @@ impl ProcSpec {
         }
     }
 
-    /// The recorder is the only process that is not `microhand service`.
+    /// The two-host bridge (`microhand bridge`): not a stage; if it dies the run stops (the
+    /// patient side's master input is gone, the console's link is).
+    pub fn bridge() -> Self {
+        Self {
+            name: "bridge".into(),
+            role: None,
+            args: Vec::new(),
+        }
+    }
+
+    /// The recorder is not `microhand service`.
     fn is_recorder(&self) -> bool {
         self.name == "recorder"
+    }
+
+    /// The bridge is not `microhand service` either.
+    fn is_bridge(&self) -> bool {
+        self.name == "bridge"
     }
 }
 
@@ -159,8 +194,12 @@ pub fn process_specs(cfg: &Config, layout: &Layout) -> Vec<ProcSpec> {
             args,
         }];
     }
-    Role::all(cfg)
+    let side = cfg.network.role;
+    let mut specs: Vec<ProcSpec> = Role::all(cfg)
         .into_iter()
+        // The console host runs only the master acquisition (and the bridge); the patient side
+        // everything else, its master stage on the bridged samples.
+        .filter(|r| side != NetworkRole::Console || *r == Role::Master)
         .map(|role| {
             let mut args = vec![role.name().to_string()];
             args.extend(common.iter().cloned());
@@ -173,7 +212,21 @@ pub fn process_specs(cfg: &Config, layout: &Layout) -> Vec<ProcSpec> {
                 args,
             }
         })
-        .collect()
+        .collect();
+    match side {
+        NetworkRole::Local => {}
+        // Before the master stage: its samples cross from the first cycle on.
+        NetworkRole::Console => specs.insert(0, ProcSpec::bridge()),
+        // After the pipeline, before the master stage (which samples what it brings).
+        NetworkRole::Patient => {
+            let at = specs
+                .iter()
+                .position(|p| p.role == Some(Role::Master))
+                .unwrap_or(specs.len());
+            specs.insert(at, ProcSpec::bridge());
+        }
+    }
+    specs
 }
 
 /// Applies the command-line overrides (typed, through [`RawConfig::set`]) and validates.
@@ -206,6 +259,22 @@ pub fn effective_config(args: &UpArgs) -> anyhow::Result<Config> {
         }
     }
     raw.set_all(&args.set)?;
+    match args.role {
+        None => {}
+        Some(RoleArg::Local) => raw.network.role = NetworkRole::Local,
+        Some(RoleArg::Console) => raw.network.role = NetworkRole::Console,
+        Some(RoleArg::Patient) => {
+            raw.network.role = NetworkRole::Patient;
+            raw.master_acquisition.source = MasterSource::Bridge;
+        }
+    }
+    if let Some(p) = &args.peer {
+        match raw.network.role {
+            NetworkRole::Patient => raw.network.listen_endpoint = p.clone(),
+            NetworkRole::Console => raw.network.peer_endpoint = p.clone(),
+            NetworkRole::Local => bail!("--peer is for --role console or --role patient"),
+        }
+    }
     Ok(raw.validate()?)
 }
 
@@ -284,6 +353,8 @@ fn spawn(
             .args(&spec.args)
             .arg("--config")
             .arg(config);
+    } else if spec.is_bridge() {
+        cmd.arg("bridge").arg("--config").arg(config);
     } else {
         cmd.arg("service")
             .args(&spec.args)

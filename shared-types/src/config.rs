@@ -222,6 +222,10 @@ pub enum MasterSource {
     Replay,
     /// Datagrams from a real master device's driver.
     Udp,
+    /// Patient side of a two-host run: the console's master samples, carried by `microhand
+    /// bridge` (`network.role = "patient"`). Each cycle takes the newest; one older than
+    /// `network.max_sample_age_ms` is not used (the arm holds).
+    Bridge,
 }
 
 /// The built-in synthetic scripts (`master_acquisition.synthetic_script`; the master crate's
@@ -768,6 +772,50 @@ impl CameraControl {
     }
 }
 
+/// Which side of a two-host run this host is (`microhand up --role`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum NetworkRole {
+    /// One host: the whole pipeline over shared memory, no bridge.
+    Local,
+    /// The surgeon's console: master acquisition and the bridge (which connects to
+    /// `network.peer_endpoint`); the operator's commands cross to the patient side.
+    Console,
+    /// The patient side: the bridge (listening on `network.listen_endpoint`), the master stage
+    /// on the bridged samples (`master_acquisition.source = "bridge"`), teleop .. CAN egress,
+    /// the drives and the watchdog.
+    Patient,
+}
+
+/// Two hosts (telesurgery): the bridge between them and the patient side's delay-aware safety.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Network {
+    /// Which side this host is.
+    pub role: NetworkRole,
+    /// The zenoh endpoint the patient side's bridge listens on (`udp/ADDR:PORT` or
+    /// `tcp/ADDR:PORT`).
+    pub listen_endpoint: String,
+    /// The zenoh endpoint of the patient side that the console's bridge connects to (`up
+    /// --peer`); required on the console side.
+    pub peer_endpoint: String,
+    /// Key prefix of this pair's topics on the zenoh network (letters, digits, `-`, `_`, `/`):
+    /// two pairs on one network keep apart by it.
+    pub session_key: String,
+    /// A master sample older than this (console acquisition to the patient side's cycle) is not
+    /// used: its arm holds, and the watchdog withdraws the permit (hold, `link_late`), ms
+    /// (1..=1000; above the link's one-way delay).
+    pub max_sample_age_ms: u32,
+    /// No usable master sample for this long latches the e-stop (`link_lost`), ms (above
+    /// `max_sample_age_ms`, ..=60000).
+    pub latch_after_ms: u32,
+    /// The patient side probes the link (an echoed timestamp) this often, ms (1..=1000).
+    pub probe_period_ms: u32,
+    /// Exchanges the delay and clock-offset estimate spans (4..=10000); the scale cap follows
+    /// the largest round trip among them.
+    pub estimator_window: u32,
+}
+
 /// Flight recorder (`microhand record`): subscribes to every topic without a wake-up, at
 /// normal priority, and writes an MCAP file.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -830,6 +878,8 @@ pub struct RawConfig {
     pub camera_control: CameraControl,
     /// Flight recorder.
     pub recorder: Recorder,
+    /// Two hosts: the bridge and the network's safety limits.
+    pub network: Network,
 }
 
 /// A validated configuration: every value and cross-field rule checked (phase 2). Read it as a
@@ -992,6 +1042,7 @@ impl RawConfig {
         self.registration.validate()?;
         self.camera_control.validate()?;
         self.recorder.validate(&self.pipeline)?;
+        self.network.validate(&self.master_acquisition)?;
         Ok(Config(self))
     }
 
@@ -1108,6 +1159,7 @@ impl Config {
             "registration": self.registration,
             "camera_control": self.camera_control,
             "recorder": self.recorder,
+            "network": self.network,
         })
     }
 }
@@ -1550,6 +1602,67 @@ impl Supervision {
     }
 }
 
+impl Network {
+    fn validate(&self, ma: &MasterAcquisition) -> Result<(), ConfigError> {
+        let n = self;
+        let endpoint = |key: &str, e: &str| -> Result<(), ConfigError> {
+            let addr = e
+                .strip_prefix("udp/")
+                .or_else(|| e.strip_prefix("tcp/"))
+                .ok_or_else(|| {
+                    invalid(key, format!("{e:?} is not udp/ADDR:PORT or tcp/ADDR:PORT"))
+                })?;
+            addr.parse::<std::net::SocketAddr>()
+                .map(|_| ())
+                .map_err(|_| invalid(key, format!("{addr:?} is not an address:port")))
+        };
+        endpoint("network.listen_endpoint", &n.listen_endpoint)?;
+        if n.role == NetworkRole::Console || !n.peer_endpoint.is_empty() {
+            endpoint("network.peer_endpoint", &n.peer_endpoint)?;
+        }
+        if n.session_key.is_empty()
+            || n.session_key.starts_with('/')
+            || n.session_key.ends_with('/')
+            || !n
+                .session_key
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '/'))
+        {
+            return Err(invalid(
+                "network.session_key",
+                "must be letters, digits, '-', '_' and inner '/'",
+            ));
+        }
+        if !(1..=1000).contains(&n.max_sample_age_ms) {
+            return Err(invalid("network.max_sample_age_ms", "must be 1..=1000"));
+        }
+        if n.latch_after_ms <= n.max_sample_age_ms || n.latch_after_ms > 60_000 {
+            return Err(invalid(
+                "network.latch_after_ms",
+                "must be above network.max_sample_age_ms (a hold comes before a latch) and at most 60000",
+            ));
+        }
+        if !(1..=1000).contains(&n.probe_period_ms) {
+            return Err(invalid("network.probe_period_ms", "must be 1..=1000"));
+        }
+        if !(4..=10_000).contains(&n.estimator_window) {
+            return Err(invalid("network.estimator_window", "must be 4..=10000"));
+        }
+        match (n.role, ma.source) {
+            (NetworkRole::Patient, MasterSource::Bridge) => Ok(()),
+            (NetworkRole::Patient, _) => Err(invalid(
+                "master_acquisition.source",
+                "the patient side takes its master samples from the bridge: source = \"bridge\"",
+            )),
+            (_, MasterSource::Bridge) => Err(invalid(
+                "master_acquisition.source",
+                "source = \"bridge\" is the patient side's: network.role = \"patient\"",
+            )),
+            _ => Ok(()),
+        }
+    }
+}
+
 impl Recorder {
     fn validate(&self, p: &Pipeline) -> Result<(), ConfigError> {
         let r = self;
@@ -1786,6 +1899,57 @@ mod tests {
         // A validated config is changed only through its raw form, validated again.
         let e = cfg.with(|r| r.watchdog.latch_after_ms = 1).unwrap_err();
         assert_eq!(invalid_key(e), "watchdog.latch_after_ms");
+    }
+
+    #[test]
+    fn network_values_and_role_source_pairs_are_refused_by_key() {
+        for (key, bad) in [
+            ("max_sample_age_ms", toml::Value::from(0i64)),
+            ("latch_after_ms", toml::Value::from(100i64)),
+            ("probe_period_ms", toml::Value::from(0i64)),
+            ("estimator_window", toml::Value::from(3i64)),
+            ("listen_endpoint", toml::Value::from("10.0.0.1:7447")),
+            ("listen_endpoint", toml::Value::from("udp/somewhere")),
+            ("session_key", toml::Value::from("a b")),
+            ("session_key", toml::Value::from("/x")),
+        ] {
+            let e = with_table(|t| {
+                section(t, "network").insert(key.into(), bad.clone());
+            })
+            .unwrap_err();
+            assert_eq!(invalid_key(e), format!("network.{key}"), "{key} = {bad}");
+        }
+        // A console needs its peer; a patient takes its master samples from the bridge, and
+        // only a patient may.
+        let e = with_table(|t| {
+            section(t, "network").insert("role".into(), "console".into());
+        })
+        .unwrap_err();
+        assert_eq!(invalid_key(e), "network.peer_endpoint");
+        let e = with_table(|t| {
+            section(t, "network").insert("role".into(), "patient".into());
+        })
+        .unwrap_err();
+        assert_eq!(invalid_key(e), "master_acquisition.source");
+        let e = with_table(|t| {
+            section(t, "master_acquisition").insert("source".into(), "bridge".into());
+        })
+        .unwrap_err();
+        assert_eq!(invalid_key(e), "master_acquisition.source");
+        assert!(
+            with_table(|t| {
+                section(t, "network").insert("role".into(), "patient".into());
+                section(t, "master_acquisition").insert("source".into(), "bridge".into());
+            })
+            .is_ok()
+        );
+        assert!(
+            with_table(|t| {
+                section(t, "network").insert("role".into(), "console".into());
+                section(t, "network").insert("peer_endpoint".into(), "udp/10.0.0.2:7447".into());
+            })
+            .is_ok()
+        );
     }
 
     #[test]

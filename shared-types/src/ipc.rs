@@ -112,7 +112,24 @@ on_topic!(
     crate::sample::ProcessStatus => STATUS,
     crate::sample::CommandAck => COMMAND_ACK,
     crate::sample::LinkStatus => LINK,
+    crate::sample::NetworkStatus => NETWORK,
 );
+
+/// Patient side of a two-host run: the console's master samples as they arrived, in this
+/// host's clock (`microhand bridge` -> the master stage with `source = "bridge"`, which samples
+/// the newest each cycle). Name of a [`MASTER`]-shaped topic.
+pub const REMOTE_MASTER: &str = "master-remote";
+
+/// The link's measurements ([`crate::sample::NetworkStatus`]) from the patient side's bridge:
+/// the watchdog's scale cap, the consoles' display. The latest is kept for late joiners.
+pub const NETWORK: TopicSpec = TopicSpec {
+    name: "network",
+    max_publishers: 1,
+    max_subscribers: MAX_OBSERVERS,
+    history: 1,
+    buffer: 2,
+    recorder_buffer: 16,
+};
 
 /// Watchdog -> consoles ([`crate::sample::CommandAck`]): one acknowledgement per command
 /// handled. Consumers poll it (a [`Reader`], no wake-up); a deep queue so that a console

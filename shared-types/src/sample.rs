@@ -522,10 +522,17 @@ pub mod reason {
     /// Latch: more than `watchdog.max_holds_per_min` holds within the last minute (the host
     /// cannot run this configuration).
     pub const HOLD_BUDGET: u32 = 1 << 7;
+    /// Hold (not latched), patient side of a two-host run: the newest master sample from the
+    /// console is older than `network.max_sample_age_ms`, or the link's delay (and so the
+    /// largest stable motion scale) is not measured yet.
+    pub const LINK_LATE: u32 = 1 << 8;
+    /// Latch, patient side of a two-host run: no master sample crossed the link for longer
+    /// than `network.latch_after_ms`.
+    pub const LINK_LOST: u32 = 1 << 9;
     /// The bits that only hold (never latch).
-    pub const HOLD_BITS: u32 = STAGE_LATE | DRIVE_LATE;
+    pub const HOLD_BITS: u32 = STAGE_LATE | DRIVE_LATE | LINK_LATE;
     /// Names, bit order.
-    pub const NAMES: [&str; 8] = [
+    pub const NAMES: [&str; 10] = [
         "estop_command",
         "process_dead",
         "stage_deadline",
@@ -534,6 +541,8 @@ pub mod reason {
         "stage_late",
         "drive_late",
         "hold_budget",
+        "link_late",
+        "link_lost",
     ];
 }
 
@@ -563,7 +572,7 @@ pub mod param {
 #[derive(
     Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Serialize, Deserialize, JsonSchema,
 )]
-#[type_name("microhand::SafetySample::v3")]
+#[type_name("microhand::SafetySample::v4")]
 #[repr(C)]
 pub struct SafetySample {
     /// Watchdog cycle number.
@@ -618,6 +627,10 @@ pub struct SafetySample {
     pub latches: u32,
     /// [`reason`] bits of every latch since start (the causes, accumulated).
     pub latch_causes: u32,
+    /// Patient side of a two-host run: the largest motion scale Llewellyn's criterion allows
+    /// at the link's measured delays ([`NetworkStatus::max_stable_scale`]); the scale in force
+    /// (`motion_scale`) is at most this. 0 = no cap (one host).
+    pub scale_cap: f64,
 }
 
 /// Kinds of operator command ([`UserCommand::kind`]).
@@ -775,6 +788,54 @@ pub struct LinkStatus {
     pub gaps: u64,
 }
 
+/// The link between the surgeon's console and the patient side, as the patient side's bridge
+/// measures it (`microhand bridge`, published every `network.probe_period_ms` on
+/// [`crate::ipc::NETWORK`]; the console's bridge forwards it back to the console). Delays from
+/// echoed timestamps (NTP's on-wire exchange): the round trip is exact, the split into T1 and
+/// T2 assumes a symmetric path (no timestamp exchange can see asymmetry; eqs. 33-37 need
+/// only their sum and each is bounded by the round trip).
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Serialize, Deserialize, JsonSchema,
+)]
+#[type_name("microhand::NetworkStatus::v1")]
+#[repr(C)]
+pub struct NetworkStatus {
+    /// Time of this report, ns (patient side's `CLOCK_MONOTONIC`).
+    pub t_ns: u64,
+    /// Smallest round trip of the estimator's window, ns (0 = none measured yet).
+    pub round_trip_ns: u64,
+    /// Largest round trip of the window, ns.
+    pub round_trip_max_ns: u64,
+    /// Console clock minus patient clock, ns (from the least-delayed exchange).
+    pub offset_ns: i64,
+    /// One-way delay of the newest master sample (console acquisition to arrival here), ns.
+    pub master_delay_ns: i64,
+    /// Interarrival jitter of the master samples (RFC 3550), ns.
+    pub jitter_ns: u64,
+    /// T1 the scale cap was computed for (half the window's largest round trip, rounded up to
+    /// a millisecond), s.
+    pub t1_s: f64,
+    /// T2 the scale cap was computed for, s.
+    pub t2_s: f64,
+    /// The largest motion scale Llewellyn's criterion allows at (T1, T2) (0 = not yet known:
+    /// motion is held until it is).
+    pub max_stable_scale: f64,
+    /// Patient-side time of the newest frame from the console, ns (0 = none yet).
+    pub last_rx_ns: u64,
+    /// Frames received from the console.
+    pub frames_received: u64,
+    /// Frames refused (CRC, version, sample type, payload).
+    pub frames_refused: u64,
+    /// Master samples older than `network.max_sample_age_ms` on arrival (not used).
+    pub samples_too_old: u64,
+    /// Master samples lost or reordered on the way (sequence gaps and regressions).
+    pub samples_missing: u64,
+    /// Delay probes sent.
+    pub probes_sent: u64,
+    /// Echoes received (completed exchanges).
+    pub echoes_received: u64,
+}
+
 /// Liveness/progress report of one process, for `microhand status` and the watchdog.
 #[derive(
     Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Serialize, Deserialize, JsonSchema,
@@ -850,6 +911,8 @@ unsafe impl Message for ProcessStatus {}
 unsafe impl Message for CommandAck {}
 // SAFETY: as above.
 unsafe impl Message for LinkStatus {}
+// SAFETY: as above.
+unsafe impl Message for NetworkStatus {}
 // SAFETY: no bytes at all. The trigger of a clock-paced stage (no input).
 unsafe impl Message for () {}
 
@@ -932,7 +995,8 @@ const _: () = assert!(core::mem::size_of::<MotorSample>() == 64 + 2 * 128 + 56);
 const _: () = assert!(core::mem::size_of::<DriveFeedback>() == 12);
 const _: () = assert!(DRIVES == 18);
 const _: () = assert!(core::mem::size_of::<FeedbackSample>() == 64 + 18 * 12 + 18 * 4 + 8);
-const _: () = assert!(core::mem::size_of::<SafetySample>() == 104);
+const _: () = assert!(core::mem::size_of::<SafetySample>() == 112);
+const _: () = assert!(core::mem::size_of::<NetworkStatus>() == 128);
 const _: () = assert!(core::mem::size_of::<CommandAck>() == 40);
 const _: () = assert!(core::mem::size_of::<UserCommand>() == 32);
 const _: () = assert!(core::mem::size_of::<RawCanFrame>() == 16);

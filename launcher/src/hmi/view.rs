@@ -390,6 +390,13 @@ fn draw_watchdog(f: &mut Frame, area: Rect, m: &Model) {
                     "-".into()
                 }
             )));
+            if s.scale_cap > 0.0 {
+                // Two hosts: the patient side caps the scale for the link's measured delays.
+                lines.push(Line::raw(format!(
+                    "Kp cap {:.3}: the largest stable for the link's measured delay",
+                    s.scale_cap
+                )));
+            }
         }
     }
     lines.push(Line::styled(

@@ -6,6 +6,8 @@
 //! * [`wire`]: the checked, versioned frame a sample crosses the network in;
 //! * [`clock`]: the link's round trip, one-way delays, jitter and clock offset from echoed
 //!   timestamps, so that the patient side can judge a master sample's age in its own clock;
+//! * [`session`]: what each side's bridge does with the frames it receives (the age limit, the
+//!   clock conversion, the order check, the delays the motion-scale cap is computed for);
 //! * [`link`]: a user-space link emulator (delay, jitter, loss) for tests between network
 //!   namespaces, on kernels without netem.
 //!
@@ -20,4 +22,5 @@
 
 pub mod clock;
 pub mod link;
+pub mod session;
 pub mod wire;

@@ -124,6 +124,19 @@ pub struct RelayStats {
     pub forwarded: [u64; 2],
     /// Datagrams lost on purpose.
     pub dropped: [u64; 2],
+    /// Datagrams that met the link cut (not forwarded, not counted in `dropped`).
+    pub cut: [u64; 2],
+}
+
+/// Requests to cut the link (both directions: every datagram that arrives is discarded, and
+/// those in flight too) and to restore it; set from outside (`microhand link` sets them on
+/// SIGUSR1 and SIGUSR2), consumed by the relay within one poll.
+#[derive(Debug, Default)]
+pub struct Switch {
+    /// Cut the link.
+    pub cut: std::sync::Arc<AtomicBool>,
+    /// Restore it.
+    pub restore: std::sync::Arc<AtomicBool>,
 }
 
 /// Relays datagrams between `a` (bound here, where side A sends) and `b_peer` (side B's
@@ -137,6 +150,7 @@ pub fn relay(
     b_peer: SocketAddr,
     params: [LinkParams; 2],
     stop: &AtomicBool,
+    switch: &Switch,
 ) -> Result<RelayStats, std::io::Error> {
     let invalid = |e: LinkError| std::io::Error::new(std::io::ErrorKind::InvalidInput, e);
     let mut models = [
@@ -152,7 +166,18 @@ pub fn relay(
     let mut a_peer: Option<SocketAddr> = None;
     let mut stats = RelayStats::default();
     let mut buf = vec![0u8; 65_536];
+    let mut is_cut = false;
     while !stop.load(Ordering::Relaxed) {
+        if switch.cut.swap(false, Ordering::Relaxed) {
+            is_cut = true;
+            for dir in 0..2 {
+                stats.cut[dir] += queue[dir].len() as u64;
+                queue[dir].clear();
+            }
+        }
+        if switch.restore.swap(false, Ordering::Relaxed) {
+            is_cut = false;
+        }
         let mut busy = false;
         // Intake.
         for (dir, sock) in [(0usize, a), (1, b)] {
@@ -162,6 +187,10 @@ pub fn relay(
                         busy = true;
                         if dir == 0 {
                             a_peer = Some(from);
+                        }
+                        if is_cut {
+                            stats.cut[dir] += 1;
+                            continue;
                         }
                         match models[dir].admit(now()) {
                             Some(t) => queue[dir].push_back((t, buf[..n].to_vec())),
@@ -288,7 +317,7 @@ mod tests {
         let stop = AtomicBool::new(false);
         let p = params(15, 0, 0.0);
         std::thread::scope(|s| {
-            let h = s.spawn(|| relay(&a, &b, b_peer, [p, p], &stop));
+            let h = s.spawn(|| relay(&a, &b, b_peer, [p, p], &stop, &Switch::default()));
             let mut buf = [0u8; 64];
             for k in 0..5u8 {
                 let sent = Instant::now();

@@ -57,6 +57,9 @@ pub enum ArmInput {
 pub mod code {
     /// The source went silent.
     pub const STALE: u32 = 100;
+    /// Patient side of a two-host run: the newest master sample from the console is older than
+    /// `network.max_sample_age_ms` (the link is slow or cut), or none came yet.
+    pub const LINK_LATE: u32 = 101;
 }
 
 /// The pure master acquisition stage.
@@ -166,6 +169,7 @@ impl Acquisition {
 pub fn describe(code: u32) -> &'static str {
     match code {
         code::STALE => "master source stale",
+        code::LINK_LATE => "master samples across the link too old or missing",
         c if c == datagram::CODE_BASE + 8 || c == datagram::CODE_BASE + 9 => {
             "master datagram outside its sequence session (a restarted sender needs the clutch)"
         }

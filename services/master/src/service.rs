@@ -12,10 +12,12 @@
 //! A refusal holds the arm it belongs to (both arms for a datagram that cannot be attributed);
 //! the arm stays held with that reason (not "stale") until a valid datagram of its session comes.
 
-use crate::{Acquisition, ArmInput, Reading, datagram, replay::Replay, synthetic::Script};
-use microhand_runtime::{Io, IoError, Outlet, Pacing, Published, Role, Stage, Topic, Transport};
+use crate::{Acquisition, ArmInput, Reading, code, datagram, replay::Replay, synthetic::Script};
+use microhand_runtime::{
+    Inlet, Io, IoError, Outlet, Pacing, Published, Role, Stage, Topic, Transport,
+};
 use microhand_types::config::{Config, MasterSource};
-use microhand_types::sample::{ARMS, LinkStatus, MasterSample, stage};
+use microhand_types::sample::{ARMS, LinkStatus, MasterSample, flags, stage};
 
 /// Most datagrams taken per tick (two arms, several readings each); the rest wait in the
 /// socket (or are dropped by the kernel when it is full).
@@ -31,6 +33,9 @@ pub struct Datagrams {
     n: usize,
     /// The socket's count of datagrams the kernel dropped (queue full), since it was opened.
     pub kernel_dropped: u64,
+    /// Bridge source: the newest of the console's master samples the bridge delivered (in this
+    /// host's clock), None when none came since the last tick.
+    pub remote: Option<MasterSample>,
 }
 
 impl Default for Datagrams {
@@ -40,6 +45,7 @@ impl Default for Datagrams {
             len: [0; MAX_DATAGRAMS],
             n: 0,
             kernel_dropped: 0,
+            remote: None,
         }
     }
 }
@@ -83,6 +89,8 @@ impl Datagrams {
 
 /// Where the master readings come from.
 #[derive(Debug)]
+// One per process, built once and never moved in the cycle: the size is no cost.
+#[allow(clippy::large_enum_variant)]
 pub enum Source {
     /// A built-in script.
     Synthetic(Script),
@@ -96,6 +104,13 @@ pub enum Source {
         last_rx_ns: [u64; ARMS],
         /// Silence after which an arm is stale, ns.
         stale_ns: u64,
+    },
+    /// The console's master samples, carried by `microhand bridge` (patient side).
+    Bridge {
+        /// The newest one taken (header times in this host's clock).
+        newest: Option<MasterSample>,
+        /// Older than this at a tick, it is not used, ns (`network.max_sample_age_ms`).
+        max_age_ns: u64,
     },
 }
 
@@ -160,6 +175,10 @@ impl MasterService {
                 ),
                 last_rx_ns: [0; ARMS],
                 stale_ns: u64::from(ma.stale_timeout_us) * 1000,
+            },
+            MasterSource::Bridge => Source::Bridge {
+                newest: None,
+                max_age_ns: u64::from(cfg.network.max_sample_age_ms) * 1_000_000,
             },
         };
         Ok(Self {
@@ -295,8 +314,45 @@ impl Stage for MasterService {
                     }
                 }
             }
+            Source::Bridge { newest, max_age_ns } => {
+                // The console's samples, as acquired there: the acquisition time becomes this
+                // sample's (so the age and the end-to-end latency include the link), the poses
+                // are recomputed here from the joints (the same FK, validated again).
+                let fresh = match (side.remote, &*newest) {
+                    (Some(r), Some(n)) => r.header.seq > n.header.seq,
+                    (Some(_), None) => true,
+                    _ => false,
+                };
+                if fresh {
+                    *newest = side.remote;
+                }
+                for (arm, input) in inputs.iter_mut().enumerate() {
+                    *input = match newest {
+                        Some(n) if now_ns.saturating_sub(n.header.t_acquire_ns) <= *max_age_ns => {
+                            let a = &n.arms[arm];
+                            if a.flags & flags::VALID == 0 {
+                                ArmInput::Rejected(if a.error != 0 { a.error } else { code::STALE })
+                            } else if fresh {
+                                ArmInput::Reading(Reading {
+                                    q_rad: a.q_rad,
+                                    grip_rad: a.grip_rad,
+                                    clutch: a.flags & flags::CLUTCH != 0,
+                                    camera_pedal: a.flags & flags::CAMERA_PEDAL != 0,
+                                })
+                            } else {
+                                ArmInput::NoNews
+                            }
+                        }
+                        _ => ArmInput::Rejected(code::LINK_LATE),
+                    };
+                }
+            }
         }
         *out = self.acq.step(&inputs, now_ns);
+        if let Source::Bridge { newest, .. } = &self.source {
+            // 0 = no sample from the console yet (the watchdog holds until one comes).
+            out.header.t_acquire_ns = newest.map_or(0, |n| n.header.t_acquire_ns.min(now_ns));
+        }
     }
 
     fn after(&mut self, out: &MasterSample, _now_ns: u64) {
@@ -368,6 +424,7 @@ fn arm_of(bytes: &[u8]) -> Option<usize> {
 pub struct MasterIo<T: Transport> {
     out: T::Outlet<MasterSample>,
     udp: Option<std::net::UdpSocket>,
+    remote: Option<T::Inlet<MasterSample>>,
 }
 
 impl<T: Transport> Io<T, MasterService> for MasterIo<T> {
@@ -386,15 +443,39 @@ impl<T: Transport> Io<T, MasterService> for MasterIo<T> {
             Source::Udp { .. } => {
                 tracing::info!(bind = %stage.udp_bind, "master source: udp datagrams")
             }
+            Source::Bridge { max_age_ns, .. } => {
+                tracing::info!(
+                    max_age_ms = max_age_ns / 1_000_000,
+                    "master source: the console's samples across the bridge"
+                )
+            }
         }
+        let remote = match &stage.source {
+            Source::Bridge { .. } => Some(t.inlet(
+                &Topic::named(
+                    microhand_types::ipc::MASTER,
+                    microhand_types::ipc::REMOTE_MASTER,
+                ),
+                false,
+            )?),
+            _ => None,
+        };
         Ok(Self {
             out: t.outlet(&Topic::of::<MasterSample>())?,
             udp,
+            remote,
         })
     }
 
     fn refresh(&mut self, side: &mut Datagrams, _now_ns: u64) -> bool {
         side.clear();
+        if let Some(r) = &mut self.remote {
+            side.remote = None;
+            while let Some(s) = r.receive() {
+                side.remote = Some(s);
+            }
+            return side.remote.is_some();
+        }
         let Some(sock) = &self.udp else {
             return false;
         };
@@ -594,5 +675,83 @@ mod tests {
         let o = tick(&mut m, 41, &[&dg(0, 11, false)]);
         assert!(valid(&o, 0));
         assert_eq!(m.link().unwrap().new_sessions, 1);
+    }
+
+    fn bridge_stage() -> MasterService {
+        let cfg = Config::default_description()
+            .unwrap()
+            .with(|r| {
+                r.network.role = microhand_types::config::NetworkRole::Patient;
+                r.master_acquisition.source = MasterSource::Bridge;
+                r.network.max_sample_age_ms = 50;
+            })
+            .unwrap();
+        MasterService::new(&cfg).unwrap()
+    }
+
+    /// A console master sample (times already in this host's clock), arm 1 valid.
+    fn remote(seq: u64, acquired_ms: u64, clutch: bool) -> MasterSample {
+        let mut m = MasterSample::default();
+        m.header.seq = seq;
+        m.header.t_acquire_ns = acquired_ms * 1_000_000;
+        m.arms[1] = microhand_types::sample::MasterArm {
+            q_rad: [0.0, 0.3, 0.0, 0.0, 0.0, 0.0],
+            grip_rad: 0.3,
+            flags: flags::VALID | if clutch { flags::CLUTCH } else { 0 },
+            ..Default::default()
+        };
+        m.arms[0].flags = flags::HOLD | flags::INPUT_REJECTED;
+        m.arms[0].error = code::STALE;
+        m
+    }
+
+    fn bridge_tick(m: &mut MasterService, t_ms: u64, r: Option<MasterSample>) -> MasterSample {
+        let side = Datagrams {
+            remote: r,
+            ..Datagrams::default()
+        };
+        let now = t_ms * 1_000_000;
+        m.woke(now, now);
+        let mut out = MasterSample::default();
+        m.step(None, &side, now, &mut out);
+        out
+    }
+
+    #[test]
+    fn bridged_samples_are_used_while_young_and_never_replayed_as_new() {
+        let mut m = bridge_stage();
+        // Nothing from the console yet: both arms held for the link, no acquisition time.
+        let o = bridge_tick(&mut m, 100, None);
+        assert!(!valid(&o, 0) && !valid(&o, 1));
+        assert_eq!(o.arms[1].error, code::LINK_LATE);
+        assert_eq!(o.header.t_acquire_ns, 0);
+        // A 20 ms old sample: arm 1 valid (the FK recomputed here), arm 0 keeps its reason.
+        let o = bridge_tick(&mut m, 120, Some(remote(7, 100, true)));
+        assert!(valid(&o, 1) && !valid(&o, 0));
+        assert_eq!(o.arms[0].error, code::STALE);
+        assert_eq!(o.arms[1].flags & flags::CLUTCH, flags::CLUTCH);
+        assert_eq!(
+            o.header.t_acquire_ns, 100_000_000,
+            "the console's acquisition time"
+        );
+        assert!(o.header.seq > 0);
+        let pose = o.arms[1].pose;
+        // No news for 30 ms more (age 50 ms): the same reading, still valid.
+        let o = bridge_tick(&mut m, 150, None);
+        assert!(valid(&o, 1));
+        assert_eq!(o.arms[1].pose, pose);
+        assert_eq!(o.header.t_acquire_ns, 100_000_000);
+        // Older than 50 ms: held for the link, and the age stays visible to the watchdog.
+        let o = bridge_tick(&mut m, 151, None);
+        assert!(!valid(&o, 1));
+        assert_eq!(o.arms[1].error, code::LINK_LATE);
+        assert_eq!(o.header.t_acquire_ns, 100_000_000);
+        // A replayed (not newer) sample changes nothing.
+        let o = bridge_tick(&mut m, 152, Some(remote(7, 140, false)));
+        assert!(!valid(&o, 1));
+        // A newer one: valid again.
+        let o = bridge_tick(&mut m, 160, Some(remote(8, 150, false)));
+        assert!(valid(&o, 1));
+        assert_eq!(o.header.t_acquire_ns, 150_000_000);
     }
 }

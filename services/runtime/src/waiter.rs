@@ -124,7 +124,7 @@ impl Waiter {
         self.strategy
     }
 
-    /// The predicted acquisition time of the next master cycle, if any.
+    /// The predicted time of the next master cycle (its publish stamp), if any.
     pub fn next_cycle_ns(&self) -> Option<u64> {
         self.next_cycle_ns
     }
@@ -132,7 +132,12 @@ impl Waiter {
     /// Learns the master's cycle phase from the header of a sample just taken, received at
     /// `now_ns` (call in order, for every sample).
     pub fn observe(&mut self, h: &Header, now_ns: u64) {
-        let t = h.t_acquire_ns;
+        // The master's publish stamp is its cycle's phase on this host (the acquisition time of
+        // a sample bridged from another host is that host's, converted: not this grid).
+        let t = match h.t_stage_ns[microhand_types::sample::stage::MASTER] {
+            0 => h.t_acquire_ns,
+            t => t,
+        };
         if t == 0 {
             return;
         }

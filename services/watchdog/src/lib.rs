@@ -90,6 +90,19 @@ pub struct Observation {
     /// The master console's camera pedal is pressed (newest master sample, a valid arm with
     /// [`flags::CAMERA_PEDAL`](microhand_types::sample::flags::CAMERA_PEDAL)): camera control.
     pub camera_pedal: bool,
+    /// Patient side of a two-host run: the link as the bridge reports it (ignored on one host).
+    pub network: NetworkObs,
+}
+
+/// What the patient side's watchdog sees of the link to the console (its network tier).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct NetworkObs {
+    /// The console's acquisition time, in this host's clock, of the newest master sample the
+    /// master stage used or held, ns (None: none came yet).
+    pub master_acquired_ns: Option<u64>,
+    /// The largest motion scale stable at the link's measured delays
+    /// ([`microhand_types::sample::NetworkStatus::max_stable_scale`]; 0 = not measured yet).
+    pub scale_cap: f64,
 }
 
 /// A state change to log (no allocation in the cycle).
@@ -362,6 +375,17 @@ pub struct Watchdog {
     scale_range: [f64; 2],
     permitted: bool,
     drive_grace_until_ns: u64,
+    configured_scale: f64,
+    network: Option<NetworkTier>,
+}
+
+/// The patient side's limits on the master samples that cross the network.
+#[derive(Debug, Clone, Copy)]
+struct NetworkTier {
+    /// `network.max_sample_age_ms`, ns: an older master sample holds.
+    max_age_ns: u64,
+    /// `network.latch_after_ms`, ns: no usable sample for this long latches.
+    latch_ns: u64,
 }
 
 /// After a reset the drives get this long to clear their faults (the egress sends the fault
@@ -412,6 +436,13 @@ impl Watchdog {
             scale_range: cfg.teleop.motion_scale_range,
             permitted: false,
             drive_grace_until_ns: 0,
+            configured_scale: cfg.teleop.motion_scale,
+            network: (cfg.network.role == microhand_types::config::NetworkRole::Patient).then(
+                || NetworkTier {
+                    max_age_ns: u64::from(cfg.network.max_sample_age_ms) * 1_000_000,
+                    latch_ns: u64::from(cfg.network.latch_after_ms) * 1_000_000,
+                },
+            ),
         }
     }
 
@@ -468,6 +499,27 @@ impl Watchdog {
         }
         if obs.drive_late {
             hold |= reason::DRIVE_LATE;
+        }
+        if let Some(n) = &self.network {
+            // The network tier (patient side): the age of the console's newest sample, not the
+            // master stage's output (which is local and fresh every cycle). Before the first
+            // sample, and while the link's delay (so the stable scale) is unknown: hold.
+            match obs.network.master_acquired_ns {
+                Some(t) => {
+                    let age = now_ns.saturating_sub(t);
+                    if age > n.latch_ns {
+                        latch |= reason::LINK_LOST;
+                        stage = stage.or(Some(0));
+                    } else if age > n.max_age_ns {
+                        hold |= reason::LINK_LATE;
+                    }
+                }
+                None => hold |= reason::LINK_LATE,
+            }
+            // NaN or not positive: not known.
+            if obs.network.scale_cap.partial_cmp(&0.0) != Some(core::cmp::Ordering::Greater) {
+                hold |= reason::LINK_LATE;
+            }
         }
         (latch, hold, stage)
     }
@@ -705,6 +757,27 @@ impl Watchdog {
             .filter(|s| s.scale > 0.0)
             .map(|s| s.scale)
             .fold(0.0, |a: f64, b| if a == 0.0 { b } else { a.min(b) });
+        // Patient side: the scale in force never exceeds what is stable at the link's measured
+        // delays, and is always sent (the cap moves with the link: teleop must follow it both
+        // ways; its mapping is incremental, so a change moves nothing by itself).
+        let cap = match &self.network {
+            Some(_) if obs.network.scale_cap > 0.0 => obs.network.scale_cap,
+            _ => 0.0,
+        };
+        let scale = if self.network.is_some() {
+            let wanted = if scale > 0.0 {
+                scale
+            } else {
+                self.configured_scale
+            };
+            if cap > 0.0 {
+                wanted.min(cap).min(self.max_stable_scale)
+            } else {
+                0.0
+            }
+        } else {
+            scale
+        };
         let permitted = self.latched == 0 && ready && !hold && !drive_wait && !holding;
         if permitted != self.permitted {
             tr.permitted = Some(permitted);
@@ -770,6 +843,7 @@ impl Watchdog {
             engaged_permitted_cycles: self.engaged_permitted_ns / self.cycle_ns,
             latches: self.latches,
             latch_causes: self.latch_causes,
+            scale_cap: cap,
         };
         (s, tr)
     }
@@ -1507,5 +1581,116 @@ mod tests {
         );
         let (s, _) = w.step(&fresh(1), 1);
         assert_eq!((s.console_clutch, s.mode), (1, mode::HOLD));
+    }
+
+    fn patient() -> Config {
+        cfg()
+            .with(|r| {
+                r.network.role = microhand_types::config::NetworkRole::Patient;
+                r.master_acquisition.source = microhand_types::config::MasterSource::Bridge;
+                r.network.max_sample_age_ms = 50;
+                r.network.latch_after_ms = 400;
+            })
+            .unwrap()
+    }
+
+    /// Fresh local stages; the console's newest master sample acquired at `acquired`.
+    fn linked(t: u64, acquired: Option<u64>, cap: f64) -> Observation {
+        Observation {
+            network: NetworkObs {
+                master_acquired_ns: acquired,
+                scale_cap: cap,
+            },
+            ..fresh(t)
+        }
+    }
+
+    const MS: u64 = 1_000_000;
+
+    #[test]
+    fn the_patient_side_holds_on_an_old_master_sample_and_latches_on_a_long_silence() {
+        let mut w = Watchdog::new(&patient());
+        // No sample from the console yet, or no measured cap: held, never latched.
+        let (s, _) = w.step(&linked(MS, None, 0.8), MS);
+        assert_eq!((s.motion_permitted, s.hold, s.estop_latched), (0, 1, 0));
+        assert_eq!(s.hold_reason, reason::LINK_LATE);
+        let (s, _) = w.step(&linked(2 * MS, Some(MS), 0.0), 2 * MS);
+        assert_eq!((s.motion_permitted, s.hold), (0, 1));
+        // A 20 ms old sample and a cap: permitted.
+        let t = 100 * MS;
+        let (s, _) = w.step(&linked(t, Some(t - 20 * MS), 0.8), t);
+        assert_eq!((s.motion_permitted, s.hold, s.estop_latched), (1, 0, 0));
+        // The link goes quiet: the newest sample ages. At 50 ms still permitted, above: hold.
+        let last = t - 20 * MS;
+        let (s, _) = w.step(&linked(last + 50 * MS, Some(last), 0.8), last + 50 * MS);
+        assert_eq!(s.motion_permitted, 1);
+        let (s, tr) = w.step(&linked(last + 51 * MS, Some(last), 0.8), last + 51 * MS);
+        assert_eq!((s.motion_permitted, s.hold, s.estop_latched), (0, 1, 0));
+        assert_eq!(tr.hold_began, Some(reason::LINK_LATE));
+        // Above latch_after_ms: latched, LINK_LOST, the master stage named.
+        let (s, _) = w.step(&linked(last + 400 * MS, Some(last), 0.8), last + 400 * MS);
+        assert_eq!(s.estop_latched, 0, "at the limit: not yet");
+        let (s, tr) = w.step(&linked(last + 401 * MS, Some(last), 0.8), last + 401 * MS);
+        assert_eq!(s.estop_latched, 1);
+        assert_eq!(s.reason & reason::LINK_LOST, reason::LINK_LOST);
+        assert_eq!(tr.stage, Some(0));
+        // Samples flow again: a reset is accepted, and the generation moves on.
+        let t2 = last + 500 * MS;
+        let o = linked(t2, Some(t2 - 20 * MS), 0.8);
+        let g = s.generation;
+        assert_eq!(
+            w.command(&cmd(command::RESET, 0.0, 1, 1), &o, t2).code(),
+            AckCode::ResetDone
+        );
+        let (s, _) = w.step(&o, t2);
+        assert_eq!((s.estop_latched, s.motion_permitted), (0, 1));
+        assert!(s.generation > g);
+    }
+
+    #[test]
+    fn a_reset_is_refused_while_the_link_is_still_silent() {
+        let mut w = Watchdog::new(&patient());
+        let t = 100 * MS;
+        w.step(&linked(t, Some(t - 20 * MS), 0.8), t);
+        let o = linked(t + 500 * MS, Some(t - 20 * MS), 0.8);
+        let (s, _) = w.step(&o, t + 500 * MS);
+        assert_eq!(s.estop_latched, 1);
+        assert!(
+            w.command(&cmd(command::RESET, 0.0, 1, 1), &o, t + 500 * MS)
+                .code()
+                != AckCode::ResetDone
+        );
+        assert_eq!(w.step(&o, t + 501 * MS).0.estop_latched, 1);
+    }
+
+    #[test]
+    fn the_scale_in_force_is_capped_by_the_link_both_ways_and_the_cap_is_shown() {
+        let c = patient();
+        let mut w = Watchdog::new(&c);
+        let t = 100 * MS;
+        // No request: the configured scale, under a cap above it.
+        let (s, _) = w.step(&linked(t, Some(t - MS), 0.9), t);
+        assert_eq!(s.motion_scale, c.teleop.motion_scale);
+        assert_eq!(s.scale_cap, 0.9);
+        // A cap below it: the cap.
+        let (s, _) = w.step(&linked(t + MS, Some(t), 0.3), t + MS);
+        assert_eq!(s.motion_scale, 0.3);
+        // A console asks for 0.8: capped at 0.3 while the link is slow, 0.8 once it is not.
+        assert!(
+            w.command(&cmd(command::SCALE, 0.8, 1, 1), &fresh(t), t)
+                .code()
+                .accepted()
+        );
+        let (s, _) = w.step(&linked(t + 2 * MS, Some(t + MS), 0.3), t + 2 * MS);
+        assert_eq!(s.motion_scale, 0.3);
+        let (s, _) = w.step(&linked(t + 3 * MS, Some(t + 2 * MS), 1.5), t + 3 * MS);
+        assert_eq!(s.motion_scale, 0.8);
+        // One host: no cap, the old meaning (0 = keep the configured scale).
+        let mut local = Watchdog::new(&cfg());
+        let (s, _) = local.step(&linked(t, None, 0.0), t);
+        assert_eq!(
+            (s.motion_scale, s.scale_cap, s.motion_permitted),
+            (0.0, 0.0, 1)
+        );
     }
 }

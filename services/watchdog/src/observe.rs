@@ -90,6 +90,8 @@ pub struct Seen<'a> {
     pub engaged: bool,
     /// The camera pedal is pressed in the newest master sample (a valid arm).
     pub camera_pedal: bool,
+    /// The network tier's inputs (patient side of a two-host run).
+    pub network: crate::NetworkObs,
 }
 
 /// Builds the [`Observation`] the watchdog decides on (module docs).
@@ -126,6 +128,7 @@ impl Observer {
         self.obs.last_output_ns = seen.stage_stamp_ns;
         self.obs.engaged = seen.engaged;
         self.obs.camera_pedal = seen.camera_pedal;
+        self.obs.network = seen.network;
         if let Some(fb) = seen.feedback {
             let mut cause = None;
             let mut late = false;

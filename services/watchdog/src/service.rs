@@ -23,8 +23,8 @@ use microhand_runtime::{
 };
 use microhand_types::config::Config;
 use microhand_types::sample::{
-    CommandAck, FeedbackSample, JointSample, MasterSample, MotorSample, SafetySample, TargetSample,
-    UserCommand, flags, reason, stage,
+    CommandAck, FeedbackSample, JointSample, MasterSample, MotorSample, NetworkStatus,
+    SafetySample, TargetSample, UserCommand, flags, reason, stage,
 };
 use microhand_types::time::MonitorClock;
 use std::sync::Arc;
@@ -55,6 +55,8 @@ pub struct WatchdogSide {
     pub n_commands: usize,
     /// The newest node scan.
     pub nodes: Option<NodeScan>,
+    /// Patient side of a two-host run: the bridge's newest link report.
+    pub network: Latest<NetworkStatus>,
 }
 
 impl Default for WatchdogSide {
@@ -68,6 +70,7 @@ impl Default for WatchdogSide {
             commands: [UserCommand::default(); MAX_COMMANDS],
             n_commands: 0,
             nodes: None,
+            network: Latest::default(),
         }
     }
 }
@@ -116,6 +119,8 @@ pub struct WatchdogService {
     feedback_seen: u64,
     drive_fault_logged: bool,
     next_counters_ns: u64,
+    /// The patient side of a two-host run (the network tier applies).
+    patient: bool,
 }
 
 /// Period of the [`Event::SafetyCounters`] line in the event log, ns.
@@ -155,6 +160,7 @@ impl WatchdogService {
             feedback_seen: 0,
             drive_fault_logged: false,
             next_counters_ns: 0,
+            patient: cfg.network.role == microhand_types::config::NetworkRole::Patient,
         }
     }
 }
@@ -221,7 +227,9 @@ impl Stage for WatchdogService {
                 .map(|s| s.header.t_stage_ns[stage::EGRESS])),
         ];
         if let Some(m) = side.master.get() {
-            self.anchor = Some(m.header.t_acquire_ns).filter(|t| *t > 0 && *t <= wall);
+            // The master's publish stamp: its cycle's phase on this host (a bridged sample's
+            // acquisition time is the console's).
+            self.anchor = Some(m.header.t_stage_ns[stage::MASTER]).filter(|t| *t > 0 && *t <= wall);
         }
         let feedback = (side.feedback.received != self.feedback_seen)
             .then(|| side.feedback.get())
@@ -235,6 +243,15 @@ impl Stage for WatchdogService {
                 .target
                 .get()
                 .is_some_and(|t| t.arms.iter().any(|a| a.flags & flags::ENGAGED != 0)),
+            network: crate::NetworkObs {
+                master_acquired_ns: side
+                    .master
+                    .get()
+                    .map(|m| m.header.t_acquire_ns)
+                    .filter(|t| *t > 0)
+                    .map(|t| self.clock.at(t.min(wall))),
+                scale_cap: side.network.get().map_or(0.0, |n| n.max_stable_scale),
+            },
             camera_pedal: side.master.get().is_some_and(|m| {
                 m.arms.iter().any(|a| {
                     a.flags & (flags::VALID | flags::CAMERA_PEDAL)
@@ -403,6 +420,7 @@ pub struct WatchdogIo<T: Transport> {
     safety: T::Outlet<SafetySample>,
     /// One acknowledgement per command handled; the consoles poll it (no wake-up to send).
     acks: T::Outlet<CommandAck>,
+    network: Option<T::Inlet<NetworkStatus>>,
     scan: Option<Arc<AtomicU32>>,
     stop: Arc<AtomicBool>,
     stepped: bool,
@@ -441,7 +459,7 @@ fn spawn_node_scanner(prefix: String, stop: Arc<AtomicBool>) -> Result<Arc<Atomi
 }
 
 impl<T: Transport> Io<T, WatchdogService> for WatchdogIo<T> {
-    fn open(t: &mut T, _stage: &WatchdogService) -> Result<Self, IoError> {
+    fn open(t: &mut T, stage: &WatchdogService) -> Result<Self, IoError> {
         let stop = Arc::new(AtomicBool::new(false));
         let scan = match t.node_prefix() {
             Some(p) => Some(spawn_node_scanner(p.to_string(), Arc::clone(&stop))?),
@@ -456,6 +474,11 @@ impl<T: Transport> Io<T, WatchdogService> for WatchdogIo<T> {
             commands: t.inlet(&Topic::of::<UserCommand>(), false)?,
             safety: t.outlet(&Topic::of::<SafetySample>())?,
             acks: t.outlet(&Topic::of::<CommandAck>())?,
+            network: if stage.patient {
+                Some(t.inlet(&Topic::of::<NetworkStatus>(), false)?)
+            } else {
+                None
+            },
             scan,
             stop,
             stepped: false,
@@ -468,6 +491,9 @@ impl<T: Transport> Io<T, WatchdogService> for WatchdogIo<T> {
         fresh |= side.joints.take(&mut self.joints, now_ns);
         fresh |= side.motors.take(&mut self.motors, now_ns);
         fresh |= side.feedback.take(&mut self.feedback, now_ns);
+        if let Some(n) = &mut self.network {
+            fresh |= side.network.take(n, now_ns);
+        }
         if self.stepped {
             side.n_commands = 0;
             self.stepped = false;

@@ -1,0 +1,522 @@
+//! Two hosts: the surgeon's console in one network namespace, the patient side in another,
+//! joined by a veth pair, with `microhand link` (the user-space link emulator: this kernel has
+//! no netem) on the path adding delay and loss. Each side is `microhand up --role ...` over its
+//! own iceoryx2 prefix; only zenoh crosses between them.
+//!
+//! The namespaces, the veth pair and the addresses (10.99.0.0/30, only inside the namespaces)
+//! are the test's own and are removed when it ends. Needs root and `ip` (iproute2): without
+//! them the test fails, it never passes silently. One test at a time (the pipeline lock): the
+//! patient side is a whole pipeline.
+
+// Integration tests report failures by panicking.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+
+use microhand_testkit::{Proc, TestEnv, pipeline_lock};
+use microhand_types::config::Config;
+use microhand_types::ipc::{self, Reader};
+use microhand_types::sample::{
+    ARMS, JointSample, NetworkStatus, SafetySample, TargetSample, flags, reason,
+};
+use std::path::Path;
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+const CONSOLE_ADDR: &str = "10.99.0.1";
+const PATIENT_ADDR: &str = "10.99.0.2";
+/// The console's bridge sends here (the link emulator, on the console's host).
+const LINK_PORT: u16 = 7500;
+/// The link emulator sends to the patient from here.
+const LINK_OUT_PORT: u16 = 7501;
+/// The patient side's bridge listens here.
+const PATIENT_PORT: u16 = 7447;
+const DELAY_MS: f64 = 20.0;
+const MAX_AGE_MS: u32 = 60;
+const LATCH_MS: u32 = 400;
+
+fn ip(args: &[&str]) {
+    let out = Command::new("ip")
+        .args(args)
+        .output()
+        .unwrap_or_else(|e| panic!("`ip` (iproute2) is needed: {e}"));
+    assert!(
+        out.status.success(),
+        "ip {}: {}{}",
+        args.join(" "),
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// Two network namespaces joined by a veth pair; removed on drop.
+struct Hosts {
+    console: String,
+    patient: String,
+}
+
+impl Hosts {
+    fn new() -> Self {
+        let id = std::process::id();
+        let h = Self {
+            console: format!("mhc{id}"),
+            patient: format!("mhp{id}"),
+        };
+        let (vc, vp) = (format!("vc{id}"), format!("vp{id}"));
+        ip(&["netns", "add", &h.console]);
+        ip(&["netns", "add", &h.patient]);
+        ip(&["link", "add", &vc, "type", "veth", "peer", "name", &vp]);
+        ip(&["link", "set", &vc, "netns", &h.console]);
+        ip(&["link", "set", &vp, "netns", &h.patient]);
+        for (ns, dev, addr) in [
+            (&h.console, &vc, CONSOLE_ADDR),
+            (&h.patient, &vp, PATIENT_ADDR),
+        ] {
+            ip(&["-n", ns, "addr", "add", &format!("{addr}/30"), "dev", dev]);
+            ip(&["-n", ns, "link", "set", dev, "up"]);
+            ip(&["-n", ns, "link", "set", "lo", "up"]);
+        }
+        h
+    }
+
+    /// `microhand ARGS` inside namespace `ns`.
+    fn microhand(ns: &str, args: &[&str]) -> Command {
+        let mut c = Command::new("ip");
+        c.args(["netns", "exec", ns, env!("CARGO_BIN_EXE_microhand")])
+            .args(args)
+            .env("RUST_LOG", "info");
+        c
+    }
+}
+
+impl Drop for Hosts {
+    fn drop(&mut self) {
+        // Deleting a namespace deletes its end of the veth pair, and so the pair.
+        for ns in [&self.console, &self.patient] {
+            let _ = Command::new("ip").args(["netns", "del", ns]).status();
+        }
+    }
+}
+
+fn link(h: &Hosts, extra: &[&str]) -> Proc {
+    let a = format!("{CONSOLE_ADDR}:{LINK_PORT}");
+    let b = format!("{CONSOLE_ADDR}:{LINK_OUT_PORT}");
+    let to = format!("{PATIENT_ADDR}:{PATIENT_PORT}");
+    let mut args = vec!["link", "--listen-a", &a, "--listen-b", &b, "--to", &to];
+    args.extend_from_slice(extra);
+    let mut p = Proc::spawn(Hosts::microhand(&h.console, &args), None);
+    p.wait_for_stdout("microhand-ready", Duration::from_secs(20));
+    p
+}
+
+fn up(ns: &str, t: &TestEnv, config: &Path, role: &str, peer: &str) -> Proc {
+    let run = t.path("run");
+    let mut p = Proc::spawn(
+        Hosts::microhand(
+            ns,
+            &[
+                "up",
+                "--config",
+                config.to_str().unwrap(),
+                "--prefix",
+                &t.prefix,
+                "--run-dir",
+                run.to_str().unwrap(),
+                "--role",
+                role,
+                "--peer",
+                peer,
+                "--host-check-s",
+                "0",
+            ],
+        ),
+        None,
+    );
+    p.wait_for_stdout("microhand-ready", Duration::from_secs(90));
+    p
+}
+
+fn stop(mut p: Proc) -> String {
+    p.signal(libc::SIGTERM);
+    let st = p.wait(Duration::from_secs(30));
+    if !st.success() {
+        p.fail("did not exit cleanly");
+    }
+    format!("{}{}", p.stdout(), p.stderr())
+}
+
+/// What the test sees of the patient side (through its own subscribers, in shared memory).
+struct Patient {
+    _node: iceoryx2::prelude::Node<ipc::Svc>,
+    safety: Reader<SafetySample>,
+    network: Reader<NetworkStatus>,
+    targets: Reader<TargetSample>,
+    joints: Reader<JointSample>,
+    trace: Vec<(f64, SafetySample)>,
+    all_joints: Vec<JointSample>,
+    all_targets: Vec<TargetSample>,
+    last_network: Option<NetworkStatus>,
+    start: Instant,
+}
+
+impl Patient {
+    fn new(prefix: &str) -> Self {
+        let node = ipc::node(prefix, "test-observer").unwrap();
+        Self {
+            safety: Reader::open(&node, prefix, &ipc::SAFETY, None).unwrap(),
+            network: Reader::open(&node, prefix, &ipc::NETWORK, None).unwrap(),
+            targets: Reader::open(&node, prefix, &ipc::TARGET, None).unwrap(),
+            joints: Reader::open(&node, prefix, &ipc::JOINTS, None).unwrap(),
+            _node: node,
+            trace: Vec::new(),
+            all_joints: Vec::new(),
+            all_targets: Vec::new(),
+            last_network: None,
+            start: Instant::now(),
+        }
+    }
+
+    /// Drains every subscriber once.
+    fn poll(&mut self) {
+        let t = self.start.elapsed().as_secs_f64();
+        while let Ok(Some(s)) = self.safety.receive() {
+            self.trace.push((t, s));
+        }
+        while let Ok(Some(n)) = self.network.receive() {
+            self.last_network = Some(n);
+        }
+        while let Ok(Some(s)) = self.targets.receive() {
+            self.all_targets.push(s);
+        }
+        while let Ok(Some(s)) = self.joints.receive() {
+            self.all_joints.push(s);
+        }
+    }
+
+    /// Polls until `cond` holds for the newest safety sample (and returns the time it did), or
+    /// fails after `timeout`.
+    fn until(&mut self, what: &str, timeout: Duration, cond: impl Fn(&Self) -> bool) -> f64 {
+        let end = Instant::now() + timeout;
+        while Instant::now() < end {
+            self.poll();
+            if cond(self) {
+                return self.start.elapsed().as_secs_f64();
+            }
+            std::thread::sleep(Duration::from_micros(500));
+        }
+        panic!(
+            "{what}: not within {timeout:?}; newest safety {:?}, network {:?}",
+            self.trace.last(),
+            self.last_network
+        )
+    }
+
+    fn safety(&self) -> Option<&SafetySample> {
+        self.trace.last().map(|(_, s)| s)
+    }
+
+    fn engaged(&self) -> bool {
+        self.all_targets
+            .last()
+            .is_some_and(|t| t.arms.iter().any(|a| a.flags & flags::ENGAGED != 0))
+    }
+
+    /// Polls for `secs`.
+    fn watch(&mut self, secs: f64) {
+        let end = Instant::now() + Duration::from_secs_f64(secs);
+        while Instant::now() < end {
+            self.poll();
+            std::thread::sleep(Duration::from_micros(500));
+        }
+    }
+}
+
+fn config(t: &TestEnv) -> std::path::PathBuf {
+    t.config_with("tele.toml", |r| {
+        // The local tiers as the other pipeline tests have them on this shared VM.
+        r.watchdog.stage_timeout_us = 50_000;
+        r.watchdog.latch_after_ms = 500;
+        r.can.permit_max_age_cycles = 50;
+        r.drive_sim.sync_timeout_cycles = 600;
+        r.network.max_sample_age_ms = MAX_AGE_MS;
+        r.network.latch_after_ms = LATCH_MS;
+        r.network.session_key = format!("microhand/{}", t.prefix);
+    })
+}
+
+/// `microhand stability --t1 T1 --t2 T2 --json`'s largest stable Kp.
+fn stability_max_kp(config: &Path, t1: f64, t2: f64) -> f64 {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_microhand"));
+    c.args(["stability", "--config", config.to_str().unwrap(), "--json"])
+        .args(["--t1", &t1.to_string(), "--t2", &t2.to_string()]);
+    let (_, out, err) = microhand_testkit::run(c, None, Duration::from_secs(60));
+    let v: serde_json::Value =
+        serde_json::from_str(out.trim()).unwrap_or_else(|e| panic!("{e}: {out}{err}"));
+    v["max_stable_kp"].as_f64().unwrap()
+}
+
+/// Largest per-cycle step of the commanded joints over consecutive cycles (both arms).
+fn max_step_ratio(cfg: &Config, js: &[JointSample]) -> f64 {
+    let dt = f64::from(cfg.pipeline.cycle_period_us) * 1e-6;
+    let v = cfg.slave_ik.rotary_velocity_limit_rad_s;
+    let lim = [
+        v[0] * dt,
+        v[1] * dt,
+        cfg.slave_ik.insertion_velocity_limit_m_s * dt,
+        v[2] * dt,
+        v[3] * dt,
+        v[4] * dt,
+    ];
+    let mut worst: f64 = 0.0;
+    for w in js.windows(2) {
+        if w[1].header.seq != w[0].header.seq + 1 {
+            continue;
+        }
+        for arm in 0..ARMS {
+            let (a, b) = (&w[0].arms[arm], &w[1].arms[arm]);
+            if a.flags & flags::VALID == 0 || b.flags & flags::VALID == 0 {
+                continue;
+            }
+            for j in 0..6 {
+                worst = worst.max((b.q[j] - a.q[j]).abs() / lim[j]);
+            }
+        }
+    }
+    worst
+}
+
+/// The washer task across a 20 ms link: the delay measured within 1 ms, the scale cap equal to
+/// `microhand stability`'s for the measured delays; cutting the link holds within
+/// `max_sample_age_ms` and latches after `latch_after_ms`; restored, the operator's reset from
+/// the console (across the link) and a fresh engagement resume with no jump.
+#[test]
+fn the_console_and_the_patient_side_across_a_delayed_link_hold_latch_and_resume() {
+    let _g = pipeline_lock();
+    let tc = TestEnv::new("teleconsole");
+    let tp = TestEnv::new("telepatient");
+    let cfg_path = config(&tp);
+    let cfg = Config::load(Some(&cfg_path)).unwrap();
+    let hosts = Hosts::new();
+    let delay = DELAY_MS.to_string();
+    let link_p = link(&hosts, &["--delay-ms", &delay]);
+    let patient = up(
+        &hosts.patient,
+        &tp,
+        &cfg_path,
+        "patient",
+        &format!("udp/{PATIENT_ADDR}:{PATIENT_PORT}"),
+    );
+    let mut obs = Patient::new(&tp.prefix);
+    let console = up(
+        &hosts.console,
+        &tc,
+        &cfg_path,
+        "console",
+        &format!("udp/{CONSOLE_ADDR}:{LINK_PORT}"),
+    );
+
+    // 1. The console's washer task reaches the patient side: permitted and engaged.
+    obs.until(
+        "motion permitted and engaged",
+        Duration::from_secs(40),
+        |o| o.safety().is_some_and(|s| s.motion_permitted == 1) && o.engaged(),
+    );
+    obs.watch(8.0);
+    let n = obs.last_network.unwrap();
+    let delay_ms = n.master_delay_ns as f64 * 1e-6;
+    assert!(
+        (delay_ms - DELAY_MS).abs() <= 1.0,
+        "measured one-way delay {delay_ms:.3} ms for {DELAY_MS} ms added: {n:?}"
+    );
+    assert!(
+        n.round_trip_ns as f64 * 1e-6 >= 2.0 * DELAY_MS,
+        "round trip {} ns",
+        n.round_trip_ns
+    );
+    assert!(
+        n.t1_s >= DELAY_MS * 1e-3 && n.t1_s <= DELAY_MS * 1e-3 + 2e-3,
+        "{n:?}"
+    );
+    let want = stability_max_kp(&cfg_path, n.t1_s, n.t2_s);
+    println!(
+        "link of {DELAY_MS} ms each way: master delay {delay_ms:.3} ms, round trip {:.3} ms (max {:.3}), jitter {:.3} ms; T1 = T2 = {} ms, scale cap {:.4} (stability: {want:.4})",
+        n.round_trip_ns as f64 * 1e-6,
+        n.round_trip_max_ns as f64 * 1e-6,
+        n.jitter_ns as f64 * 1e-6,
+        n.t1_s * 1e3,
+        n.max_stable_scale
+    );
+    assert!(
+        (n.max_stable_scale - want).abs() <= 1e-9 * want,
+        "cap {} where `microhand stability --t1 {} --t2 {}` gives {want}",
+        n.max_stable_scale,
+        n.t1_s,
+        n.t2_s
+    );
+    let s = *obs.safety().unwrap();
+    assert_eq!(s.scale_cap, n.max_stable_scale, "the operator sees the cap");
+    let kp = obs.all_targets.last().unwrap().motion_scale;
+    assert!(
+        kp <= want + 1e-12,
+        "scale in force {kp} above the cap {want}"
+    );
+    let engaged = obs
+        .all_targets
+        .iter()
+        .filter(|t| t.arms.iter().any(|a| a.flags & flags::ENGAGED != 0))
+        .count();
+    assert!(engaged > 5_000, "engaged only {engaged} cycles");
+
+    // 2. Cut: a hold within max_sample_age_ms, a latch after latch_after_ms.
+    obs.poll();
+    let holds_before = obs.safety().unwrap().holds;
+    let t_cut = obs.start.elapsed().as_secs_f64();
+    link_p.signal(libc::SIGUSR1);
+    let t_hold = obs.until("hold after the cut", Duration::from_secs(5), |o| {
+        o.safety()
+            .is_some_and(|s| s.hold == 1 && s.hold_reason & reason::LINK_LATE != 0)
+    });
+    let t_latch = obs.until("latch after the cut", Duration::from_secs(5), |o| {
+        o.safety()
+            .is_some_and(|s| s.estop_latched == 1 && s.reason & reason::LINK_LOST != 0)
+    });
+    let (hold_ms, latch_ms) = ((t_hold - t_cut) * 1e3, (t_latch - t_cut) * 1e3);
+    println!("cut: hold after {hold_ms:.1} ms, latch after {latch_ms:.1} ms");
+    // The newest sample was already ~20 ms old at the cut; the test's own polling adds < 1 ms.
+    assert!(
+        hold_ms <= f64::from(MAX_AGE_MS) + 5.0,
+        "hold {hold_ms:.1} ms after the cut"
+    );
+    assert!(
+        latch_ms >= f64::from(LATCH_MS) - DELAY_MS - 5.0 && latch_ms <= f64::from(LATCH_MS) + 20.0,
+        "latch {latch_ms:.1} ms after the cut"
+    );
+    assert!(obs.safety().unwrap().holds > holds_before);
+
+    // 3. Restored: the operator resets from the console (the command crosses the link, its
+    //    acknowledgement comes back) and the synthetic hand engages again; no jump anywhere.
+    link_p.signal(libc::SIGUSR2);
+    let reset = || {
+        let (st, out, err) = microhand_testkit::run(
+            Hosts::microhand(
+                &hosts.console,
+                &[
+                    "cmd",
+                    "--config",
+                    cfg_path.to_str().unwrap(),
+                    "--prefix",
+                    &tc.prefix,
+                    "reset",
+                ],
+            ),
+            None,
+            Duration::from_secs(20),
+        );
+        (st.success(), format!("{out}{err}"))
+    };
+    // The cause (no usable sample) persists until samples flow again: a reset is refused until
+    // then.
+    let mut tries = Vec::new();
+    let t0 = Instant::now();
+    loop {
+        let (ok, out) = reset();
+        tries.push(out);
+        if ok || t0.elapsed() > Duration::from_secs(15) {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    assert!(
+        tries.last().unwrap().contains("accepted") || tries.last().unwrap().contains("reset"),
+        "reset from the console: {tries:?}"
+    );
+    let resumed_from = obs.all_joints.len();
+    obs.until(
+        "engaged again after the reset",
+        Duration::from_secs(30),
+        |o| {
+            o.safety()
+                .is_some_and(|s| s.motion_permitted == 1 && s.estop_latched == 0)
+                && o.engaged()
+        },
+    );
+    obs.watch(3.0);
+    let ratio = max_step_ratio(&cfg, &obs.all_joints);
+    assert!(
+        ratio <= 1.0001,
+        "a commanded joint stepped {ratio:.3} x its velocity limit in a cycle"
+    );
+    assert!(obs.all_joints.len() > resumed_from + 2_000);
+
+    let c_out = stop(console);
+    let p_out = stop(patient);
+    let l_out = stop(link_p);
+    println!("link: {l_out}");
+    assert!(p_out.contains("link_lost"), "{p_out}");
+    assert!(c_out.contains("bridge"), "{c_out}");
+    drop(obs);
+    tc.assert_no_ipc_left();
+    tp.assert_no_ipc_left();
+}
+
+/// 5 % of the datagrams lost each way: the link report counts the missing samples, the slave
+/// never latches and never jumps.
+#[test]
+fn five_percent_loss_holds_at_worst_never_latches_never_jumps() {
+    let _g = pipeline_lock();
+    let tc = TestEnv::new("lossconsole");
+    let tp = TestEnv::new("losspatient");
+    let cfg_path = config(&tp);
+    let cfg = Config::load(Some(&cfg_path)).unwrap();
+    let hosts = Hosts::new();
+    let link_p = link(
+        &hosts,
+        &["--delay-ms", "5", "--loss", "0.05", "--seed", "3"],
+    );
+    let patient = up(
+        &hosts.patient,
+        &tp,
+        &cfg_path,
+        "patient",
+        &format!("udp/{PATIENT_ADDR}:{PATIENT_PORT}"),
+    );
+    let mut obs = Patient::new(&tp.prefix);
+    let console = up(
+        &hosts.console,
+        &tc,
+        &cfg_path,
+        "console",
+        &format!("udp/{CONSOLE_ADDR}:{LINK_PORT}"),
+    );
+    obs.until(
+        "motion permitted and engaged",
+        Duration::from_secs(40),
+        |o| o.safety().is_some_and(|s| s.motion_permitted == 1) && o.engaged(),
+    );
+    let holds_before = obs.safety().unwrap().holds;
+    obs.watch(10.0);
+    let s = *obs.safety().unwrap();
+    let n = obs.last_network.unwrap();
+    println!(
+        "5 % loss: {} master samples missing of {} frames, {} holds during the 10 s",
+        n.samples_missing,
+        n.frames_received,
+        s.holds - holds_before
+    );
+    assert_eq!(s.latches, 0, "latched under 5 % loss: {s:?}");
+    assert!(
+        obs.trace.iter().all(|(_, s)| s.estop_latched == 0),
+        "latched at some point"
+    );
+    let missing = n.samples_missing as f64 / (n.frames_received + n.samples_missing) as f64;
+    assert!(
+        (0.02..0.10).contains(&missing),
+        "missing share {missing:.3} for 5 % loss: {n:?}"
+    );
+    let ratio = max_step_ratio(&cfg, &obs.all_joints);
+    assert!(ratio <= 1.0001, "a joint stepped {ratio:.3} x its limit");
+    stop(console);
+    stop(patient);
+    stop(link_p);
+    drop(obs);
+    tc.assert_no_ipc_left();
+    tp.assert_no_ipc_left();
+}

@@ -279,7 +279,7 @@ fn up_record_writes_every_topic_of_the_running_pipeline() {
         v["schemas"]["/master/left"],
         "microhand::MasterArmMessage::v1"
     );
-    assert_eq!(v["schemas"]["/safety"], "microhand::SafetySample::v3");
+    assert_eq!(v["schemas"]["/safety"], "microhand::SafetySample::v4");
 
     // The determinism check: the recorded inputs through the stages again, bit for bit.
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_microhand"));

@@ -15,7 +15,8 @@ use microhand_testkit::{Proc, TestEnv, pipeline_lock};
 use microhand_types::config::Config;
 use microhand_types::ipc::{self, Reader};
 use microhand_types::sample::{
-    ARMS, JointSample, NetworkStatus, SafetySample, TargetSample, flags, reason,
+    ARMS, DRIVES_PER_ARM, FeedbackSample, JointSample, NetworkStatus, SafetySample, TargetSample,
+    flags, reason,
 };
 use std::path::Path;
 use std::process::Command;
@@ -150,6 +151,8 @@ struct Patient {
     network: Reader<NetworkStatus>,
     targets: Reader<TargetSample>,
     joints: Reader<JointSample>,
+    feedback: Reader<FeedbackSample>,
+    all_feedback: Vec<FeedbackSample>,
     trace: Vec<(f64, SafetySample)>,
     all_joints: Vec<JointSample>,
     all_targets: Vec<TargetSample>,
@@ -165,6 +168,8 @@ impl Patient {
             network: Reader::open(&node, prefix, &ipc::NETWORK, None).unwrap(),
             targets: Reader::open(&node, prefix, &ipc::TARGET, None).unwrap(),
             joints: Reader::open(&node, prefix, &ipc::JOINTS, None).unwrap(),
+            feedback: Reader::open_recorder(&node, prefix, &ipc::FEEDBACK, None).unwrap(),
+            all_feedback: Vec::new(),
             _node: node,
             trace: Vec::new(),
             all_joints: Vec::new(),
@@ -188,6 +193,9 @@ impl Patient {
         }
         while let Ok(Some(s)) = self.joints.receive() {
             self.all_joints.push(s);
+        }
+        while let Ok(Some(s)) = self.feedback.receive() {
+            self.all_feedback.push(s);
         }
     }
 
@@ -251,6 +259,45 @@ fn stability_max_kp(config: &Path, t1: f64, t2: f64) -> f64 {
     let v: serde_json::Value =
         serde_json::from_str(out.trim()).unwrap_or_else(|e| panic!("{e}: {out}{err}"));
     v["max_stable_kp"].as_f64().unwrap()
+}
+
+/// Worst distance, mm, between the slave's measured tool position (drive counts -> tendon
+/// inverse -> slave FK) and the target teleop computed for the same cycle, in steady following
+/// (moving, engaged, 300 cycles after any quick stop); and how many cycles were compared.
+fn worst_tracking_mm(
+    cfg: &Config,
+    targets: &[TargetSample],
+    fb: &[FeedbackSample],
+) -> (f64, usize) {
+    let decoder = microhand_tendon::stage::FeedbackDecoder::new(cfg).unwrap();
+    let kin = microhand_slave_ik::kinematics::SlaveKinematics::new(&cfg.slave, &cfg.limits);
+    let by_seq: std::collections::HashMap<u64, &TargetSample> =
+        targets.iter().map(|s| (s.header.seq, s)).collect();
+    let (mut worst, mut compared, mut since_stop) = (0.0f64, 0usize, 0usize);
+    for f in fb {
+        since_stop = if f.quick_stop == 1 || f.moving == 0 {
+            0
+        } else {
+            since_stop + 1
+        };
+        let Some(t) = by_seq.get(&f.header.seq).filter(|_| since_stop >= 300) else {
+            continue;
+        };
+        for arm in 0..ARMS {
+            let a = &t.arms[arm];
+            if a.flags & flags::ENGAGED == 0 {
+                continue;
+            }
+            let mut c = [0i32; DRIVES_PER_ARM];
+            for k in 0..DRIVES_PER_ARM {
+                c[k] = f.drives[arm * DRIVES_PER_ARM + k].actual_counts;
+            }
+            let (q, _) = decoder.joints(&c).unwrap();
+            worst = worst.max((kin.fk(&q).p - a.pose.position()).norm() * 1e3);
+            compared += 1;
+        }
+    }
+    (worst, compared)
 }
 
 /// Largest per-cycle step of the commanded joints over consecutive cycles (both arms).
@@ -321,23 +368,27 @@ fn the_console_and_the_patient_side_across_a_delayed_link_hold_latch_and_resume(
     );
     obs.watch(8.0);
     let n = obs.last_network.unwrap();
+    // The link's one-way delay: half the least-delayed round trip of the window (NTP's
+    // estimate); the newest master sample's own delay adds its queueing on top.
+    let one_way_ms = n.round_trip_ns as f64 * 1e-6 / 2.0;
     let delay_ms = n.master_delay_ns as f64 * 1e-6;
     assert!(
-        (delay_ms - DELAY_MS).abs() <= 1.0,
-        "measured one-way delay {delay_ms:.3} ms for {DELAY_MS} ms added: {n:?}"
+        (one_way_ms - DELAY_MS).abs() <= 1.0,
+        "measured one-way delay {one_way_ms:.3} ms for {DELAY_MS} ms added: {n:?}"
     );
     assert!(
-        n.round_trip_ns as f64 * 1e-6 >= 2.0 * DELAY_MS,
-        "round trip {} ns",
-        n.round_trip_ns
+        (DELAY_MS - 1.0..=DELAY_MS + 5.0).contains(&delay_ms),
+        "newest master sample {delay_ms:.3} ms on its way: {n:?}"
     );
+    // The cap's delays: half the window's largest round trip, rounded up to a millisecond.
+    let half_max = n.round_trip_max_ns as f64 * 1e-9 / 2.0;
     assert!(
-        n.t1_s >= DELAY_MS * 1e-3 && n.t1_s <= DELAY_MS * 1e-3 + 2e-3,
+        n.t1_s >= half_max && n.t1_s <= half_max + 1e-3 && n.t1_s == n.t2_s,
         "{n:?}"
     );
     let want = stability_max_kp(&cfg_path, n.t1_s, n.t2_s);
     println!(
-        "link of {DELAY_MS} ms each way: master delay {delay_ms:.3} ms, round trip {:.3} ms (max {:.3}), jitter {:.3} ms; T1 = T2 = {} ms, scale cap {:.4} (stability: {want:.4})",
+        "link of {DELAY_MS} ms each way: one-way {one_way_ms:.3} ms, newest master sample {delay_ms:.3} ms, round trip {:.3} ms (max {:.3}), jitter {:.3} ms; T1 = T2 = {} ms, scale cap {:.4} (stability: {want:.4})",
         n.round_trip_ns as f64 * 1e-6,
         n.round_trip_max_ns as f64 * 1e-6,
         n.jitter_ns as f64 * 1e-6,
@@ -364,6 +415,10 @@ fn the_console_and_the_patient_side_across_a_delayed_link_hold_latch_and_resume(
         .filter(|t| t.arms.iter().any(|a| a.flags & flags::ENGAGED != 0))
         .count();
     assert!(engaged > 5_000, "engaged only {engaged} cycles");
+    let (worst_mm, compared) = worst_tracking_mm(&cfg, &obs.all_targets, &obs.all_feedback);
+    println!("tracking across the link: worst {worst_mm:.3} mm over {compared} arm-cycles");
+    assert!(compared > 3_000, "compared only {compared} cycles");
+    assert!(worst_mm < 1.0, "worst tracking error {worst_mm:.3} mm");
 
     // 2. Cut: a hold within max_sample_age_ms, a latch after latch_after_ms.
     obs.poll();

@@ -278,35 +278,75 @@ fn console(
     Ok(r)
 }
 
-/// Requests (T1, T2) and answers (T1, T2, cap) of the cap worker.
-type CapRequest = (f64, f64);
+/// The largest stable motion scale for symmetric delays T1 = T2 = k ms, computed off the
+/// bridge loop (each is a bisection over Llewellyn verdicts, milliseconds): every k up to
+/// `network.max_sample_age_ms` at start, in ascending order, and any other on request. A delay
+/// whose cap is not computed yet has none (0): the watchdog holds until it is, so the cap in
+/// force always belongs to the delay measured now, never to an older, shorter one.
+struct CapTable {
+    caps: std::sync::Arc<std::sync::Mutex<std::collections::BTreeMap<u64, f64>>>,
+    request: mpsc::Sender<u64>,
+}
 
-fn cap_worker(cfg: &Config) -> (mpsc::Sender<CapRequest>, mpsc::Receiver<(f64, f64, f64)>) {
-    let (req_tx, req_rx) = mpsc::channel::<CapRequest>();
-    let (ans_tx, ans_rx) = mpsc::channel();
-    let base = cfg.stability;
-    std::thread::Builder::new()
-        .name("mh-bridge-cap".into())
-        .spawn(move || {
-            while let Ok(mut q) = req_rx.recv() {
-                // Only the newest request matters.
-                while let Ok(n) = req_rx.try_recv() {
-                    q = n;
+impl CapTable {
+    fn start(cfg: &Config) -> Self {
+        let caps = std::sync::Arc::new(std::sync::Mutex::new(std::collections::BTreeMap::new()));
+        let (request, requests) = mpsc::channel::<u64>();
+        let (table, base) = (std::sync::Arc::clone(&caps), cfg.stability);
+        let eager = u64::from(cfg.network.max_sample_age_ms);
+        let spawned = std::thread::Builder::new()
+            .name("mh-bridge-cap".into())
+            .spawn(move || {
+                let compute = |k: u64| {
+                    let mut st = base;
+                    st.delay_master_to_slave_s = k as f64 * 1e-3;
+                    st.delay_slave_to_master_s = k as f64 * 1e-3;
+                    microhand_teleop::stability::max_stable_scale(&st)
+                };
+                let known = |k: u64| table.lock().map_or(true, |t| t.contains_key(&k));
+                let mut next = 1u64;
+                loop {
+                    // A requested delay first, then the next of the eager range.
+                    let k = match requests.try_recv() {
+                        Ok(k) => k,
+                        Err(mpsc::TryRecvError::Disconnected) => break,
+                        Err(mpsc::TryRecvError::Empty) => {
+                            while next <= eager && known(next) {
+                                next += 1;
+                            }
+                            if next <= eager {
+                                next
+                            } else {
+                                match requests.recv() {
+                                    Ok(k) => k,
+                                    Err(_) => break,
+                                }
+                            }
+                        }
+                    };
+                    if known(k) {
+                        continue;
+                    }
+                    let cap = compute(k);
+                    if let Ok(mut t) = table.lock() {
+                        t.insert(k, cap);
+                    }
                 }
-                let mut st = base;
-                st.delay_master_to_slave_s = q.0;
-                st.delay_slave_to_master_s = q.1;
-                let cap = microhand_teleop::stability::max_stable_scale(&st);
-                if ans_tx.send((q.0, q.1, cap)).is_err() {
-                    break;
-                }
-            }
-        })
-        .map_or_else(
-            |e| tracing::error!(error = %e, "no scale-cap worker: motion stays held"),
-            |_| (),
-        );
-    (req_tx, ans_rx)
+            });
+        if let Err(e) = spawned {
+            tracing::error!(error = %e, "no scale-cap worker: motion stays held");
+        }
+        Self { caps, request }
+    }
+
+    /// The cap for T1 = T2 = `k_ms`, or None (requested) when it is not computed yet.
+    fn get(&self, k_ms: u64) -> Option<f64> {
+        let c = self.caps.lock().ok()?.get(&k_ms).copied();
+        if c.is_none() {
+            let _ = self.request.send(k_ms);
+        }
+        c
+    }
 }
 
 fn patient(
@@ -324,14 +364,14 @@ fn patient(
     let safety = Reader::<SafetySample>::open(&node, prefix, &ipc::SAFETY, None)?;
     let feedback = Reader::<FeedbackSample>::open(&node, prefix, &ipc::FEEDBACK, None)?;
     let acks = Reader::<CommandAck>::open(&node, prefix, &ipc::COMMAND_ACK, None)?;
-    let (cap_tx, cap_rx) = cap_worker(cfg);
+    let caps = CapTable::start(cfg);
     let mut s = PatientSession::new(&cfg.network);
     let mut r = Report::default();
     let mut buf = Box::new([0u8; MAX_FRAME]);
     let probe_ns = u64::from(cfg.network.probe_period_ms) * 1_000_000;
     let mut next_probe = monotonic_ns();
     let mut next_forward = next_probe;
-    let mut asked: Option<(f64, f64)> = None;
+    let mut capped: Option<(u64, f64)> = None;
     tracing::info!(listen = %cfg.network.listen_endpoint, key = %cfg.network.session_key, "bridge (patient side) running");
     ready();
     while !stop.load(Ordering::Relaxed) {
@@ -385,22 +425,19 @@ fn patient(
             next_probe = next_probe.saturating_add(probe_ns).max(now);
             let n = s.probe(monotonic_ns(), &mut buf);
             z.put(&buf[..n], &mut r);
-            while let Ok((t1, t2, cap)) = cap_rx.try_recv() {
-                if cap != s.status(now).max_stable_scale {
+            if let Some((t1, t2)) = s.delays_for_cap() {
+                let k = (t1 * 1e3).round() as u64;
+                let cap = caps.get(k).unwrap_or(0.0);
+                s.set_cap(t1, t2, cap);
+                if capped.is_none_or(|c| c != (k, cap)) && cap > 0.0 {
                     tracing::info!(
-                        t1_ms = t1 * 1e3,
-                        t2_ms = t2 * 1e3,
+                        t1_ms = k,
+                        t2_ms = k,
                         max_stable_scale = cap,
-                        "motion scale capped for the link's delays"
+                        "motion scale capped for the link's measured delays"
                     );
                 }
-                s.set_cap(t1, t2, cap);
-            }
-            if let Some(d) = s.delays_for_cap() {
-                if asked != Some(d) {
-                    asked = Some(d);
-                    let _ = cap_tx.send(d);
-                }
+                capped = Some((k, cap));
             }
             let st = s.status(now);
             r.network = st;

@@ -19,7 +19,7 @@ use rand::{RngExt, SeedableRng};
 use std::collections::VecDeque;
 use std::net::{SocketAddr, UdpSocket};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 /// A link's parameters.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -226,16 +226,48 @@ pub fn relay(
             }
         }
         if !busy {
-            std::thread::sleep(Duration::from_micros(200));
+            // Until a socket is readable or the next datagram is due (at most 1 ms, so that a
+            // stop request is seen): the emulator adds its delay, not its polling period.
+            let next = queue
+                .iter()
+                .filter_map(|q| q.front().map(|(due, _)| *due))
+                .min()
+                .map_or(1_000_000, |due| due.saturating_sub(now()).min(1_000_000));
+            wait_readable(&[a, b], next);
         }
     }
     Ok(stats)
+}
+
+/// Blocks until one of `socks` is readable or `timeout_ns` passed (`ppoll`: nanosecond
+/// timeouts on high-resolution timers, where `poll`'s are whole milliseconds).
+fn wait_readable(socks: &[&UdpSocket], timeout_ns: u64) {
+    use std::os::fd::AsRawFd;
+    let mut fds = [libc::pollfd {
+        fd: -1,
+        events: libc::POLLIN,
+        revents: 0,
+    }; 2];
+    for (f, s) in fds.iter_mut().zip(socks) {
+        f.fd = s.as_raw_fd();
+    }
+    let ts = libc::timespec {
+        tv_sec: (timeout_ns / 1_000_000_000) as libc::time_t,
+        tv_nsec: (timeout_ns % 1_000_000_000) as libc::c_long,
+    };
+    let n = socks.len().min(fds.len()) as libc::nfds_t;
+    // SAFETY: `fds` holds `n` valid pollfd entries on descriptors the caller's sockets own for
+    // the duration of the call; `ts` is a valid timespec; no signal mask change.
+    unsafe {
+        libc::ppoll(fds.as_mut_ptr(), n, &ts, core::ptr::null());
+    }
 }
 
 #[cfg(test)]
 mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
+    use std::time::Duration;
 
     fn params(delay_ms: u64, jitter_ms: u64, loss: f64) -> LinkParams {
         LinkParams {

@@ -221,7 +221,7 @@ impl Kind {
             Kind::Joints => "microhand::JointArmMessage::v3",
             Kind::Motors => "microhand::MotorArmMessage::v2",
             Kind::Feedback => "microhand::FeedbackArmMessage::v4",
-            Kind::Safety => "microhand::SafetySample::v3",
+            Kind::Safety => "microhand::SafetySample::v4",
             Kind::Command => "microhand::UserCommand::v1",
             Kind::Status => "microhand::ProcessStatus::v1",
             Kind::CanTx | Kind::CanRx => "microhand::CanBatch::v1",

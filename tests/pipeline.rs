@@ -688,7 +688,19 @@ fn camera_pedal_pans_and_rolls_the_view_and_the_instruments_follow_it_intuitivel
     };
     let port = 40_000 + ((std::process::id() + 7) % 20_000) as u16;
     let addr = format!("127.0.0.1:{port}");
-    let p = up(&t, &["--source", "udp", &addr]);
+    // The test's own sender thread runs at normal priority beside the real-time pipeline: a
+    // stall of it beyond the 20 ms stale timeout would disengage an arm (a stale master), which
+    // is not what this test is about.
+    let p = up(
+        &t,
+        &[
+            "--source",
+            "udp",
+            &addr,
+            "--set",
+            "master_acquisition.stale_timeout_us=250000",
+        ],
+    );
     let sock = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
     let node = ipc::node(&t.prefix, "test-observer").unwrap();
     let targets = Inlet::<TargetSample>::open(&node, &t.prefix, &ipc::TARGET, None).unwrap();

@@ -23,8 +23,8 @@ pub fn run(cfg: &microhand_types::config::Config, out: &mut impl Write) -> anyho
     let n = &r.network;
     writeln!(
         out,
-        "bridge: sent {} (failed {}), received {} (unused {}, queue overflow {})",
-        r.sent, r.send_failed, r.received, r.unused, r.rx_overflow
+        "bridge: sent {} (failed {}), received {} (unused {}, queue overflow {}, missing {})",
+        r.sent, r.send_failed, r.received, r.unused, r.rx_overflow, r.missing
     )?;
     if n.round_trip_ns > 0 {
         writeln!(

@@ -92,6 +92,8 @@ pub struct Report {
     pub unused: u64,
     /// Frames dropped because the bridge loop's queue was full.
     pub rx_overflow: u64,
+    /// Console side: sample frames from the patient side that never came (sequence gaps).
+    pub missing: u64,
     /// The patient side's last link report (default on the console side).
     pub network: NetworkStatus,
 }
@@ -275,6 +277,7 @@ fn console(
         }
     }
     r.rx_overflow = z.overflow.load(Ordering::Relaxed);
+    r.missing = s.missing();
     Ok(r)
 }
 

@@ -162,3 +162,62 @@ fn bench_compares_extra_consumers_side_by_side() {
         assert!(microhand_types::ipc::list_nodes(&prefix).is_empty());
     }
 }
+
+#[test]
+fn bench_network_reports_master_to_can_across_the_link() {
+    let _g = pipeline_lock();
+    let t = TestEnv::new("benchnet");
+    let out = t.path("out");
+    let json = t.path("result.json");
+    let mut c = Command::new(env!("CARGO_BIN_EXE_microhand"));
+    c.arg("bench")
+        .args(["--network", "--link-delay-ms", "10"])
+        .args(["--duration", "3", "--segments", "1", "--prefix"])
+        .arg(&t.prefix)
+        .arg("--out")
+        .arg(&out)
+        .arg("--json")
+        .arg(&json)
+        .env("RUST_LOG", "warn");
+    let mut p = Proc::spawn(c, None);
+    p.assert_success(Duration::from_secs(240));
+    let stdout = p.stdout();
+    assert!(
+        stdout.contains("console acquisition -> patient's last CAN frame"),
+        "no network table:\n{stdout}"
+    );
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let rows = v["network"].as_array().unwrap();
+    assert_eq!(rows.len(), 1, "{v}");
+    let row = &rows[0];
+    assert_eq!(row["link_delay_ms"], 10.0);
+    // The patient side's end to end starts at the console's acquisition: it holds the link.
+    let e2e = &row["e2e"];
+    assert!(e2e["count"].as_u64().unwrap() > 1000, "{row}");
+    let p50 = e2e["p50_us"].as_f64().unwrap();
+    assert!(
+        p50 >= 9_000.0,
+        "e2e p50 {p50} µs below the 10 ms link: {row}"
+    );
+    let local = v["one_host"]["e2e"]["p50_us"].as_f64().unwrap();
+    assert!(local > 0.0 && local < p50, "{v}");
+    let a2m = row["acquire_to_patient_master"]["p50_us"].as_f64().unwrap();
+    assert!(a2m >= 9_000.0 && a2m <= p50, "{row}");
+    // The link as the patient bridge measured it (offset from the least-delayed exchange).
+    let d = row["measured_one_way_delay_median_ms"].as_f64().unwrap();
+    assert!(d >= 9.0, "measured delay {d} ms: {row}");
+    assert!(row["min_scale_cap"].as_f64().unwrap() > 0.0, "{row}");
+    assert!(out.join("network-10ms/patient/summary.json").exists());
+    assert!(out.join("one-host/summary.json").exists());
+    for prefix in [
+        format!("{}network00p", t.prefix),
+        format!("{}network00c", t.prefix),
+        format!("{}s0", t.prefix),
+    ] {
+        assert!(
+            microhand_types::ipc::list_nodes(&prefix).is_empty(),
+            "{prefix} left behind"
+        );
+    }
+}

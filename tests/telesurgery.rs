@@ -512,10 +512,19 @@ fn the_console_and_the_patient_side_across_a_delayed_link_hold_latch_and_resume(
     tp.assert_no_ipc_left();
 }
 
-/// 5 % of the datagrams lost each way: the link report counts the missing samples, the slave
-/// never latches and never jumps.
+/// Mean length of the loss bursts, datagrams (the console sends about 1.1 a millisecond): a
+/// burst longer than about 60 outlasts the age limit (60 ms less the 5 ms link) and holds; one
+/// longer than about 430 (the latch, 400 ms) has a chance of 2e-5 per burst.
+const LOSS_BURST: &str = "40";
+/// The loss test watches this long, s: about 40 bursts of each direction, a dozen of them holds.
+const LOSS_WATCH_S: f64 = 30.0;
+
+/// 5 % of the datagrams lost each way, in bursts (the Gilbert model: a congested or radio
+/// path): the link report counts the missing samples, a burst longer than the age limit holds
+/// and the hold ends by itself when young samples come again, the slave never latches (the
+/// link's silences stay below `latch_after_ms`, the holds below the hold budget) and never jumps.
 #[test]
-fn five_percent_loss_holds_at_worst_never_latches_never_jumps() {
+fn five_percent_loss_in_bursts_holds_never_latches_never_jumps() {
     let _g = pipeline_lock();
     let tc = TestEnv::new("lossconsole");
     let tp = TestEnv::new("losspatient");
@@ -524,7 +533,16 @@ fn five_percent_loss_holds_at_worst_never_latches_never_jumps() {
     let hosts = Hosts::new();
     let link_p = link(
         &hosts,
-        &["--delay-ms", "5", "--loss", "0.05", "--seed", "3"],
+        &[
+            "--delay-ms",
+            "5",
+            "--loss",
+            "0.05",
+            "--loss-burst",
+            LOSS_BURST,
+            "--seed",
+            "3",
+        ],
     );
     let patient = up(
         &hosts.patient,
@@ -547,16 +565,35 @@ fn five_percent_loss_holds_at_worst_never_latches_never_jumps() {
         |o| o.safety().is_some_and(|s| s.motion_permitted == 1) && o.engaged(),
     );
     let holds_before = obs.safety().unwrap().holds;
-    obs.watch(10.0);
+    let watch_from = obs.trace.len();
+    obs.watch(LOSS_WATCH_S);
     let s = *obs.safety().unwrap();
     let n = obs.last_network.unwrap();
     println!(
-        "5 % loss: {} master samples missing of {} frames, {} holds during the 10 s",
+        "5 % loss in bursts of {LOSS_BURST}: {} master samples missing of {} frames, {} holds \
+         during the {LOSS_WATCH_S} s (longest hold of the run {:.1} ms)",
         n.samples_missing,
         n.frames_received,
-        s.holds - holds_before
+        s.holds - holds_before,
+        s.hold_longest_us as f64 / 1e3
     );
     assert_eq!(s.latches, 0, "latched under 5 % loss: {s:?}");
+    assert!(
+        s.holds > holds_before,
+        "no hold under bursts of loss: {s:?}"
+    );
+    // Each hold is a transient: the permit comes back with no reset.
+    let watched = &obs.trace[watch_from..];
+    let first_hold = watched
+        .iter()
+        .position(|(_, s)| s.hold == 1 && s.hold_reason & reason::LINK_LATE != 0)
+        .expect("a link_late hold in the trace");
+    assert!(
+        watched[first_hold..]
+            .iter()
+            .any(|(_, s)| s.hold == 0 && s.motion_permitted == 1),
+        "the permit did not come back after the first hold"
+    );
     assert!(
         obs.trace.iter().all(|(_, s)| s.estop_latched == 0),
         "latched at some point"

@@ -79,6 +79,24 @@ pub struct BenchArgs {
     /// in-process transport runs only with 0 (nothing can attach to it).
     #[arg(long, value_delimiter = ',', default_values_t = vec![0u32])]
     pub consumers: Vec<u32>,
+    /// Split the pipeline as two hosts would (console: master and bridge; patient: the rest
+    /// and bridge), over zenoh through the link emulator on loopback, one run per
+    /// `--link-delay-ms`, beside the one-host pipeline; reports the console's acquisition to the
+    /// patient's CAN frame and the link as the patient side measured it. iceoryx2 only.
+    #[arg(long)]
+    pub network: bool,
+    /// With `--network`: the link's one-way delay each way, ms, one run per value.
+    #[arg(long, value_delimiter = ',', default_values_t = vec![0.0, 20.0])]
+    pub link_delay_ms: Vec<f64>,
+    /// With `--network`: jitter each way, ms (uniform within +- this; at most the delay).
+    #[arg(long, default_value_t = 0.0)]
+    pub link_jitter_ms: f64,
+    /// With `--network`: share of datagrams lost each way, 0..1.
+    #[arg(long, default_value_t = 0.0)]
+    pub link_loss: f64,
+    /// With `--network`: mean length of a burst of losses, datagrams (1 = independent).
+    #[arg(long, default_value_t = 1.0)]
+    pub link_loss_burst: f64,
 }
 
 /// The histograms reported, in table order: (name, label).
@@ -220,8 +238,8 @@ struct Measured {
 }
 
 /// What one segment measured.
-struct SegmentResult {
-    merged: HistogramSet,
+pub(crate) struct SegmentResult {
+    pub(crate) merged: HistogramSet,
     host: HostStat,
     cpu: Vec<(String, ProcCpu)>,
 }
@@ -283,7 +301,7 @@ fn bench_config(args: &BenchArgs) -> anyhow::Result<(Config, Vec<String>)> {
 }
 
 /// Runs one segment and returns the merged histograms of its processes.
-fn segment(
+pub(crate) fn segment(
     cfg: &Config,
     transport: TransportKind,
     consumers: u32,
@@ -368,7 +386,7 @@ fn segment(
     Ok(SegmentResult { merged, host, cpu })
 }
 
-fn quantile_us(h: &microhand_latency::Histogram, q: f64) -> f64 {
+pub(crate) fn quantile_us(h: &microhand_latency::Histogram, q: f64) -> f64 {
     if h.is_empty() {
         0.0
     } else {
@@ -376,7 +394,7 @@ fn quantile_us(h: &microhand_latency::Histogram, q: f64) -> f64 {
     }
 }
 
-fn hist_json(set: &HistogramSet, name: &str) -> Value {
+pub(crate) fn hist_json(set: &HistogramSet, name: &str) -> Value {
     let Some(h) = set.get(name) else {
         return Value::Null;
     };
@@ -661,14 +679,24 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<i32> {
         .clone()
         .unwrap_or_else(|| format!("bench{}", std::process::id()));
     let cfg = cfg.with(|r| r.pipeline.service_prefix = prefix.clone())?;
-    let out = args
-        .out
-        .clone()
-        .unwrap_or_else(|| std::env::temp_dir().join(format!("microhand-bench-{prefix}")));
+    let out = args.out.clone().unwrap_or_else(|| {
+        if args.network {
+            crate::bench_network::default_out(&prefix)
+        } else {
+            std::env::temp_dir().join(format!("microhand-bench-{prefix}"))
+        }
+    });
     std::fs::create_dir_all(&out).with_context(|| format!("output dir {}", out.display()))?;
     std::fs::write(out.join("config.toml"), toml::to_string(&cfg)?)?;
     // Held for every segment of every transport.
     let _wakeup_latency = process::hold_cpu_wakeup_latency(&cfg);
+    if args.network {
+        if args.consumers != [0] {
+            bail!("--network runs without --consumers");
+        }
+        let term = process::termination_flag()?;
+        return crate::bench_network::run(args, &cfg, &notes, &out, &term);
+    }
     let mut transports: Vec<TransportKind> = Vec::new();
     for t in &args.transports {
         if !transports.contains(t) {
@@ -895,7 +923,7 @@ fn measure(
 }
 
 /// Median of `v` (None when empty).
-fn median(v: &[f64]) -> Option<f64> {
+pub(crate) fn median(v: &[f64]) -> Option<f64> {
     let mut s = v.to_vec();
     s.sort_by(f64::total_cmp);
     let n = s.len();
@@ -994,6 +1022,11 @@ mod tests {
             transports: vec![TransportKind::Iceoryx2, TransportKind::Sockets],
             prefix: None,
             consumers: vec![0],
+            network: false,
+            link_delay_ms: vec![0.0, 20.0],
+            link_jitter_ms: 0.0,
+            link_loss: 0.0,
+            link_loss_burst: 1.0,
         };
         let (cfg, _) = bench_config(&args(1000.0, &["pipeline.wait_strategy=event"]))
             .unwrap_or_else(|e| unreachable!("{e:#}"));

@@ -17,6 +17,7 @@
 
 pub mod availability;
 pub mod bench;
+pub mod bench_network;
 pub mod bridge_cli;
 pub mod chaos;
 pub mod console;

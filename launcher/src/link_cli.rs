@@ -28,9 +28,13 @@ pub struct LinkArgs {
     /// Jitter each way, ms: uniform within +- this around the delay (at most the delay).
     #[arg(long, default_value_t = 0.0)]
     pub jitter_ms: f64,
-    /// Share of datagrams lost each way, 0..1.
+    /// Share of datagrams lost each way, 0..1 (at most 0.5 with `--loss-burst`).
     #[arg(long, default_value_t = 0.0)]
     pub loss: f64,
+    /// Mean length of a burst of losses, datagrams (1 = independent losses; above 1 the Gilbert
+    /// model: losses come in bursts of this mean length, the share stays `--loss`).
+    #[arg(long, default_value_t = 1.0)]
+    pub loss_burst: f64,
     /// Seed of the loss and jitter draws (the B to A direction uses seed + 1).
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -50,6 +54,7 @@ pub fn run(args: &LinkArgs, out: &mut impl Write) -> anyhow::Result<u8> {
         delay_ns: ns(args.delay_ms, "delay-ms")?,
         jitter_ns: ns(args.jitter_ms, "jitter-ms")?,
         loss: args.loss,
+        loss_burst: args.loss_burst,
         seed: args.seed,
     };
     let back = LinkParams {
@@ -74,13 +79,14 @@ pub fn run(args: &LinkArgs, out: &mut impl Write) -> anyhow::Result<u8> {
     )?;
     writeln!(
         out,
-        "link {} -> {} (from {}): delay {} ms, jitter {} ms, loss {}",
+        "link {} -> {} (from {}): delay {} ms, jitter {} ms, loss {} (bursts of {} on average)",
         a.local_addr()?,
         args.to,
         b.local_addr()?,
         args.delay_ms,
         args.jitter_ms,
-        args.loss
+        args.loss,
+        args.loss_burst
     )?;
     writeln!(out, "{}", microhand_runtime::process::READY_LINE)?;
     out.flush()?;

@@ -2,6 +2,9 @@
 //! not). Each datagram entering the link is dropped with probability `loss`, or delayed by
 //! `delay` plus a uniform jitter in `[-jitter, +jitter]`; a datagram never overtakes the one
 //! before it (a path, not a spray: as netem with a rate limit), so jitter shows as bunching.
+//! Losses are independent, or come in bursts (`loss_burst` > 1: the Gilbert model, netem's
+//! `loss gemodel` with no loss in the good state and every datagram lost in the bad one, which
+//! lasts `loss_burst` datagrams on average), as a congested or radio path loses them.
 //!
 //! [`LinkModel`] is the pure schedule (arrival in, release time or drop out; seeded, so a test
 //! is repeatable); [`relay`] is the process around it: a UDP relay between two sockets, one
@@ -9,7 +12,7 @@
 //!
 //! ```
 //! use microhand_bridge::link::{LinkModel, LinkParams};
-//! let p = LinkParams { delay_ns: 20_000_000, jitter_ns: 0, loss: 0.0, seed: 1 };
+//! let p = LinkParams { delay_ns: 20_000_000, jitter_ns: 0, loss: 0.0, loss_burst: 1.0, seed: 1 };
 //! let mut l = LinkModel::new(p).unwrap();
 //! assert_eq!(l.admit(1_000), Some(20_001_000));
 //! ```
@@ -28,8 +31,10 @@ pub struct LinkParams {
     pub delay_ns: u64,
     /// Jitter amplitude, ns: uniform in `[-jitter, +jitter]` around the delay (at most the delay).
     pub jitter_ns: u64,
-    /// Probability that a datagram is lost, 0..1.
+    /// Share of the datagrams lost, 0..1 (0..=0.5 with bursts).
     pub loss: f64,
+    /// Mean length of a burst of losses, datagrams (1..=100000; 1 = independent losses).
+    pub loss_burst: f64,
     /// Seed of the loss and jitter draws.
     pub seed: u64,
 }
@@ -51,6 +56,17 @@ pub enum LinkError {
     /// Loss not a probability in 0..1.
     #[error("loss {0} is not within 0..1")]
     Loss(f64),
+    /// Burst length not within 1..=100000 datagrams, or bursts with a loss above 0.5 (the good
+    /// state would have to last less than one datagram).
+    #[error(
+        "loss burst {burst} datagrams with loss {loss}: the burst must be 1..=100000 and, above 1, the loss at most 0.5"
+    )]
+    Burst {
+        /// The mean burst length.
+        burst: f64,
+        /// The loss share.
+        loss: f64,
+    },
 }
 
 /// The schedule of one direction of a link (module docs).
@@ -61,6 +77,11 @@ pub struct LinkModel {
     last_release_ns: u64,
     admitted: u64,
     dropped: u64,
+    /// Gilbert model: in the bad state (every datagram lost).
+    bad: bool,
+    /// Good -> bad and bad -> good transition probabilities per datagram.
+    to_bad: f64,
+    to_good: f64,
 }
 
 impl LinkModel {
@@ -78,18 +99,42 @@ impl LinkModel {
         if !(0.0..1.0).contains(&p.loss) {
             return Err(LinkError::Loss(p.loss));
         }
+        let b = p.loss_burst;
+        if !(1.0..=100_000.0).contains(&b) || (b > 1.0 && p.loss > 0.5) {
+            return Err(LinkError::Burst {
+                burst: b,
+                loss: p.loss,
+            });
+        }
+        // Stationary share of the bad state: to_bad / (to_bad + to_good) = loss.
+        let to_good = 1.0 / b;
+        let to_bad = p.loss * to_good / (1.0 - p.loss);
         Ok(Self {
             p,
             rng: StdRng::seed_from_u64(p.seed),
             last_release_ns: 0,
             admitted: 0,
             dropped: 0,
+            bad: false,
+            to_bad,
+            to_good,
         })
     }
 
     /// A datagram entering the link at `arrival_ns`: its release time, or None if it is lost.
     pub fn admit(&mut self, arrival_ns: u64) -> Option<u64> {
-        if self.p.loss > 0.0 && self.rng.random_bool(self.p.loss) {
+        let lost = if self.p.loss <= 0.0 {
+            false
+        } else if self.p.loss_burst > 1.0 {
+            let flip = if self.bad { self.to_good } else { self.to_bad };
+            if self.rng.random_bool(flip) {
+                self.bad = !self.bad;
+            }
+            self.bad
+        } else {
+            self.rng.random_bool(self.p.loss)
+        };
+        if lost {
             self.dropped += 1;
             return None;
         }
@@ -274,7 +319,50 @@ mod tests {
             delay_ns: delay_ms * 1_000_000,
             jitter_ns: jitter_ms * 1_000_000,
             loss,
+            loss_burst: 1.0,
             seed: 7,
+        }
+    }
+
+    /// Lengths of the runs of consecutive losses.
+    fn bursts(lost: &[bool]) -> Vec<usize> {
+        let mut out = Vec::new();
+        let mut run = 0;
+        for l in lost {
+            if *l {
+                run += 1;
+            } else if run > 0 {
+                out.push(run);
+                run = 0;
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn bursty_loss_keeps_the_share_and_lengthens_the_runs() {
+        let lost = |burst: f64| {
+            let mut l = LinkModel::new(LinkParams {
+                loss_burst: burst,
+                ..params(1, 0, 0.05)
+            })
+            .unwrap();
+            (0..400_000u64)
+                .map(|k| l.admit(k).is_none())
+                .collect::<Vec<_>>()
+        };
+        for burst in [1.0, 20.0] {
+            let v = lost(burst);
+            let share = v.iter().filter(|l| **l).count() as f64 / v.len() as f64;
+            assert!((share - 0.05).abs() < 0.01, "burst {burst}: share {share}");
+            let runs = bursts(&v);
+            let mean = runs.iter().sum::<usize>() as f64 / runs.len() as f64;
+            // Independent losses: runs of 1/(1-p) = 1.05; Gilbert: the configured mean.
+            let want = if burst > 1.0 { burst } else { 1.0 / 0.95 };
+            assert!(
+                (mean - want).abs() < 0.15 * want,
+                "burst {burst}: mean run {mean}, want {want}"
+            );
         }
     }
 
@@ -330,6 +418,18 @@ mod tests {
             LinkModel::new(params(20_000, 0, 0.0)),
             Err(LinkError::Delay(_))
         ));
+        for (burst, loss) in [(0.5, 0.05), (f64::NAN, 0.05), (2e5, 0.05), (10.0, 0.6)] {
+            assert!(
+                matches!(
+                    LinkModel::new(LinkParams {
+                        loss_burst: burst,
+                        ..params(1, 0, loss)
+                    }),
+                    Err(LinkError::Burst { .. })
+                ),
+                "{burst} {loss}"
+            );
+        }
     }
 
     /// The relay on loopback: both directions pass, each datagram no earlier than the delay.

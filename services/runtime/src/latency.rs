@@ -375,8 +375,11 @@ impl Latency {
         }
         let t = &h.t_stage_ns;
         if k == stage::MASTER {
-            self.rec
-                .record_interval(self.ids.acquire_to_master, h.t_acquire_ns, t[k]);
+            // No acquisition time: a bridged master before its first usable sample.
+            if h.t_acquire_ns != 0 {
+                self.rec
+                    .record_interval(self.ids.acquire_to_master, h.t_acquire_ns, t[k]);
+            }
         } else if t[k - 1] != 0 {
             self.rec
                 .record_interval(self.ids.hops[k - 1], t[k - 1], t[k]);

@@ -367,6 +367,32 @@ fn the_console_and_the_patient_side_across_a_delayed_link_hold_latch_and_resume(
         |o| o.safety().is_some_and(|s| s.motion_permitted == 1) && o.engaged(),
     );
     obs.watch(8.0);
+    // The console host sees the patient's instruments: its bridge publishes their targets and
+    // joints there, times in the console's clock (one host clock here: offset estimate ~0).
+    {
+        let node = ipc::node(&tc.prefix, "test-console-observer").unwrap();
+        let targets = Reader::<TargetSample>::open(&node, &tc.prefix, &ipc::TARGET, None).unwrap();
+        let joints = Reader::<JointSample>::open(&node, &tc.prefix, &ipc::JOINTS, None).unwrap();
+        obs.watch(0.5);
+        let (Ok((Some(t), _)), Ok((Some(j), _))) = (targets.latest(), joints.latest()) else {
+            panic!("no target or joint sample on the console host");
+        };
+        let there = obs
+            .all_targets
+            .iter()
+            .find(|p| p.header.seq == t.header.seq)
+            .unwrap_or_else(|| panic!("console's target {} not a patient's", t.header.seq));
+        assert_eq!(there.arms, t.arms, "the target changed on its way");
+        let dt = there.header.t_stage_ns[1].abs_diff(t.header.t_stage_ns[1]);
+        assert!(dt < 2_000_000, "target time converted {dt} ns off");
+        assert!(
+            obs.all_joints
+                .iter()
+                .any(|p| p.header.seq == j.header.seq && p.arms == j.arms),
+            "console's joints {} not a patient's",
+            j.header.seq
+        );
+    }
     let n = obs.last_network.unwrap();
     // The link's one-way delay: half the least-delayed round trip of the window (NTP's
     // estimate); the newest master sample's own delay adds its queueing on top.

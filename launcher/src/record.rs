@@ -10,15 +10,15 @@
 
 use crate::console;
 use anyhow::Context;
-use microhand_recorder::capture::{Producer, Pushed, pipeline_sources};
+use microhand_recorder::capture::{Producer, Pushed, Source, pipeline_sources};
 use microhand_recorder::messages::{Kind, Sample};
 use microhand_recorder::{export, reader, writer};
 use microhand_runtime::process as shell;
-use microhand_types::config::{CanBackend, Config};
+use microhand_types::config::{CanBackend, Config, NetworkRole};
 use microhand_types::ipc::{self, Reader, Svc};
 use microhand_types::sample::{
-    CanBatch, FeedbackSample, JointSample, MasterSample, MotorSample, ProcessStatus, SafetySample,
-    TargetSample, UserCommand,
+    CanBatch, FeedbackSample, JointSample, MasterSample, MotorSample, NetworkStatus, ProcessStatus,
+    SafetySample, TargetSample, UserCommand,
 };
 use microhand_types::time::{monotonic_ns, sleep_until_ns};
 use std::io::Write;
@@ -87,6 +87,7 @@ enum Port {
     Safety(Reader<SafetySample>),
     Command(Reader<UserCommand>),
     Status(Reader<ProcessStatus>),
+    Network(Reader<NetworkStatus>),
     Can(Reader<CanBatch>),
 }
 
@@ -101,17 +102,20 @@ impl Port {
             Port::Safety(r) => r.receive()?.map(Sample::Safety),
             Port::Command(r) => r.receive()?.map(Sample::Command),
             Port::Status(r) => r.receive()?.map(Sample::Status),
+            Port::Network(r) => r.receive()?.map(Sample::Network),
             Port::Can(r) => r.receive()?.map(Sample::Can),
         })
     }
 }
 
-/// The iceoryx2 topic of each recorded source, in [`pipeline_sources`] order.
+/// The iceoryx2 topic of each recorded source, in [`pipeline_sources`] order, then the link
+/// report's on either side of a two-host run (`network`).
 fn open_ports(
     node: &iceoryx2::prelude::Node<Svc>,
     prefix: &str,
     buses: usize,
     roles: &[String],
+    network: bool,
 ) -> anyhow::Result<Vec<Port>> {
     // The deep recorder queues: a stall of this normal-priority process loses nothing that
     // a replay needs (see `TopicSpec::recorder_buffer`).
@@ -140,6 +144,14 @@ fn open_ports(
             prefix,
             &ipc::STATUS,
             Some(&ipc::status_name(r)),
+        )?));
+    }
+    if network {
+        v.push(Port::Network(Reader::open_recorder(
+            node,
+            prefix,
+            &ipc::NETWORK,
+            None,
         )?));
     }
     Ok(v)
@@ -188,9 +200,13 @@ pub fn record(args: &RecordArgs, cfg: &Config, out: &mut dyn Write) -> anyhow::R
             Vec::new()
         }
     };
-    let sources = pipeline_sources(&interfaces, &roles);
+    let network = cfg.network.role != NetworkRole::Local;
+    let mut sources = pipeline_sources(&interfaces, &roles);
+    if network {
+        sources.push(Source::new(Kind::Network, "/network"));
+    }
     let node = ipc::node(prefix, "recorder")?;
-    let ports = open_ports(&node, prefix, interfaces.len(), &roles)?;
+    let ports = open_ports(&node, prefix, interfaces.len(), &roles, network)?;
     let rc = &cfg.recorder;
     let opts = writer::WriterOptions {
         chunk_duration_ns: u64::from(rc.chunk_duration_ms) * 1_000_000,

@@ -5,13 +5,16 @@
 //!   every master sample (as the console's master stage publishes it) and every operator
 //!   command (`microhand cmd`, `microhand console`) to the patient side; answers the patient's
 //!   delay probes; publishes here what comes back: the safety state, the drives' feedback, the
-//!   commands' acknowledgements and the link report, their times converted into this clock.
+//!   instruments' targets and the slave's joints (for the console's display and a recorder on
+//!   this host), the commands' acknowledgements and the link report, their times converted
+//!   into this clock.
 //! * **Patient side** (`network.role = "patient"`): listens on `network.listen_endpoint`;
 //!   probes the link every `network.probe_period_ms`; publishes the console's master samples
 //!   that are young enough on [`ipc::REMOTE_MASTER`] (for the master stage, `source =
 //!   "bridge"`, which samples the newest each cycle on this host's clock) and its commands on
-//!   the command topic (for the watchdog); sends back the newest safety state and feedback every
-//!   millisecond, every acknowledgement, and its [`NetworkStatus`] with the motion-scale cap,
+//!   the command topic (for the watchdog); sends back every millisecond the newest safety state
+//!   and every feedback, target and joint sample since the last time, every acknowledgement,
+//!   and its [`NetworkStatus`] with the motion-scale cap,
 //!   computed for the measured delays on a worker thread (`microhand stability`'s analysis
 //!   takes milliseconds).
 //!
@@ -36,7 +39,8 @@ use microhand_bridge::wire::{self, MAX_FRAME};
 use microhand_types::config::{Config, NetworkRole};
 use microhand_types::ipc::{self, Inlet, Outlet, Reader};
 use microhand_types::sample::{
-    CommandAck, FeedbackSample, MasterSample, NetworkStatus, SafetySample, UserCommand,
+    CommandAck, FeedbackSample, JointSample, MasterSample, NetworkStatus, SafetySample,
+    TargetSample, UserCommand,
 };
 use microhand_types::time::monotonic_ns;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -48,7 +52,7 @@ use zenoh::qos::{CongestionControl, Priority};
 /// Frames queued between zenoh's receive threads and the bridge loop; more are dropped (and
 /// counted by the sessions as missing).
 pub const RX_QUEUE: usize = 4096;
-/// The patient side sends the newest safety state and feedback this often, ns.
+/// The patient side sends the newest safety state and the chain's samples this often, ns.
 pub const FORWARD_PERIOD_NS: u64 = 1_000_000;
 
 /// Why a bridge cannot run. Reaction: the process exits non-zero before it is ready (the
@@ -227,6 +231,8 @@ fn console(
     let commands = Reader::<UserCommand>::open(&node, prefix, &ipc::COMMAND, None)?;
     let safety = Outlet::<SafetySample>::open(&node, prefix, &ipc::SAFETY, None)?;
     let feedback = Outlet::<FeedbackSample>::open(&node, prefix, &ipc::FEEDBACK, None)?;
+    let targets = Outlet::<TargetSample>::open(&node, prefix, &ipc::TARGET, None)?;
+    let joints = Outlet::<JointSample>::open(&node, prefix, &ipc::JOINTS, None)?;
     let acks = Outlet::<CommandAck>::open(&node, prefix, &ipc::COMMAND_ACK, None)?;
     let network = Outlet::<NetworkStatus>::open(&node, prefix, &ipc::NETWORK, None)?;
     let mut s = ConsoleSession::new();
@@ -260,6 +266,8 @@ fn console(
                 }
                 Ok(FromPatient::Safety(x)) => safety.send(x),
                 Ok(FromPatient::Feedback(x)) => feedback.send(x),
+                Ok(FromPatient::Target(x)) => targets.send(x),
+                Ok(FromPatient::Joints(x)) => joints.send(x),
                 Ok(FromPatient::Ack(x)) => acks.send(x),
                 Ok(FromPatient::Network(x)) => {
                     r.network = x;
@@ -366,6 +374,8 @@ fn patient(
     let network = Outlet::<NetworkStatus>::open(&node, prefix, &ipc::NETWORK, None)?;
     let safety = Reader::<SafetySample>::open(&node, prefix, &ipc::SAFETY, None)?;
     let feedback = Reader::<FeedbackSample>::open(&node, prefix, &ipc::FEEDBACK, None)?;
+    let targets = Reader::<TargetSample>::open(&node, prefix, &ipc::TARGET, None)?;
+    let joints = Reader::<JointSample>::open(&node, prefix, &ipc::JOINTS, None)?;
     let acks = Reader::<CommandAck>::open(&node, prefix, &ipc::COMMAND_ACK, None)?;
     let caps = CapTable::start(cfg);
     let mut s = PatientSession::new(&cfg.network);
@@ -412,8 +422,19 @@ fn patient(
                     z.put(&buf[..n], &mut r);
                 }
             }
-            let (x, _) = feedback.latest()?;
-            if let Some(x) = x {
+            // Every cycle's sample of the chain (none skipped: a recorder on the console host
+            // sees the patient's whole run); the watchdog's 4 kHz state, the newest only.
+            while let Some(x) = feedback.receive()? {
+                if let Ok(n) = s.encode(&x, now, &mut buf) {
+                    z.put(&buf[..n], &mut r);
+                }
+            }
+            while let Some(x) = targets.receive()? {
+                if let Ok(n) = s.encode(&x, now, &mut buf) {
+                    z.put(&buf[..n], &mut r);
+                }
+            }
+            while let Some(x) = joints.receive()? {
                 if let Ok(n) = s.encode(&x, now, &mut buf) {
                     z.put(&buf[..n], &mut r);
                 }

@@ -12,7 +12,8 @@
 //! any split).
 //!
 //! The **console side** ([`ConsoleSession`]) answers the probes and takes the patient side's
-//! safety state, drive feedback, acknowledgements and link reports, converting their times into
+//! safety state, drive feedback, instrument targets, slave joints, acknowledgements and link
+//! reports, converting their times into
 //! its own clock with the offset the patient side measured (carried in its
 //! [`NetworkStatus`]), so that the console compares them with its own `CLOCK_MONOTONIC`.
 //!
@@ -45,7 +46,8 @@ use crate::wire::{self, Decoded, MAX_FRAME, SampleFrame, WireError};
 use iceoryx2::prelude::ZeroCopySend;
 use microhand_types::config::Network;
 use microhand_types::sample::{
-    CommandAck, FeedbackSample, MasterSample, NetworkStatus, STAGES, SafetySample, UserCommand,
+    CommandAck, FeedbackSample, Header, JointSample, MasterSample, NetworkStatus, STAGES,
+    SafetySample, TargetSample, UserCommand,
 };
 use serde::Serialize;
 
@@ -293,6 +295,10 @@ pub enum FromPatient {
     Safety(SafetySample),
     /// The drives' feedback.
     Feedback(FeedbackSample),
+    /// Teleop's targets (the instruments' commanded poses).
+    Target(TargetSample),
+    /// The slave IK's joints.
+    Joints(JointSample),
     /// An acknowledgement of an operator command.
     Ack(CommandAck),
     /// The link as the patient side measures it.
@@ -367,12 +373,16 @@ impl ConsoleSession {
             FromPatient::Safety(s)
         } else if tag == wire::type_tag::<FeedbackSample>() {
             let mut s: FeedbackSample = f.sample()?;
-            let th = self.theta_ns.unwrap_or(0);
-            s.header.t_acquire_ns = shift(s.header.t_acquire_ns, th);
-            for k in 0..STAGES {
-                s.header.t_stage_ns[k] = shift(s.header.t_stage_ns[k], th);
-            }
+            self.shift_header(&mut s.header);
             FromPatient::Feedback(s)
+        } else if tag == wire::type_tag::<TargetSample>() {
+            let mut s: TargetSample = f.sample()?;
+            self.shift_header(&mut s.header);
+            FromPatient::Target(s)
+        } else if tag == wire::type_tag::<JointSample>() {
+            let mut s: JointSample = f.sample()?;
+            self.shift_header(&mut s.header);
+            FromPatient::Joints(s)
         } else {
             let mut a: CommandAck = f.sample()?;
             a.t_ns = shift(a.t_ns, self.theta_ns.unwrap_or(0));
@@ -380,6 +390,15 @@ impl ConsoleSession {
         };
         self.frames.accept(f.seq)?;
         Ok(out)
+    }
+
+    /// A pipeline header's times into this clock (0, no time, stays 0).
+    fn shift_header(&self, h: &mut Header) {
+        let th = self.theta_ns.unwrap_or(0);
+        h.t_acquire_ns = shift(h.t_acquire_ns, th);
+        for k in 0..STAGES {
+            h.t_stage_ns[k] = shift(h.t_stage_ns[k], th);
+        }
     }
 }
 
@@ -534,6 +553,32 @@ mod tests {
             panic!("safety")
         };
         assert_eq!(back.t_ns, (t as i64 + MS as i64 + theta) as u64);
+        // The instruments' targets and joints cross too, every stamp converted (0 stays 0).
+        let mut tg = TargetSample::default();
+        tg.header.seq = 9;
+        tg.header.t_acquire_ns = t;
+        tg.header.t_stage_ns[1] = t + 2 * MS;
+        let k = p.encode(&tg, t + 2 * MS, &mut buf).unwrap();
+        let Ok(FromPatient::Target(back)) = c.on_frame(&buf[..k], 0) else {
+            panic!("target")
+        };
+        assert_eq!(back.header.seq, 9);
+        assert_eq!(back.header.t_acquire_ns, (t as i64 + theta) as u64);
+        assert_eq!(
+            back.header.t_stage_ns[1],
+            (t as i64 + 2 * MS as i64 + theta) as u64
+        );
+        assert_eq!(back.header.t_stage_ns[2], 0);
+        let mut js = JointSample::default();
+        js.header.t_stage_ns[2] = t + 3 * MS;
+        let k = p.encode(&js, t + 3 * MS, &mut buf).unwrap();
+        let Ok(FromPatient::Joints(back)) = c.on_frame(&buf[..k], 0) else {
+            panic!("joints")
+        };
+        assert_eq!(
+            back.header.t_stage_ns[2],
+            (t as i64 + 3 * MS as i64 + theta) as u64
+        );
     }
 
     proptest! {

@@ -41,8 +41,8 @@ use crate::RecorderError;
 use microhand_types::sample::{
     ARMS, CanBatch, DRIVES_PER_ARM, DriveFeedback, ENDOSCOPE_DRIVE0, ENDOSCOPE_DRIVES,
     EndoscopeJoints, EndoscopeMotors, FeedbackSample, Header, JointArm, JointSample, MasterArm,
-    MasterSample, MotorArm, MotorSample, ProcessStatus, SafetySample, SideSeen, TargetArm,
-    TargetSample, UserCommand, stage,
+    MasterSample, MotorArm, MotorSample, NetworkStatus, ProcessStatus, SafetySample, SideSeen,
+    TargetArm, TargetSample, UserCommand, stage,
 };
 use schemars::JsonSchema;
 use serde::de::{
@@ -156,6 +156,8 @@ pub enum Sample {
     Command(UserCommand),
     /// A process's status report.
     Status(ProcessStatus),
+    /// The telesurgery link as the patient side measures it (two-host runs).
+    Network(NetworkStatus),
     /// A sim bus's frames of one cycle (either direction).
     Can(CanBatch),
 }
@@ -179,6 +181,8 @@ pub enum Kind {
     Command,
     /// `status/<role>` topics.
     Status,
+    /// `network` topic (two-host runs: the link's delay, jitter, scale cap, losses).
+    Network,
     /// `bus/<n>/tx`: CAN egress -> drives.
     CanTx,
     /// `bus/<n>/rx`: drives -> CAN egress.
@@ -187,7 +191,7 @@ pub enum Kind {
 
 impl Kind {
     /// Every kind.
-    pub const ALL: [Kind; 10] = [
+    pub const ALL: [Kind; 11] = [
         Kind::Master,
         Kind::Target,
         Kind::Joints,
@@ -196,6 +200,7 @@ impl Kind {
         Kind::Safety,
         Kind::Command,
         Kind::Status,
+        Kind::Network,
         Kind::CanTx,
         Kind::CanRx,
     ];
@@ -224,6 +229,7 @@ impl Kind {
             Kind::Safety => "microhand::SafetySample::v4",
             Kind::Command => "microhand::UserCommand::v1",
             Kind::Status => "microhand::ProcessStatus::v1",
+            Kind::Network => "microhand::NetworkStatus::v1",
             Kind::CanTx | Kind::CanRx => "microhand::CanBatch::v1",
         }
     }
@@ -239,6 +245,7 @@ impl Kind {
             Kind::Safety => schema_for::<SafetySample>(self),
             Kind::Command => schema_for::<UserCommand>(self),
             Kind::Status => schema_for::<ProcessStatus>(self),
+            Kind::Network => schema_for::<NetworkStatus>(self),
             Kind::CanTx | Kind::CanRx => schema_for::<CanBatch>(self),
         }
     }
@@ -255,15 +262,17 @@ impl Kind {
                 | (Kind::Safety, Sample::Safety(_))
                 | (Kind::Command, Sample::Command(_))
                 | (Kind::Status, Sample::Status(_))
+                | (Kind::Network, Sample::Network(_))
                 | (Kind::CanTx | Kind::CanRx, Sample::Can(_))
         )
     }
 
     /// Whether the kind's sequence number counts the producer's cycles, so that a forward jump
     /// is a lost sample (see [`crate::capture::SeqTracker`]). Commands carry a sender's id-like
-    /// sequence and status reports are sampled every 100 ms: no loss can be told from them.
+    /// sequence and status reports are sampled every 100 ms, link reports carry no sequence:
+    /// no loss can be told from them.
     pub const fn seq_tracked(self) -> bool {
-        !matches!(self, Kind::Command | Kind::Status)
+        !matches!(self, Kind::Command | Kind::Status | Kind::Network)
     }
 }
 
@@ -288,7 +297,8 @@ fn schema_for<T: JsonSchema>(kind: Kind) -> Value {
 
 impl Sample {
     /// The sample's sequence number as the recorder tracks it: the master cycle carried in the
-    /// header, the watchdog's cycle, the command's sender sequence, the status's cycle count.
+    /// header, the watchdog's cycle, the command's sender sequence, the status's cycle count,
+    /// the link report's probe count.
     pub fn seq(&self) -> u64 {
         match self {
             Sample::Master(s) => s.header.seq,
@@ -299,6 +309,7 @@ impl Sample {
             Sample::Safety(s) => s.seq,
             Sample::Command(s) => s.seq,
             Sample::Status(s) => s.cycles,
+            Sample::Network(s) => s.probes_sent,
             Sample::Can(s) => s.header.seq,
         }
     }
@@ -317,6 +328,7 @@ impl Sample {
             Sample::Safety(s) => s.t_ns,
             Sample::Command(s) => s.t_ns,
             Sample::Status(s) => s.t_ns,
+            Sample::Network(s) => s.t_ns,
             Sample::Can(s) => match kind {
                 Kind::CanTx => s.header.t_stage_ns[stage::EGRESS],
                 _ => 0,
@@ -349,6 +361,7 @@ pub fn encode(sample: &Sample, part: usize, buf: &mut Vec<u8>) -> Result<(), Rec
         Sample::Safety(s) => serde_json::to_writer(&mut *buf, s),
         Sample::Command(s) => serde_json::to_writer(&mut *buf, s),
         Sample::Status(s) => serde_json::to_writer(&mut *buf, s),
+        Sample::Network(s) => serde_json::to_writer(&mut *buf, s),
         Sample::Can(s) => serde_json::to_writer(&mut *buf, s),
     };
     r.map_err(|e| RecorderError::Encode(e.to_string()))

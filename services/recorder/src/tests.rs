@@ -9,7 +9,8 @@ use crate::writer::{self, WriterOptions};
 use microhand_testkit::TestEnv;
 use microhand_types::sample::{
     CAN_BATCH_FRAMES, CanBatch, FeedbackSample, Header, JointSample, MasterArm, MasterSample,
-    MotorSample, ProcessStatus, RawCanFrame, SafetySample, TargetSample, UserCommand, stage,
+    MotorSample, NetworkStatus, ProcessStatus, RawCanFrame, SafetySample, TargetSample,
+    UserCommand, stage,
 };
 use proptest::prelude::*;
 use serde_json::Value;
@@ -58,6 +59,22 @@ fn all_samples() -> Vec<(Kind, Sample)> {
             value: 0.25,
             kind: 4,
             source: 77,
+        }),
+    ));
+    v.push((
+        Kind::Network,
+        Sample::Network(NetworkStatus {
+            t_ns: 11,
+            round_trip_ns: 40_000_000,
+            round_trip_max_ns: 41_000_000,
+            offset_ns: -12_345,
+            master_delay_ns: 20_100_000,
+            jitter_ns: 80_000,
+            t1_s: 0.021,
+            t2_s: 0.021,
+            max_stable_scale: 0.992,
+            frames_received: 1000,
+            ..NetworkStatus::default()
         }),
     ));
     v
@@ -856,6 +873,7 @@ fn whole_sample_schemas_carry_the_sample_type_version() {
             (Kind::Safety, SafetySample::type_name()),
             (Kind::Command, UserCommand::type_name()),
             (Kind::Status, ProcessStatus::type_name()),
+            (Kind::Network, NetworkStatus::type_name()),
             (Kind::CanTx, CanBatch::type_name()),
         ]
     };

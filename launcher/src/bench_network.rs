@@ -239,12 +239,7 @@ fn median_ms(v: &[i64]) -> Option<f64> {
 
 /// The link parameters each way for a one-way delay of `delay_ms`.
 fn link_params(args: &BenchArgs, delay_ms: f64) -> anyhow::Result<[LinkParams; 2]> {
-    let ns = |ms: f64, what: &str| -> anyhow::Result<u64> {
-        if !(ms.is_finite() && (0.0..=10_000.0).contains(&ms)) {
-            bail!("--{what} must be within 0..=10000 ms");
-        }
-        Ok((ms * 1e6).round() as u64)
-    };
+    use crate::link_cli::ns;
     let p = LinkParams {
         delay_ns: ns(delay_ms, "link-delay-ms")?,
         jitter_ns: ns(args.link_jitter_ms, "link-jitter-ms")?,

@@ -13,7 +13,9 @@
 //! * [`doctor`]: `microhand doctor`, whether this host can run a configuration;
 //! * [`preflight`]: the checks made before anything starts (`config check`, `up`);
 //! * [`kinematics_cli`], [`stability_cli`]: the offline tools;
-//! * [`link_cli`]: `microhand link`, the user-space link emulator for telesurgery tests.
+//! * [`link_cli`]: `microhand link`, the user-space link emulator for telesurgery tests;
+//! * [`bench`], [`bench_network`]: `microhand bench`, the latency benchmark (transports and
+//!   fan-out; `--network`: across the bridge and an emulated link).
 
 pub mod availability;
 pub mod bench;

@@ -40,7 +40,8 @@ pub struct LinkArgs {
     pub seed: u64,
 }
 
-fn ns(ms: f64, what: &str) -> anyhow::Result<u64> {
+/// A link time given in ms on the command line (`--WHAT`), checked (0..=10 s), in ns.
+pub(crate) fn ns(ms: f64, what: &str) -> anyhow::Result<u64> {
     anyhow::ensure!(
         ms.is_finite() && (0.0..=10_000.0).contains(&ms),
         "--{what} must be within 0..=10000 ms"

@@ -85,7 +85,8 @@ pub struct Latency {
     pub idle_steps: u64,
     /// Inputs superseded by a newer one before they were stepped.
     pub coalesced: u64,
-    /// Cycles whose output left after the next cycle began (end to end above one period).
+    /// Cycles whose output left after the next cycle began (from this host's master tick to
+    /// the frames: above one period).
     pub deadline_misses: u64,
     /// Clock-paced: cycles skipped after a stall (instead of a burst).
     pub skips: u64,
@@ -387,13 +388,21 @@ impl Latency {
         if k == stage::EGRESS && h.t_acquire_ns != 0 {
             self.rec
                 .record_interval(self.ids.end_to_end, h.t_acquire_ns, t[k]);
-            let e2e = t[k].saturating_sub(h.t_acquire_ns);
+            // The cycle began at the master's tick on this host (its publish stamp): the same
+            // as the acquisition for a local master, but a bridged sample was acquired on the
+            // console, a link's delay earlier.
+            let began = if t[stage::MASTER] != 0 {
+                t[stage::MASTER]
+            } else {
+                h.t_acquire_ns
+            };
+            let e2e = t[k].saturating_sub(began);
             if e2e > period_ns {
                 self.deadline_misses += 1;
                 if self.deadline_misses <= 10 {
                     tracing::warn!(
                         seq = h.seq,
-                        e2e_us = e2e / 1000,
+                        cycle_us = e2e / 1000,
                         "deadline miss: the cycle's frames left after the next cycle began"
                     );
                 }
@@ -524,5 +533,24 @@ mod tests {
         assert_eq!(l.steps_with_input, 2);
         let e2e = l.rec.histogram(l.ids.end_to_end).unwrap();
         assert_eq!(e2e.len(), 2);
+        // A bridged sample: acquired on the console 20 ms before this host's master tick. Its
+        // end to end holds the link; its cycle, from the tick to the frames, met the deadline.
+        let mut bridged = Header::new(3, 5_000_000);
+        bridged = bridged
+            .stamped(stage::MASTER, 25_000_000)
+            .stamped(stage::TENDON, 25_400_000)
+            .stamped(stage::EGRESS, 25_500_000);
+        l.step(
+            true,
+            25_400_000,
+            25_401_000,
+            25_500_000,
+            Some(&bridged),
+            1_000_000,
+        );
+        assert_eq!(l.deadline_misses, 1, "the link counted as a miss");
+        let e2e = l.rec.histogram(l.ids.end_to_end).unwrap();
+        assert_eq!(e2e.len(), 3);
+        assert!(e2e.max() >= 20_000_000);
     }
 }

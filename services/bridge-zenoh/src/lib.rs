@@ -34,6 +34,7 @@
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
 
+use iceoryx2::prelude::ZeroCopySend;
 use microhand_bridge::session::{ConsoleSession, FromConsole, FromPatient, PatientSession, Unused};
 use microhand_bridge::wire::{self, MAX_FRAME};
 use microhand_types::config::{Config, NetworkRole};
@@ -43,6 +44,8 @@ use microhand_types::sample::{
     TargetSample, UserCommand,
 };
 use microhand_types::time::monotonic_ns;
+use serde::Serialize;
+use std::fmt::Debug;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
 use std::time::Duration;
@@ -360,6 +363,37 @@ impl CapTable {
     }
 }
 
+/// Encodes `x` for the console and sends it. A sample that cannot be encoded (larger than a
+/// frame: the wire's tests rule it out for every bridged type) is logged and not sent.
+fn to_console<T: ZeroCopySend + Serialize>(
+    x: &T,
+    s: &mut PatientSession,
+    z: &Zenoh,
+    now: u64,
+    buf: &mut [u8; MAX_FRAME],
+    r: &mut Report,
+) {
+    match s.encode(x, now, buf) {
+        Ok(n) => z.put(&buf[..n], r),
+        Err(e) => tracing::error!(error = %e, "sample not encodable: not sent"),
+    }
+}
+
+/// Sends every sample queued on `reader` to the console ([`to_console`]).
+fn all_to_console<T: ZeroCopySend + Serialize + Debug + Copy + 'static>(
+    reader: &Reader<T>,
+    s: &mut PatientSession,
+    z: &Zenoh,
+    now: u64,
+    buf: &mut [u8; MAX_FRAME],
+    r: &mut Report,
+) -> Result<(), BridgeError> {
+    while let Some(x) = reader.receive()? {
+        to_console(&x, s, z, now, buf, r);
+    }
+    Ok(())
+}
+
 fn patient(
     cfg: &Config,
     z: &Zenoh,
@@ -416,34 +450,15 @@ fn patient(
         let now = monotonic_ns();
         if now >= next_forward {
             next_forward = next_forward.saturating_add(FORWARD_PERIOD_NS).max(now);
-            let (x, _) = safety.latest()?;
-            if let Some(x) = x {
-                if let Ok(n) = s.encode(&x, now, &mut buf) {
-                    z.put(&buf[..n], &mut r);
-                }
+            if let (Some(x), _) = safety.latest()? {
+                to_console(&x, &mut s, z, now, &mut buf, &mut r);
             }
             // Every cycle's sample of the chain (none skipped: a recorder on the console host
             // sees the patient's whole run); the watchdog's 4 kHz state, the newest only.
-            while let Some(x) = feedback.receive()? {
-                if let Ok(n) = s.encode(&x, now, &mut buf) {
-                    z.put(&buf[..n], &mut r);
-                }
-            }
-            while let Some(x) = targets.receive()? {
-                if let Ok(n) = s.encode(&x, now, &mut buf) {
-                    z.put(&buf[..n], &mut r);
-                }
-            }
-            while let Some(x) = joints.receive()? {
-                if let Ok(n) = s.encode(&x, now, &mut buf) {
-                    z.put(&buf[..n], &mut r);
-                }
-            }
-            while let Some(a) = acks.receive()? {
-                if let Ok(n) = s.encode(&a, now, &mut buf) {
-                    z.put(&buf[..n], &mut r);
-                }
-            }
+            all_to_console(&feedback, &mut s, z, now, &mut buf, &mut r)?;
+            all_to_console(&targets, &mut s, z, now, &mut buf, &mut r)?;
+            all_to_console(&joints, &mut s, z, now, &mut buf, &mut r)?;
+            all_to_console(&acks, &mut s, z, now, &mut buf, &mut r)?;
         }
         if now >= next_probe {
             next_probe = next_probe.saturating_add(probe_ns).max(now);
@@ -468,9 +483,7 @@ fn patient(
             if let Err(e) = network.send(st) {
                 tracing::error!(error = %e, "publish failed");
             }
-            if let Ok(n) = s.encode(&st, now, &mut buf) {
-                z.put(&buf[..n], &mut r);
-            }
+            to_console(&st, &mut s, z, now, &mut buf, &mut r);
         }
     }
     r.rx_overflow = z.overflow.load(Ordering::Relaxed);

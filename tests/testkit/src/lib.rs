@@ -49,10 +49,17 @@ impl TestEnv {
         self.dir.join(name)
     }
 
-    /// Writes a file in the test directory and returns its path.
+    /// Writes a file in the test directory and returns its path. The file is replaced whole
+    /// (written beside it, then renamed): a child reading it while a test writes it again sees
+    /// the old text or the new, never an empty or half-written file.
     pub fn write(&self, name: &str, text: &str) -> PathBuf {
+        static N: AtomicUsize = AtomicUsize::new(0);
         let p = self.path(name);
-        std::fs::write(&p, text).unwrap_or_else(|e| panic!("write {}: {e}", p.display()));
+        let n = N.fetch_add(1, Ordering::Relaxed);
+        let tmp = self.path(&format!(".{name}.{n}.tmp"));
+        std::fs::write(&tmp, text).unwrap_or_else(|e| panic!("write {}: {e}", tmp.display()));
+        std::fs::rename(&tmp, &p)
+            .unwrap_or_else(|e| panic!("rename {} to {}: {e}", tmp.display(), p.display()));
         p
     }
 

@@ -301,3 +301,131 @@ fn up_record_writes_every_topic_of_the_running_pipeline() {
     assert_eq!(stdout.trim().lines().last(), Some("identical"), "{stdout}");
     t.assert_no_ipc_left();
 }
+
+/// A recorder killed mid-run (SIGKILL: no chance to finish its file) stops nothing: the run goes
+/// on without a hold or a lost permit, `up` reports the recorder's death and exits 0, and the
+/// file reads back up to its last complete chunk, gap-free, with the samples of the
+/// second before the kill.
+#[test]
+fn a_killed_recorder_leaves_its_complete_chunks_and_the_pipeline_never_holds() {
+    let _g = microhand_testkit::pipeline_lock();
+    let t = TestEnv::new("killrec");
+    let out = t.path("killed.mcap");
+    let cfg = t.tolerant_config();
+    let mut c = Command::new(env!("CARGO_BIN_EXE_microhand"));
+    c.arg("up")
+        .arg("--config")
+        .arg(&cfg)
+        .args(["--prefix", &t.prefix, "--duration", "12", "--run-dir"])
+        .arg(t.path("run"))
+        .arg("--record")
+        .arg(&out)
+        .env("RUST_LOG", "info");
+    let started = monotonic_ns();
+    let mut p = Proc::spawn(c, None);
+    // The recorder starts first; the launcher logs its pid when it is ready.
+    let needle = "ready process=recorder pid=";
+    let end = std::time::Instant::now() + Duration::from_secs(60);
+    let pid: i32 = loop {
+        let err = p.stderr();
+        if let Some(i) = err.find(needle) {
+            let rest = &err[i + needle.len()..];
+            let digits: String = rest.chars().take_while(char::is_ascii_digit).collect();
+            if let Ok(pid) = digits.parse() {
+                break pid;
+            }
+        }
+        if std::time::Instant::now() > end {
+            p.fail("no recorder ready line within 60 s");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let node = ipc::node(&t.prefix, "test-observer").unwrap();
+    let safety =
+        ipc::Reader::<SafetySample>::open_recorder(&node, &t.prefix, &ipc::SAFETY, None).unwrap();
+    // Until the pipeline permits motion, then 1.5 s with the recorder, 3 s after its death.
+    let end = std::time::Instant::now() + Duration::from_secs(60);
+    let mut permitted = false;
+    while !permitted {
+        while let Ok(Some(s)) = safety.receive() {
+            permitted |= s.motion_permitted == 1;
+        }
+        if std::time::Instant::now() > end {
+            p.fail("the pipeline did not permit motion within 60 s");
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    let mut observed = 0u64;
+    let mut lost = Vec::new();
+    let mut watch = |secs: f64| {
+        let end = std::time::Instant::now() + Duration::from_secs_f64(secs);
+        while std::time::Instant::now() < end {
+            while let Ok(Some(s)) = safety.receive() {
+                observed += 1;
+                if s.motion_permitted != 1 || s.hold != 0 || s.estop_latched != 0 {
+                    lost.push(s);
+                }
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    };
+    watch(1.5);
+    let killed_at = monotonic_ns();
+    // SAFETY: kill(2) on the recorder this run started.
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0, "kill {pid}");
+    watch(3.0);
+    drop(safety);
+    drop(node);
+    assert!(
+        lost.is_empty(),
+        "{} of {observed} safety samples without the permit around the recorder's death: {:?}\n{}",
+        lost.len(),
+        lost.first(),
+        p.stderr()
+    );
+    assert!(observed > 10_000, "only {observed} safety samples observed");
+    p.assert_success(Duration::from_secs(120));
+    let err = p.stderr();
+    assert!(
+        err.contains("the recorder exited: the run goes on unrecorded"),
+        "the launcher did not report the recorder's death:\n{err}"
+    );
+    assert!(
+        p.stdout().contains("holds 0 "),
+        "the run held: {}\n{err}",
+        p.stdout()
+    );
+
+    let rec = reader::read_all(&out).unwrap_or_else(|e| panic!("read {}: {e}", out.display()));
+    let reader::End::Truncated {
+        offset, torn_bytes, ..
+    } = rec.end
+    else {
+        panic!("a killed recording reads as finished")
+    };
+    let len = std::fs::metadata(&out).unwrap().len();
+    assert_eq!(
+        offset + torn_bytes,
+        len,
+        "the reader stopped before the torn tail"
+    );
+    for side in ["left", "right"] {
+        let topic = format!("/master/{side}");
+        let msgs = rec.on(&topic);
+        // >= 1.5 s at 1 kHz before the kill, less at most one chunk (100 ms) not completed.
+        assert!(msgs.len() > 1200, "{topic}: {} messages", msgs.len());
+        for w in msgs.windows(2) {
+            assert_eq!(w[1].sequence, w[0].sequence + 1, "{topic}: a gap");
+        }
+    }
+    // Nothing after the kill: the recorded span (wall-clock publish stamps) is shorter than
+    // the time from `up`'s start to the kill (the run went on for 7 s more).
+    let master = rec.on("/master/left");
+    let span_ns = master.last().unwrap().log_time - master.first().unwrap().log_time;
+    let before_kill_ns = killed_at - started;
+    assert!(
+        span_ns > 1_200_000_000 && span_ns < before_kill_ns,
+        "{span_ns} ns recorded, {before_kill_ns} ns from start to the kill"
+    );
+    t.assert_no_ipc_left();
+}

@@ -130,7 +130,7 @@ fn open_ports(
     ];
     for b in 0..buses {
         for name in [ipc::bus_tx_name(b), ipc::bus_rx_name(b)] {
-            v.push(Port::Can(Reader::open(
+            v.push(Port::Can(Reader::open_recorder(
                 node,
                 prefix,
                 &ipc::bus_spec("bus"),

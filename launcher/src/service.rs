@@ -255,7 +255,7 @@ fn run_local(cfg: &Config, opts: &Options, args: &ServiceArgs) -> anyhow::Result
 }
 
 /// Drains `n` subscribers of each chain topic (master, target, joints, motors, feedback) every
-/// millisecond at normal priority, without wake-ups (a recorder's or a console's pattern):
+/// `recorder.poll_period_us` at normal priority, without wake-ups (a recorder's or a console's pattern):
 /// what extra consumers cost the producers, on the transport `t`. Over sockets every consumer
 /// is one more datagram per sample, as in a socket design. Counts what it read.
 fn run_observers<T: Transport>(mut t: T, cfg: &Config, n: u32) -> anyhow::Result<()> {
@@ -291,7 +291,8 @@ fn run_observers<T: Transport>(mut t: T, cfg: &Config, n: u32) -> anyhow::Result
     process::announce_ready();
     tracing::info!(consumers = n, transport = t.name(), "observers running");
     let mut got = [0u64; 5];
-    let period = std::time::Duration::from_micros(u64::from(cfg.pipeline.cycle_period_us));
+    // The recorder's polling period: the pattern these consumers stand for.
+    let period = std::time::Duration::from_micros(u64::from(cfg.recorder.poll_period_us));
     while !process::terminating(&term) {
         got[0] += drain(&mut master);
         got[1] += drain(&mut target);

@@ -827,8 +827,10 @@ pub struct Recorder {
     /// Queue between the polling loop and the writer thread, samples (64..=1048576; about 28
     /// samples per cycle at 1 kHz with the default buses). A full queue drops, never blocks.
     pub queue_capacity_samples: u32,
-    /// The recorder drains every subscriber this often, µs (100..=pipeline.cycle_period_us x 4:
-    /// a subscriber holds 8 samples, 2 ms of the watchdog's 4 kHz safety topic).
+    /// The recorder drains every subscriber this often, µs (100..=pipeline.cycle_period_us x 4;
+    /// its queues hold 32 CAN batches, 256 samples of the others). Rarer drains cost the
+    /// publishers less: each drain pulls a queue's shared cache lines to the recorder's CPU and
+    /// the publisher's next send pulls them back.
     pub poll_period_us: u32,
     /// zstd compression level of the chunks (1..=19).
     pub zstd_level: u32,
@@ -1678,7 +1680,7 @@ impl Recorder {
         if r.poll_period_us < 100 || r.poll_period_us > 4 * p.cycle_period_us {
             return Err(invalid(
                 "recorder.poll_period_us",
-                "must be 100..=4 x pipeline.cycle_period_us (a subscriber holds 8 samples)",
+                "must be 100..=4 x pipeline.cycle_period_us (4 cycles per drain leave a CAN queue of 32 batches 28 cycles for a stall)",
             ));
         }
         if !(1..=19).contains(&r.zstd_level) {

@@ -184,7 +184,7 @@ pub const fn bus_spec(name: &'static str) -> TopicSpec {
         max_subscribers: 3,
         history: 0,
         buffer: 8,
-        recorder_buffer: 8,
+        recorder_buffer: 32,
     }
 }
 /// The sim CAN bus topics (named [`bus_tx_name`], [`bus_rx_name`]).

@@ -68,6 +68,14 @@ enum Incoming {
 /// beyond, chain samples are dropped (counted), states and acknowledgements never.
 const INBOX_MAX: usize = 40_000;
 
+/// How often the console drains its subscribers: every 4 cycles, at most 4 ms (the recorder's
+/// default period). A subscriber polled less often costs its publisher less (each drain pulls
+/// the queue's shared cache lines to this CPU, the publisher's next send pulls them back); 4
+/// samples of a chain topic fit its queue of 8, 16 safety states the deep one.
+fn drain_period(cfg: &Config) -> Duration {
+    Duration::from_micros(u64::from(cfg.pipeline.cycle_period_us) * 4).min(Duration::from_millis(4))
+}
+
 struct Link {
     inbox: Arc<Mutex<Vec<Incoming>>>,
     commands: mpsc::Sender<UserCommand>,
@@ -174,7 +182,8 @@ fn sampler(
     let target = Reader::<TargetSample>::open(&node, prefix, &ipc::TARGET, None)?;
     let joints = Reader::<JointSample>::open(&node, prefix, &ipc::JOINTS, None)?;
     let feedback = Reader::<FeedbackSample>::open(&node, prefix, &ipc::FEEDBACK, None)?;
-    let safety = Reader::<SafetySample>::open(&node, prefix, &ipc::SAFETY, None)?;
+    // The watchdog's 4 kHz states outrun a normal queue between two drains: the deep one.
+    let safety = Reader::<SafetySample>::open_recorder(&node, prefix, &ipc::SAFETY, None)?;
     let acks = Reader::<CommandAck>::open(&node, prefix, &ipc::COMMAND_ACK, None)?;
     let outlet = Outlet::<UserCommand>::open(&node, prefix, &ipc::COMMAND, None)?;
     let mut status = StatusMonitor::open(cfg, &node)?;
@@ -183,14 +192,18 @@ fn sampler(
     let mut last_safety: Option<(SafetySample, u64)> = None;
     let mut next_reports = 0u64;
     let mut next_slow = 0u64;
+    let period = drain_period(cfg);
     while !stop.load(Ordering::Relaxed) {
         let now = monotonic_ns();
-        while let Ok(c) = rx.try_recv() {
-            // Published without a wake-up: the watchdog polls its commands every tick, and a
-            // notification nobody drains would only fill its listener's socket.
+        // Published without a wake-up: the watchdog polls its commands every tick, and a
+        // notification nobody drains would only fill its listener's socket.
+        let send = |c: UserCommand, local: &mut Vec<Incoming>| {
             if let Err(e) = outlet.publish(c) {
                 local.push(Incoming::SendFailed(c, e.to_string()));
             }
+        };
+        while let Ok(c) = rx.try_recv() {
+            send(c, &mut local);
         }
         while let Ok(Some(s)) = master.receive() {
             local.push(Incoming::Master(s));
@@ -255,7 +268,12 @@ fn sampler(
             }
             v.append(&mut local);
         }
-        std::thread::sleep(Duration::from_millis(1));
+        // Until the next drain, or at once for an operator's command.
+        match rx.recv_timeout(period) {
+            Ok(c) => send(c, &mut local),
+            Err(mpsc::RecvTimeoutError::Timeout) => {}
+            Err(mpsc::RecvTimeoutError::Disconnected) => std::thread::sleep(period),
+        }
     }
     Ok(())
 }

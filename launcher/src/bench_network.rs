@@ -177,27 +177,27 @@ fn network_segment(
         }
     };
     let (mut patient_run, mut console_run) = (patient_run, console_run);
-    let node = ipc::node(&pp, "bench-network")?;
-    let reports = Reader::<NetworkStatus>::open(&node, &pp, &ipc::NETWORK, None)?;
-    let mut seen = LinkSeen::default();
-    let begin = Instant::now();
-    let mut failed = None;
-    while begin.elapsed().as_secs_f64() < seconds {
-        std::thread::sleep(Duration::from_millis(20));
-        while let Ok(Some(n)) = reports.receive() {
-            seen.add(n);
+    // The run's own errors (its report reader) end it like a failed process: both sides
+    // stopped, the link thread joined.
+    let observed = (|| -> anyhow::Result<(LinkSeen, Option<String>)> {
+        let node = ipc::node(&pp, "bench-network")?;
+        let reports = Reader::<NetworkStatus>::open(&node, &pp, &ipc::NETWORK, None)?;
+        let mut seen = LinkSeen::default();
+        let begin = Instant::now();
+        while begin.elapsed().as_secs_f64() < seconds {
+            std::thread::sleep(Duration::from_millis(20));
+            while let Ok(Some(n)) = reports.receive() {
+                seen.add(n);
+            }
+            if process::terminating(term) {
+                return Ok((seen, Some("interrupted".to_string())));
+            }
+            if let Some(f) = patient_run.check().or_else(|| console_run.check()) {
+                return Ok((seen, Some(f)));
+            }
         }
-        if process::terminating(term) {
-            failed = Some("interrupted".to_string());
-            break;
-        }
-        if let Some(f) = patient_run.check().or_else(|| console_run.check()) {
-            failed = Some(f);
-            break;
-        }
-    }
-    drop(reports);
-    drop(node);
+        Ok((seen, None))
+    })();
     // The patient side first: its histograms end while samples still flow (after the console
     // stopped, its newest sample would only age until the latch).
     let p = stop_clean(patient_run, &format!("{name} patient side"));
@@ -206,6 +206,7 @@ fn network_segment(
     for prefix in [&pp, &pc] {
         ipc::remove_stale(prefix);
     }
+    let (seen, failed) = observed.with_context(|| format!("{name}: the link reports"))?;
     if let Some(f) = failed {
         bail!("{name}: {f}");
     }

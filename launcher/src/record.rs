@@ -4,7 +4,7 @@
 //! The recorder attaches to a running pipeline (or waits for one: the topics are opened with the
 //! pipeline's own settings, so the pipeline may start after it) with one [`Reader`] per topic:
 //! a subscriber without a wake-up listener, so no publisher notifies it. At normal priority it
-//! drains every subscriber each `recorder.poll_period_us`, pushes the samples into the writer's
+//! drains every subscriber each `recorder.poll_period_cycles`, pushes the samples into the writer's
 //! queue (never blocking), and on SIGINT/SIGTERM or `--duration` drains once more, finishes the
 //! file (summary, index) and prints what it recorded, dropped and lost.
 
@@ -244,7 +244,7 @@ pub fn record(args: &RecordArgs, cfg: &Config, out: &mut dyn Write) -> anyhow::R
     )?;
     shell::announce_ready();
 
-    let period = u64::from(rc.poll_period_us) * 1000;
+    let period = u64::from(rc.poll_period_cycles) * cfg.cycle_ns();
     let start = monotonic_ns();
     let stop_at = args
         .duration

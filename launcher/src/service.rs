@@ -255,9 +255,9 @@ fn run_local(cfg: &Config, opts: &Options, args: &ServiceArgs) -> anyhow::Result
 }
 
 /// Drains `n` subscribers of each chain topic (master, target, joints, motors, feedback) every
-/// `recorder.poll_period_us` at normal priority, without wake-ups (a recorder's or a console's pattern):
-/// what extra consumers cost the producers, on the transport `t`. Over sockets every consumer
-/// is one more datagram per sample, as in a socket design. Counts what it read.
+/// `recorder.poll_period_cycles` at normal priority, without wake-ups (the recorder's pattern, and
+/// the console's): what extra consumers cost the producers, on the transport `t`. Over sockets
+/// every consumer is one more datagram per sample, as in a socket design. Counts what it read.
 fn run_observers<T: Transport>(mut t: T, cfg: &Config, n: u32) -> anyhow::Result<()> {
     use microhand_runtime::{Inlet, Topic};
     use microhand_types::sample::{
@@ -292,7 +292,9 @@ fn run_observers<T: Transport>(mut t: T, cfg: &Config, n: u32) -> anyhow::Result
     tracing::info!(consumers = n, transport = t.name(), "observers running");
     let mut got = [0u64; 5];
     // The recorder's polling period: the pattern these consumers stand for.
-    let period = std::time::Duration::from_micros(u64::from(cfg.recorder.poll_period_us));
+    let period = std::time::Duration::from_nanos(
+        u64::from(cfg.recorder.poll_period_cycles) * cfg.cycle_ns(),
+    );
     while !process::terminating(&term) {
         got[0] += drain(&mut master);
         got[1] += drain(&mut target);

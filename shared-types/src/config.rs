@@ -827,11 +827,12 @@ pub struct Recorder {
     /// Queue between the polling loop and the writer thread, samples (64..=1048576; about 28
     /// samples per cycle at 1 kHz with the default buses). A full queue drops, never blocks.
     pub queue_capacity_samples: u32,
-    /// The recorder drains every subscriber this often, µs (100..=pipeline.cycle_period_us x 4;
-    /// its queues hold 32 CAN batches, 256 samples of the others). Rarer drains cost the
-    /// publishers less: each drain pulls a queue's shared cache lines to the recorder's CPU and
-    /// the publisher's next send pulls them back.
-    pub poll_period_us: u32,
+    /// The recorder drains every subscriber once per this many pipeline cycles (1..=16: its
+    /// queues hold 32 CAN batches, 256 samples of the others, so half the shallowest is left
+    /// for a stall). Counted in cycles because the cost is per send between two drains: each
+    /// drain pulls a queue's shared cache lines to the recorder's CPU, and the publisher's next
+    /// send pulls them back.
+    pub poll_period_cycles: u32,
     /// zstd compression level of the chunks (1..=19).
     pub zstd_level: u32,
     /// `fdatasync` after every chunk: the file survives a power loss, not only a killed recorder.
@@ -1043,7 +1044,7 @@ impl RawConfig {
         self.endoscope.validate()?;
         self.registration.validate()?;
         self.camera_control.validate()?;
-        self.recorder.validate(&self.pipeline)?;
+        self.recorder.validate()?;
         self.network.validate(&self.master_acquisition)?;
         Ok(Config(self))
     }
@@ -1666,7 +1667,7 @@ impl Network {
 }
 
 impl Recorder {
-    fn validate(&self, p: &Pipeline) -> Result<(), ConfigError> {
+    fn validate(&self) -> Result<(), ConfigError> {
         let r = self;
         if !(10..=10_000).contains(&r.chunk_duration_ms) {
             return Err(invalid("recorder.chunk_duration_ms", "must be 10..=10000"));
@@ -1677,10 +1678,10 @@ impl Recorder {
                 "must be 64..=1048576",
             ));
         }
-        if r.poll_period_us < 100 || r.poll_period_us > 4 * p.cycle_period_us {
+        if !(1..=16).contains(&r.poll_period_cycles) {
             return Err(invalid(
-                "recorder.poll_period_us",
-                "must be 100..=4 x pipeline.cycle_period_us (4 cycles per drain leave a CAN queue of 32 batches 28 cycles for a stall)",
+                "recorder.poll_period_cycles",
+                "must be 1..=16 (a drain takes that many CAN batches of a queue of 32: half is left for a stall)",
             ));
         }
         if !(1..=19).contains(&r.zstd_level) {
@@ -1960,8 +1961,8 @@ mod tests {
             ("chunk_duration_ms", 5i64),
             ("chunk_duration_ms", 10_001),
             ("queue_capacity_samples", 63),
-            ("poll_period_us", 99),
-            ("poll_period_us", 4001),
+            ("poll_period_cycles", 0),
+            ("poll_period_cycles", 17),
             ("zstd_level", 0),
             ("zstd_level", 20),
         ] {

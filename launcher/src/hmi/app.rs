@@ -68,12 +68,12 @@ enum Incoming {
 /// beyond, chain samples are dropped (counted), states and acknowledgements never.
 const INBOX_MAX: usize = 40_000;
 
-/// How often the console drains its subscribers: every 4 cycles, at most 4 ms (the recorder's
-/// default period). A subscriber polled less often costs its publisher less (each drain pulls
-/// the queue's shared cache lines to this CPU, the publisher's next send pulls them back); 4
-/// samples of a chain topic fit its queue of 8, 16 safety states the deep one.
+/// How often the console drains its subscribers: every 4 cycles (the recorder's default). A
+/// subscriber polled less often costs its publisher less (each drain pulls the queue's shared
+/// cache lines to this CPU, the publisher's next send pulls them back); 4 samples of a chain
+/// topic fit its queue of 8, the safety states (up to 4 per cycle) its deep one.
 fn drain_period(cfg: &Config) -> Duration {
-    Duration::from_micros(u64::from(cfg.pipeline.cycle_period_us) * 4).min(Duration::from_millis(4))
+    Duration::from_nanos(cfg.cycle_ns() * 4)
 }
 
 struct Link {

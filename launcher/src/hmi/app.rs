@@ -189,6 +189,7 @@ fn sampler(
     let mut status = StatusMonitor::open(cfg, &node)?;
     let _ = ready.send(Ok(()));
     let mut local: Vec<Incoming> = Vec::with_capacity(256);
+    let mut states: Vec<Incoming> = Vec::with_capacity(64);
     let mut last_safety: Option<(SafetySample, u64)> = None;
     let mut next_reports = 0u64;
     let mut next_slow = 0u64;
@@ -217,11 +218,10 @@ fn sampler(
         while let Ok(Some(s)) = feedback.receive() {
             local.push(Incoming::Feedback(s));
         }
-        // Acknowledgements before the states they caused (the watchdog publishes both in one
-        // tick): the log then says who latched an e-stop.
-        while let Ok(Some(a)) = acks.receive() {
-            local.push(Incoming::Ack(a));
-        }
+        // Acknowledgements before the states they caused, so that the log says who latched an
+        // e-stop: the watchdog publishes a tick's acknowledgements before its state, so the
+        // states are read first and the acknowledgements after them (every state read then
+        // has its acknowledgement), and handed over acknowledgements first.
         while let Ok(Some(s)) = safety.receive() {
             // 4 kHz of mostly identical states: keep every change, else one per 20 ms.
             let keep = match last_safety {
@@ -237,9 +237,13 @@ fn sampler(
             };
             if keep {
                 last_safety = Some((s, now));
-                local.push(Incoming::Safety(s, now));
+                states.push(Incoming::Safety(s, now));
             }
         }
+        while let Ok(Some(a)) = acks.receive() {
+            local.push(Incoming::Ack(a));
+        }
+        local.append(&mut states);
         if now >= next_reports {
             next_reports = now + 100_000_000;
             status.poll_reports();

@@ -181,7 +181,9 @@ pub struct Model {
     /// The last finished attempt's score (taken by the shell to write the history).
     pub finished: Option<Score>,
     handed_over: bool,
-    estop_by: Option<u32>,
+    /// The console whose accepted e-stop the watchdog acknowledged, and the time of the state
+    /// it latched (the acknowledgement's `t_ns`).
+    estop_by: Option<(u32, u64)>,
 }
 
 impl Model {
@@ -466,7 +468,7 @@ impl Model {
             Some(p) => {
                 if s.estop_latched == 1 && p.estop_latched == 0 {
                     let by = if s.reason & microhand_types::sample::reason::ESTOP_COMMAND != 0 {
-                        match self.estop_by {
+                        match self.estop_by.map(|(src, _)| src) {
                             Some(src) if src == self.source => " (e-stop from this console)".into(),
                             Some(src) => format!(" (e-stop from console {src})"),
                             None => String::new(),
@@ -529,7 +531,10 @@ impl Model {
                 }
             }
         }
-        if s.estop_latched == 0 {
+        // A state without the latch from after the acknowledged e-stop (a reset) ends its
+        // attribution; the older states of the same drain, handed over after the
+        // acknowledgement, do not.
+        if s.estop_latched == 0 && self.estop_by.is_some_and(|(_, t)| s.t_ns > t) {
             self.estop_by = None;
         }
         if let Some(a) = self.attempt.as_mut() {
@@ -582,7 +587,7 @@ impl Model {
             );
         }
         if accepted && a.kind == command::ESTOP {
-            self.estop_by = Some(a.source);
+            self.estop_by = Some((a.source, a.t_ns));
         }
         let entry = self.consoles.entry(a.source).or_default();
         entry.last = Some(*a);
@@ -728,6 +733,59 @@ mod tests {
 
     fn texts(m: &Model) -> Vec<String> {
         m.events().iter().map(|e| e.text.clone()).collect()
+    }
+
+    /// The sampler hands a drain's acknowledgements over before its states, so states older
+    /// than an acknowledged e-stop can follow it: they keep the attribution, a later reset
+    /// ends it.
+    #[test]
+    fn an_estop_keeps_its_console_through_older_states_of_the_same_drain() {
+        let mut m = model();
+        let ok = |t_ns| SafetySample {
+            motion_permitted: 1,
+            t_ns,
+            ..SafetySample::default()
+        };
+        m.on_safety(&ok(80), 1, 1);
+        m.on_ack(
+            &CommandAck {
+                source: 7,
+                kind: command::ESTOP,
+                accepted: 1,
+                t_ns: 100,
+                reason: microhand_watchdog::AckCode::EstopLatched.code(),
+                ..CommandAck::default()
+            },
+            2,
+        );
+        m.on_safety(&ok(90), 3, 3);
+        let latched = |t_ns, reason| SafetySample {
+            motion_permitted: 0,
+            estop_latched: 1,
+            reason,
+            t_ns,
+            ..SafetySample::default()
+        };
+        m.on_safety(&latched(100, reason::ESTOP_COMMAND), 4, 4);
+        let t = texts(&m);
+        assert!(
+            t.contains(&"E-STOP latched: estop_command (e-stop from this console)".to_string()),
+            "{t:?}"
+        );
+        m.on_safety(
+            &SafetySample {
+                generation: 1,
+                ..ok(200)
+            },
+            5,
+            5,
+        );
+        m.on_safety(&latched(300, reason::ESTOP_COMMAND), 6, 6);
+        let t = texts(&m);
+        assert!(
+            t.contains(&"E-STOP latched: estop_command".to_string()),
+            "a later latch attributed to the old e-stop: {t:?}"
+        );
     }
 
     #[test]

@@ -514,12 +514,15 @@ impl<T: Transport> Io<T, WatchdogService> for WatchdogIo<T> {
 
     fn publish(&mut self, out: &mut WatchdogOut, now: &dyn Fn() -> u64) -> Published {
         self.stepped = true;
-        let ok = self.safety.publish(&out.safety);
+        // The acknowledgements before the state they caused: a console that reads the states
+        // first and then the acknowledgements has the acknowledgement of every state it read
+        // (and can say who latched an e-stop). Only a tick with commands has any.
         for (c, o) in &out.outcomes[..out.n_outcomes] {
             if !self.acks.publish(&o.ack(c, out.safety.t_ns)) {
                 tracing::error!("acknowledgement publish failed");
             }
         }
+        let ok = self.safety.publish(&out.safety);
         Published {
             header: None,
             stamp_ns: now(),
